@@ -1,0 +1,69 @@
+"""Shared pieces of the benchmarks: machine description, timing, and BENCHMARKS.md sections."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import re
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+BENCHMARKS_MD = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
+
+
+def machine() -> str:
+    """One line naming the CPU, core count, OS and Python of this machine."""
+    cpu = platform.processor() or "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return (
+        f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
+        f"Python {platform.python_version()}"
+    )
+
+
+def median_time(fn: Callable[[], object], repeats: int = 5, number: int = 1) -> float:
+    """Median over ``repeats`` of the wall time of ``number`` calls of ``fn``, per call (s)."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(number):
+            fn()
+        times.append((time.perf_counter() - start) / number)
+    return float(np.median(times))
+
+
+def write_section(title: str, body: str, command: str) -> None:
+    """Replace (or append) the ``## title`` section of BENCHMARKS.md with a dated body.
+
+    :param command: the exact command that produced the figures, printed beside them.
+    """
+    stamp = datetime.date.today().isoformat()
+    section = (
+        f"## {title}\n\n"
+        f"Measured {stamp} on {machine()}.\n\n"
+        f"Command: `{command}`\n\n{body.strip()}\n"
+    )
+    text = (
+        BENCHMARKS_MD.read_text()
+        if BENCHMARKS_MD.exists()
+        else (
+            "# Benchmarks\n\nRun by hand; every figure below was measured by the command beside "
+            "it, peers in the same run.\n"
+        )
+    )
+    pattern = re.compile(rf"^## {re.escape(title)}\n.*?(?=^## |\Z)", re.S | re.M)
+    if pattern.search(text):
+        text = pattern.sub(lambda _: section + "\n", text)
+    else:
+        text = text.rstrip("\n") + "\n\n" + section
+    BENCHMARKS_MD.write_text(text.rstrip("\n") + "\n")
