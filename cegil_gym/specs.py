@@ -1,0 +1,131 @@
+"""The paper's PSTL requirement for FlyingRobot-v0 (Section II, eq. (3); DESIGN.md).
+
+Phi(p) = G (y <= s_ov) and G((y >= s_st) -> F[0, tau_tr] G (y < s_st)), y = ||x||, with
+tau_st = +inf. The training requirement is Phi(p_bar), p_bar = (15, 14, 2).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from cegil_gym.stl import Formula, parse
+
+
+@dataclass(frozen=True)
+class PSTLParameter:
+    """One parameter of a PSTL formula.
+
+    :param name: the name used in the formula.
+    :param default: the training valuation.
+    :param low: lower end of the box that mining searches.
+    :param high: upper end of that box.
+    :param direction: +1 if a larger value makes the formula easier to satisfy, -1 if harder.
+    """
+
+    name: str
+    default: float
+    low: float
+    high: float
+    direction: int
+
+    def __post_init__(self) -> None:
+        if not self.low <= self.default <= self.high or self.direction not in (-1, 1):
+            raise ValueError(f"bad parameter spec {self}")
+
+
+@dataclass(frozen=True)
+class PSTLSpec:
+    """A monotone PSTL formula, its parameters and how to get its signals from states.
+
+    :param formula: the parsed formula.
+    :param parameters: its parameters, in the paper's order.
+    :param signals: states (..., T, n) -> the formula's signals, each (..., T).
+    """
+
+    formula: Formula
+    parameters: tuple[PSTLParameter, ...]
+    signals: Callable[[np.ndarray], dict[str, np.ndarray]]
+
+    def __post_init__(self) -> None:
+        missing = self.formula.interval_names - set(self.names)
+        if missing:
+            raise ValueError(f"interval parameters {sorted(missing)} have no PSTLParameter")
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Parameter names in order."""
+        return tuple(p.name for p in self.parameters)
+
+    @property
+    def default(self) -> dict[str, float]:
+        """The training valuation, name -> value."""
+        return {p.name: p.default for p in self.parameters}
+
+    @property
+    def ranges(self) -> dict[str, tuple[float, float]]:
+        """name -> (low, high), the mining box."""
+        return {p.name: (p.low, p.high) for p in self.parameters}
+
+    @property
+    def directions(self) -> dict[str, int]:
+        """name -> +1 (larger is easier) or -1 (larger is harder)."""
+        return {p.name: p.direction for p in self.parameters}
+
+    def instantiate(self, valuation: Mapping[str, float] | None = None) -> Formula:
+        """The STL formula Phi(p) with constants in place of parameters (default: p_bar)."""
+        return self.formula.substitute({**self.default, **(valuation or {})})
+
+    def robustness(
+        self,
+        states: ArrayLike,
+        dt: float,
+        params: Mapping[str, ArrayLike] | None = None,
+    ) -> float | np.ndarray:
+        """Robustness at t = 0 of state traces (T, n) or (B, T, n).
+
+        :param states: sampled states, time on the second to last axis.
+        :param dt: sample period in seconds.
+        :param params: valuations (scalars or (K,) arrays); missing ones take the default.
+        """
+        valuation = {**self.default, **(params or {})}
+        return self.formula.robustness(self.signals(np.asarray(states)), dt, valuation)
+
+
+def state_norm_signals(states: ArrayLike) -> dict[str, np.ndarray]:
+    """y = Euclidean norm of all six state components.
+
+    :param states: array (..., T, 6).
+    :return: ``{"y": array (..., T)}``.
+    """
+    states = np.asarray(states, dtype=float)
+    if states.shape[-1] != 6:
+        raise ValueError(f"states must have 6 components on the last axis, got {states.shape}")
+    return {"y": np.linalg.norm(states, axis=-1)}
+
+
+FLYING_ROBOT_FORMULA = (
+    "always(y <= s_ov) and always((y >= s_st) -> eventually[0, tau_tr] always(y < s_st))"
+)
+
+
+def flying_robot_requirement() -> PSTLSpec:
+    """The paper's Phi(s_ov, tau_tr, s_st) with p_bar = (15, 14, 2); all three: larger is easier.
+
+    Boxes: s_ov in [0, 20] (X0 starts at ||x|| between 5.4 and 6.4, so s_ov < 5.4 is never met
+    and 20 leaves room above p_bar's 15); tau_tr in [0, 15.2] (the episode lasts 15.2 s, past
+    which the window is clipped anyway); s_st in [0, 5] (a stabilisation radius below the
+    initial norm, so that the stabilisation clause is not vacuous).
+    """
+    return PSTLSpec(
+        formula=parse(FLYING_ROBOT_FORMULA),
+        parameters=(
+            PSTLParameter("s_ov", default=15.0, low=0.0, high=20.0, direction=1),
+            PSTLParameter("tau_tr", default=14.0, low=0.0, high=15.2, direction=1),
+            PSTLParameter("s_st", default=2.0, low=0.0, high=5.0, direction=1),
+        ),
+        signals=state_norm_signals,
+    )

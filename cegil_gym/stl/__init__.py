@@ -1,0 +1,53 @@
+"""STL/PSTL: parse text formulas and compute their discrete-time robustness, batched.
+
+>>> phi = parse("always(y <= s_ov) and eventually[0, tau] (y < 1)")
+>>> phi.robustness({"y": [3.0, 2.0, 0.5]}, dt=1.0, params={"s_ov": 5, "tau": 2})
+0.5
+
+Grammar and precedence: :mod:`cegil_gym.stl.parser`; semantics: :mod:`cegil_gym.stl.robustness`.
+"""
+
+from cegil_gym.stl.parser import STLSyntaxError, parse
+from cegil_gym.stl.robustness import UnknownNameError, robustness, robustness_trace
+from cegil_gym.stl.syntax import (
+    Abs,
+    Always,
+    And,
+    BinOp,
+    Const,
+    Eventually,
+    Expr,
+    Formula,
+    Implies,
+    Interval,
+    Neg,
+    Not,
+    Or,
+    Predicate,
+    Until,
+    Var,
+)
+
+__all__ = [
+    "Abs",
+    "Always",
+    "And",
+    "BinOp",
+    "Const",
+    "Eventually",
+    "Expr",
+    "Formula",
+    "Implies",
+    "Interval",
+    "Neg",
+    "Not",
+    "Or",
+    "Predicate",
+    "STLSyntaxError",
+    "UnknownNameError",
+    "Until",
+    "Var",
+    "parse",
+    "robustness",
+    "robustness_trace",
+]

@@ -1,0 +1,441 @@
+"""STL/PSTL engine: parser round trip, errors, robustness against rtamt, batching, sweeps."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import rtamt
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cegil_gym.specs import FLYING_ROBOT_FORMULA
+from cegil_gym.stl import (
+    Abs,
+    Always,
+    And,
+    BinOp,
+    Const,
+    Eventually,
+    Expr,
+    Formula,
+    Implies,
+    Interval,
+    Neg,
+    Not,
+    Or,
+    Predicate,
+    STLSyntaxError,
+    UnknownNameError,
+    Until,
+    Var,
+    parse,
+)
+
+PHI = parse(FLYING_ROBOT_FORMULA)
+P_BAR = {"s_ov": 15.0, "tau_tr": 14.0, "s_st": 2.0}
+SETTINGS = settings(derandomize=True, deadline=None, max_examples=50)
+
+
+def reference_trace() -> np.ndarray:
+    t = np.arange(151) * 0.1
+    return 6 * np.exp(-0.4 * t) * np.abs(np.cos(1.3 * t)) + 0.3
+
+
+# --------------------------------------------------------------------------------------------
+# Strategies: random trees over signals x, y (and parameters for the round trip)
+
+SIGNALS = ("x", "y")
+PARAMS = ("p", "q")
+
+
+def expressions(names: tuple[str, ...]) -> st.SearchStrategy[Expr]:
+    leaves = st.one_of(
+        st.sampled_from(names).map(Var),
+        st.integers(-8, 8).map(lambda v: Const(v / 4)),
+    )
+
+    def extend(children: st.SearchStrategy[Expr]) -> st.SearchStrategy[Expr]:
+        return st.one_of(
+            st.builds(BinOp, st.sampled_from(["+", "-"]), children, children),
+            st.builds(BinOp, st.just("*"), children, leaves.filter(lambda e: isinstance(e, Const))),
+            st.builds(Neg, children),
+            st.builds(Abs, children),
+        )
+
+    return st.recursive(leaves, extend, max_leaves=4)
+
+
+def intervals(dt: float, bound_names: tuple[str, ...] = ()) -> st.SearchStrategy[Interval]:
+    """Bounded windows up to 8 samples wide, unbounded ones, both starting up to 5 samples in."""
+
+    @st.composite
+    def build(draw: st.DrawFn) -> Interval:
+        lo = draw(st.integers(0, 5)) * dt
+        hi = draw(st.one_of(st.none(), st.integers(0, 8).map(lambda w: lo + w * dt)))
+        if bound_names and draw(st.booleans()):
+            lo = draw(st.sampled_from(bound_names))
+            hi = draw(st.one_of(st.none(), st.sampled_from(bound_names)))
+        return Interval(lo, hi)
+
+    return build()
+
+
+def formulas(
+    depth: int, dt: float = 1.0, names: tuple[str, ...] = SIGNALS, bound_names: tuple = ()
+) -> st.SearchStrategy[Formula]:
+    atoms = st.builds(
+        Predicate, expressions(names), st.sampled_from(["<", "<=", ">", ">="]), expressions(names)
+    )
+    if depth == 0:
+        return atoms
+    sub = formulas(depth - 1, dt, names, bound_names)
+    interval = intervals(dt, bound_names)
+    return st.one_of(
+        atoms,
+        st.builds(Not, sub),
+        st.builds(And, sub, sub),
+        st.builds(Or, sub, sub),
+        st.builds(Implies, sub, sub),
+        st.builds(Always, sub, interval),
+        st.builds(Eventually, sub, interval),
+        st.builds(Until, sub, sub, interval),
+    )
+
+
+def traces(
+    n_signals: int = 2, min_len: int = 1, max_len: int = 12
+) -> st.SearchStrategy[np.ndarray]:
+    """(n_signals, T) arrays of quarter-integers, so that sums are exact and ties happen."""
+    return st.integers(min_len, max_len).flatmap(
+        lambda n: st.lists(
+            st.lists(st.integers(-20, 20), min_size=n, max_size=n),
+            min_size=n_signals,
+            max_size=n_signals,
+        ).map(lambda rows: np.array(rows, dtype=float) / 4)
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# rtamt oracle
+
+
+def _rtamt_expr(expr: Expr) -> str:
+    if isinstance(expr, Const):
+        return f"(0 - {-expr.value!r})" if expr.value < 0 else repr(expr.value)
+    if isinstance(expr, Var):
+        return expr.name
+    if isinstance(expr, Neg):
+        return f"(0 - {_rtamt_expr(expr.arg)})"
+    if isinstance(expr, Abs):
+        return f"abs({_rtamt_expr(expr.arg)})"
+    return f"({_rtamt_expr(expr.left)} {expr.op} {_rtamt_expr(expr.right)})"
+
+
+def _rtamt_interval(interval: Interval, horizon: float) -> str:
+    # rtamt has no [a, inf) with a > 0; a bound past the trace's end is the same, clipped.
+    if interval.is_default:
+        return ""
+    hi = horizon if interval.hi is None else interval.hi
+    return f"[{interval.lo!r}:{hi!r}]"
+
+
+def to_rtamt(formula: Formula, horizon: float) -> str:
+    """The formula in rtamt's syntax; ``horizon`` stands in for an infinite upper bound."""
+
+    def go(f: Formula) -> str:
+        if isinstance(f, Predicate):
+            return f"({_rtamt_expr(f.left)} {f.op} {_rtamt_expr(f.right)})"
+        if isinstance(f, Not):
+            return f"(not {go(f.arg)})"
+        if isinstance(f, (Always, Eventually)):
+            keyword = "always" if isinstance(f, Always) else "eventually"
+            return f"({keyword}{_rtamt_interval(f.interval, horizon)} {go(f.arg)})"
+        if isinstance(f, Until):
+            return f"({go(f.left)} until{_rtamt_interval(f.interval, horizon)} {go(f.right)})"
+        op = {And: "and", Or: "or", Implies: "->"}[type(f)]
+        return f"({go(f.left)} {op} {go(f.right)})"
+
+    return go(formula)
+
+
+def rtamt_trace(formula: Formula, signals: dict[str, np.ndarray], dt: float) -> np.ndarray:
+    n = len(next(iter(signals.values())))
+    spec = rtamt.StlDiscreteTimeOfflineSpecification()
+    for name in signals:
+        spec.declare_var(name, "float")
+    spec.spec = to_rtamt(formula, horizon=(n + 1) * dt)
+    spec.set_sampling_period(dt, "s", 0.1)
+    spec.parse()
+    data = {"time": list(np.arange(n) * dt)} | {
+        k: [float(v) for v in s] for k, s in signals.items()
+    }
+    return np.array([value for _, value in spec.evaluate(data)], dtype=float)
+
+
+# rtamt 0.4.10 crashes on one-sample traces (UnboundLocalError), hence min_len=2.
+@pytest.mark.parametrize("dt", [1.0, 0.25])
+@settings(SETTINGS, max_examples=100)
+@given(data=st.data())
+def test_agrees_with_rtamt(dt: float, data: st.DataObject) -> None:
+    formula = data.draw(formulas(4, dt))
+    signals = dict(zip(SIGNALS, data.draw(traces(min_len=2)), strict=True))
+    ours = formula.robustness_trace(signals, dt)
+    np.testing.assert_allclose(ours, rtamt_trace(formula, signals, dt), rtol=0, atol=1e-9)
+
+
+def test_reference_value_and_rtamt() -> None:
+    y = reference_trace()
+    assert PHI.robustness({"y": y}, 0.1, P_BAR) == pytest.approx(1.6809808768437406, abs=1e-12)
+    np.testing.assert_allclose(
+        PHI.robustness_trace({"y": y}, 0.1, P_BAR),
+        rtamt_trace(PHI.substitute(P_BAR), {"y": y}, 0.1),
+        rtol=0,
+        atol=1e-12,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Semantics
+
+
+def test_hand_worked_until() -> None:
+    # a must hold on [t, t') excluding t'; windows clipped; -inf past the end.
+    a, b = [1.0, 2.0, 3.0, -1.0, 5.0], [-1.0, -2.0, 4.0, 6.0, 7.0]
+    rho = parse("a > 0 until[1, 3] b > 0").robustness_trace({"a": a, "b": b}, 1.0)
+    np.testing.assert_array_equal(rho, [1.0, 2.0, 3.0, -1.0, -np.inf])
+
+
+def test_window_past_end_is_neutral() -> None:
+    x = {"x": [1.0, 2.0, 3.0]}
+    np.testing.assert_array_equal(parse("G[1, 5] x > 0").robustness_trace(x, 1.0), [2, 3, np.inf])
+    np.testing.assert_array_equal(
+        parse("F[2, inf) x > 0").robustness_trace(x, 1.0), [3, -np.inf, -np.inf]
+    )
+
+
+def test_bounds_are_rounded_inward_with_tolerance() -> None:
+    x = {"x": np.arange(30.0)}
+    # 1.4 / 0.1 = 13.999999999999998 must still reach offset 14.
+    assert parse("F[0, 1.4] x > 0").robustness(x, 0.1) == 14.0
+    # [0.05, 0.25] at dt = 0.1 holds the samples at 0.1 and 0.2 only.
+    assert parse("F[0.05, 0.25] x > 0").robustness(x, 0.1) == 2.0
+    assert parse("G[0.05, 0.25] x > 0").robustness(x, 0.1) == 1.0
+    assert parse("G[0.01, 0.02] x > 0").robustness(x, 0.1) == math.inf
+
+
+@SETTINGS
+@given(formulas(3), traces(), st.sampled_from([None, 0.0, 2.0]), st.sampled_from([None, 1.0, 4.0]))
+def test_always_is_not_eventually_not(
+    formula: Formula, trace: np.ndarray, lo: float | None, hi: float | None
+) -> None:
+    interval = Interval() if lo is None else Interval(lo, None if hi is None else lo + hi)
+    signals = dict(zip(SIGNALS, trace, strict=True))
+    g = Always(formula, interval).robustness_trace(signals, 1.0)
+    not_f_not = Not(Eventually(Not(formula), interval)).robustness_trace(signals, 1.0)
+    np.testing.assert_array_equal(g, not_f_not)
+
+
+valuations = st.fixed_dictionaries(
+    {
+        "s_ov": st.floats(0, 20),
+        "tau_tr": st.floats(0, 15.2),
+        "s_st": st.floats(0, 5),
+    }
+)
+
+
+@SETTINGS
+@given(
+    valuations,
+    st.sampled_from(sorted(P_BAR)),
+    st.floats(0, 5),
+    st.lists(st.floats(0, 10), min_size=1, max_size=40),
+)
+def test_phi_is_monotone(p: dict, name: str, increase: float, y: list[float]) -> None:
+    larger = {**p, name: p[name] + increase}
+    signals = {"y": np.array(y)}
+    assert PHI.robustness(signals, 0.4, larger) >= PHI.robustness(signals, 0.4, p)
+
+
+def test_predicate_over_parameters_only() -> None:
+    rho = parse("s >= 1 and x > 0").robustness({"x": [[5.0, 5.0]]}, 1.0, {"s": [0.0, 3.0]})
+    np.testing.assert_array_equal(rho, [[-1.0], [2.0]])
+
+
+# --------------------------------------------------------------------------------------------
+# Batches, valuation sweeps, ragged traces
+
+
+@SETTINGS
+@given(formulas(3), st.lists(traces(min_len=10, max_len=10), min_size=1, max_size=4))
+def test_batched_equals_one_by_one(formula: Formula, batch: list[np.ndarray]) -> None:
+    stacked = {name: np.stack([t[i] for t in batch]) for i, name in enumerate(SIGNALS)}
+    together = formula.robustness_trace(stacked, 0.5)
+    for b, trace in enumerate(batch):
+        alone = formula.robustness_trace(dict(zip(SIGNALS, trace, strict=True)), 0.5)
+        np.testing.assert_array_equal(together[b], alone)
+
+
+@SETTINGS
+@given(st.lists(valuations, min_size=1, max_size=6), st.integers(0, 2**32 - 1))
+def test_sweep_equals_one_at_a_time(points: list[dict], seed: int) -> None:
+    y = np.random.default_rng(seed).uniform(0, 8, size=(3, 39))
+    sweep = {name: np.array([p[name] for p in points]) for name in P_BAR}
+    rho = PHI.robustness({"y": y}, 0.4, sweep)
+    trace = PHI.robustness_trace({"y": y}, 0.4, sweep)
+    assert rho.shape == (len(points), 3)
+    assert trace.shape == (len(points), 3, 39)
+    for k, p in enumerate(points):
+        np.testing.assert_array_equal(rho[k], PHI.robustness({"y": y}, 0.4, p))
+        np.testing.assert_array_equal(trace[k], PHI.robustness_trace({"y": y}, 0.4, p))
+    single = PHI.robustness({"y": y[0]}, 0.4, sweep)
+    np.testing.assert_array_equal(single, rho[:, 0])
+
+
+@SETTINGS
+@given(formulas(3), st.lists(traces(), min_size=1, max_size=4))
+def test_ragged_equals_one_by_one(formula: Formula, batch: list[np.ndarray]) -> None:
+    ragged = {name: [t[i] for t in batch] for i, name in enumerate(SIGNALS)}
+    rho = formula.robustness(ragged, 1.0)
+    trace = formula.robustness_trace(ragged, 1.0)
+    for b, t in enumerate(batch):
+        alone = formula.robustness_trace(dict(zip(SIGNALS, t, strict=True)), 1.0)
+        assert rho[b] == alone[0] or (np.isnan(rho[b]) and np.isnan(alone[0]))
+        np.testing.assert_array_equal(trace[b, : t.shape[1]], alone)
+        assert np.all(np.isnan(trace[b, t.shape[1] :]))
+
+
+def test_lengths_argument_equals_ragged() -> None:
+    rng = np.random.default_rng(1)
+    padded = rng.normal(size=(3, 20))
+    lengths = [20, 7, 1]
+    by_lengths = PHI.robustness({"y": padded}, 0.4, P_BAR, lengths=lengths)
+    ragged = PHI.robustness({"y": [padded[b, :n] for b, n in enumerate(lengths)]}, 0.4, P_BAR)
+    np.testing.assert_array_equal(by_lengths, ragged)
+
+
+# --------------------------------------------------------------------------------------------
+# Text: round trip and errors
+
+
+@SETTINGS
+@given(formulas(4, dt=0.5, names=(*SIGNALS, *PARAMS), bound_names=PARAMS))
+def test_round_trip(formula: Formula) -> None:
+    assert parse(str(formula)) == formula
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("G a > 0 and b > 0", And(Always(parse("a > 0")), parse("b > 0"))),
+        ("not a > 0 U b > 0", Until(Not(parse("a > 0")), parse("b > 0"))),
+        ("a > 0 and b > 0 U[0, 5] c > 0", And(parse("a > 0"), parse("b > 0 until[0, 5] c > 0"))),
+        ("a > 0 -> b > 0 -> c > 0", Implies(parse("a > 0"), parse("b > 0 -> c > 0"))),
+        ("a > 0 | b > 0 & c > 0", Or(parse("a > 0"), parse("b > 0 and c > 0"))),
+        ("F[1, inf) x > 1", Eventually(parse("x > 1"), Interval(1.0, None))),
+        ("always[0, inf] x > 1", Always(parse("x > 1"))),
+        (
+            "(x + 1) * 2 <= -3",
+            Predicate(BinOp("*", BinOp("+", Var("x"), Const(1)), Const(2)), "<=", Const(-3)),
+        ),
+        ("!(x > 1) implies x < 1", Implies(Not(parse("x > 1")), parse("x < 1"))),
+    ],
+)
+def test_precedence(text: str, expected: Formula) -> None:
+    assert parse(text) == expected
+
+
+def test_phi_prints_readably() -> None:
+    assert str(PHI) == (
+        "always(y <= s_ov) and always(y >= s_st -> eventually[0, tau_tr] always(y < s_st))"
+    )
+
+
+@pytest.mark.parametrize(
+    ("text", "line", "column", "reason"),
+    [
+        ("always(y <= )", 1, 13, "expected a number, a name or '(' but found ')'"),
+        ("G[0, 5) y > 0", 1, 7, "expected ']' (intervals are closed)"),
+        ("(y + 1 <= 3", 1, 12, "expected ')' but found the end of the formula"),
+        ("always(y <= 1) and\n  eventually[3, 2] y > 0", 2, 13, "empty interval [3, 2]"),
+        ("y $ 3", 1, 3, "unexpected character '$'"),
+        ("G x", 1, 4, "expected a comparison"),
+        ("x > 1 x", 1, 7, "unexpected 'x' after a complete formula"),
+        ("", 1, 1, "the text is empty"),
+    ],
+)
+def test_syntax_errors(text: str, line: int, column: int, reason: str) -> None:
+    with pytest.raises(STLSyntaxError) as info:
+        parse(text)
+    err = info.value
+    assert isinstance(err, ValueError)
+    assert (err.line, err.column) == (line, column)
+    message = str(err)
+    assert reason in message
+    assert f"line {line}, column {column}" in message
+    source_line = text.split("\n")[line - 1]
+    assert message.endswith(f"\n{source_line}\n{' ' * (column - 1)}^")
+
+
+def test_unknown_signal_lists_known_names() -> None:
+    with pytest.raises(UnknownNameError) as info:
+        PHI.robustness({"z": np.zeros(3)}, 0.1, P_BAR)
+    assert isinstance(info.value, KeyError) and isinstance(info.value, ValueError)
+    assert str(info.value) == (
+        "unknown name(s) 'y': neither a signal nor a bound parameter; "
+        "signals: 'z'; bound parameters: 's_ov', 's_st', 'tau_tr'"
+    )
+
+
+def test_unbound_parameter_lists_bound_names() -> None:
+    with pytest.raises(UnknownNameError) as info:
+        PHI.robustness({"y": np.zeros(3)}, 0.1, {"s_ov": 1.0, "s_st": 2.0})
+    assert str(info.value) == (
+        "unbound interval parameter(s) 'tau_tr'; bound parameters: 's_ov', 's_st'"
+    )
+    with pytest.raises(UnknownNameError, match="unknown name\\(s\\) 's_st'"):
+        PHI.robustness({"y": np.zeros(3)}, 0.1, {"s_ov": 1.0, "tau_tr": 2.0})
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda: PHI.robustness({"y": np.zeros(3)}, 0.1, {**P_BAR, "y": 1.0}), "both as signal"),
+        (
+            lambda: PHI.robustness({"y": np.zeros(3)}, 0.1, {**P_BAR, "tau_tr": -1.0}),
+            "0 <= lo <= hi",
+        ),
+        (lambda: PHI.robustness({"y": np.zeros(3)}, 0.0, P_BAR), "dt must be positive"),
+        (lambda: PHI.robustness({"y": np.zeros((2, 2, 3))}, 0.1, P_BAR), "shape"),
+        (
+            lambda: PHI.robustness(
+                {"y": np.zeros(3)}, 0.1, {**P_BAR, "s_ov": [1, 2], "s_st": [1, 2, 3]}
+            ),
+            "same length K",
+        ),
+        (lambda: PHI.robustness({"y": np.zeros((2, 3))}, 0.1, P_BAR, lengths=[3, 4]), "lengths"),
+    ],
+)
+def test_bad_inputs(call, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+def test_invalid_trees_are_rejected() -> None:
+    with pytest.raises(ValueError, match="reserved"):
+        Var("until")
+    with pytest.raises(ValueError, match="finite"):
+        Const(math.inf)
+    with pytest.raises(ValueError, match="non-negative"):
+        Interval(-1.0, 2.0)
+
+
+def test_substitute_and_names() -> None:
+    assert PHI.names == {"y", "s_ov", "s_st", "tau_tr"}
+    assert PHI.interval_names == {"tau_tr"}
+    concrete = PHI.substitute(P_BAR)
+    assert concrete.names == {"y"}
+    y = {"y": reference_trace()}
+    assert concrete.robustness(y, 0.1) == PHI.robustness(y, 0.1, P_BAR)
