@@ -1,0 +1,407 @@
+"""Grids over boxes and the dataset type of the CEGIL loop (paper, Sections III-B and IV).
+
+* :class:`Box` is an axis-aligned box: the initial set X0 or the state box B_r.
+* :func:`get_init_samples` is ``getInitSamples`` (Algorithm 2): an epsilon-net of X0.
+* :class:`StateGrid` partitions a box into cells and implements ``gridFilter``, ``Cover`` and
+  ``selectNeigh`` (Algorithms 2 and 3).
+* :func:`coverage` and :func:`visited_cells` are the two coverage numbers the trainer reports.
+* :class:`Dataset` holds the (observation, expert action) pairs that the learner imitates.
+
+The partition. Along a free dimension of side ``s`` a grid has ``n = ceil(s / (2 eps))`` equal
+cells of side ``h = s / n <= 2 eps``, anchored at the box's lower corner. When ``s`` is a multiple
+of ``2 eps`` (the paper's assumption) ``h = 2 eps`` exactly; otherwise the cells shrink evenly
+instead of overhanging the box, so every point of the box lies within ``h / 2 <= eps``
+(inf-norm) of its cell's centre and the centres form an epsilon-net. A fixed dimension
+(``low == high``) has a single cell. Cells are named by integer indices, and each cell by one
+int64 mixed-radix key, so that set operations on cells are ``np.unique``/``np.searchsorted`` on keys
+rather than Python loops over samples. A *cover* (a set of cells) is a sorted 1-D array of
+unique keys: sparse, so a 6-D grid never allocates its cells.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from itertools import product
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from cegil_gym.envs.dynamics import STATE_DIM
+
+# Relative slack when counting cells, so that a side meant to be a multiple of 2 eps
+# (e.g. 5.0 / 0.8 = 6.250000000000001) does not gain a sliver cell from rounding.
+_CELL_COUNT_RTOL = 1e-9
+# Number of (candidate, neighbour) key pairs held in memory at once by select_neigh.
+_NEIGHBOUR_CHUNK = 1 << 20
+
+
+@dataclass(frozen=True, eq=False)
+class Box:
+    """An axis-aligned box ``{x : low <= x <= high}``; dimensions with ``low == high`` are fixed.
+
+    :param low: lower corner, shape (d,).
+    :param high: upper corner, shape (d,), ``high >= low``.
+    """
+
+    low: np.ndarray
+    high: np.ndarray
+
+    def __post_init__(self) -> None:
+        low = np.array(self.low, dtype=np.float64)
+        high = np.array(self.high, dtype=np.float64)
+        if low.ndim != 1 or low.shape != high.shape or low.size == 0:
+            raise ValueError(
+                f"Box needs low and high of the same shape (d,), got {low.shape} and {high.shape}"
+            )
+        if not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise ValueError(f"Box bounds must be finite, got low={low}, high={high}")
+        bad = np.flatnonzero(low > high)
+        if bad.size:
+            raise ValueError(f"Box needs low <= high; violated in dimensions {bad.tolist()}")
+        low.flags.writeable = False
+        high.flags.writeable = False
+        object.__setattr__(self, "low", low)
+        object.__setattr__(self, "high", high)
+
+    @property
+    def dim(self) -> int:
+        """Number of dimensions d."""
+        return self.low.size
+
+    @property
+    def fixed(self) -> np.ndarray:
+        """Boolean mask (d,) of the fixed dimensions (``low == high``)."""
+        return self.low == self.high
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """Which points lie in the (closed) box.
+
+        :param points: shape (..., d).
+        :return: boolean mask of shape (...).
+        """
+        points = _check_points(points, self.dim, "points")
+        return np.all((points >= self.low) & (points <= self.high), axis=-1)
+
+
+class StateGrid:
+    """A grid of cells of side ``<= 2 eps`` over a box (see the module docstring).
+
+    States outside the box belong to no cell: :meth:`keys` gives them -1 and
+    :meth:`grid_filter`, :meth:`cover` and :meth:`select_neigh` ignore them, because the paper's
+    grid partitions B_r only (the env ends an episode whose state leaves its box).
+
+    :param box: the box B_r (or X0) to partition.
+    :param eps: half the cell side, a positive scalar or one value per dimension.
+    """
+
+    def __init__(self, box: Box, eps: float | np.ndarray) -> None:
+        self.box = box
+        self.eps = _check_eps(eps, box.dim)
+        side = box.high - box.low
+        self.shape = np.maximum(np.ceil(side / (2 * self.eps) * (1 - _CELL_COUNT_RTOL)), 1).astype(
+            np.int64
+        )
+        """Number of cells along each dimension, shape (d,)."""
+        self.cell_side = side / self.shape
+        """Actual cell side along each dimension, ``<= 2 eps`` (0 along fixed dimensions)."""
+        if math.prod(int(n) for n in self.shape) >= np.iinfo(np.int64).max:
+            raise ValueError(
+                f"a grid of {self.shape.tolist()} cells does not fit int64 keys; increase eps"
+            )
+        # Mixed radix, last dimension fastest (C order), as np.ravel_multi_index would do.
+        self._strides = np.concatenate([np.cumprod(self.shape[:0:-1])[::-1], [1]]).astype(np.int64)
+
+    @property
+    def n_cells(self) -> int:
+        """Total number of cells of the grid."""
+        return math.prod(int(n) for n in self.shape)
+
+    def cells(self, states: np.ndarray) -> np.ndarray:
+        """Integer cell indices of states; meaningful only where :meth:`in_box` holds.
+
+        :param states: shape (N, d).
+        :return: int64 indices, shape (N, d), each in ``[0, shape)`` for states in the box.
+        """
+        states = _check_points(states, self.box.dim, "states")
+        # Fixed dimensions have zero side; dividing by 1 there maps their single value to 0.
+        side = np.where(self.box.fixed, 1.0, self.cell_side)
+        index = np.floor((states - self.box.low) / side).astype(np.int64)
+        # The upper face of the box belongs to the last cell, not to a cell beyond it.
+        return np.minimum(index, self.shape - 1)
+
+    def in_box(self, states: np.ndarray) -> np.ndarray:
+        """Boolean mask (N,) of the states that lie in the grid's box."""
+        return self.box.contains(states)
+
+    def keys(self, states: np.ndarray) -> np.ndarray:
+        """One int64 key per state naming its cell, -1 for states outside the box.
+
+        :param states: shape (N, d).
+        :return: shape (N,).
+        """
+        keys = self.cells(states) @ self._strides
+        return np.where(self.in_box(states), keys, -1)
+
+    def cell_centres(self, cells: np.ndarray) -> np.ndarray:
+        """Centres of cells given by their indices, shape (N, d) -> (N, d) float."""
+        return self.box.low + (np.asarray(cells) + 0.5) * self.cell_side
+
+    def grid_filter(self, states: np.ndarray, covered: np.ndarray | None = None) -> np.ndarray:
+        """``gridFilter``: keep the first state in each cell, optionally skipping covered cells.
+
+        Order matters: in ``gridFilter(D ∪ FixedTraces)`` put the existing data first so that it
+        keeps its cells.
+
+        :param states: shape (N, d).
+        :param covered: a cover (sorted unique keys) whose cells are excluded, or None.
+        :return: ascending indices into ``states``, at most one per cell, none outside the box.
+        """
+        keys = self.keys(states)
+        keep = keys >= 0
+        if covered is not None:
+            keep &= ~_in_cover(keys, covered)
+        candidates = np.flatnonzero(keep)
+        _, first = np.unique(keys[candidates], return_index=True)
+        return np.sort(candidates[first])
+
+    def cover(self, states: np.ndarray) -> np.ndarray:
+        """``Cover``: the cells that hold at least one of the states, as a cover (sorted keys)."""
+        keys = self.keys(states)
+        return np.unique(keys[keys >= 0])
+
+    def select_neigh(
+        self,
+        states: np.ndarray,
+        covered: np.ndarray,
+        budget: int,
+        rng: np.random.Generator | None = None,
+    ) -> np.ndarray:
+        """``selectNeigh``: pick up to ``budget`` new cells, neighbours of covered cells first.
+
+        The candidates are ``grid_filter(states, covered)``: one state per uncovered cell. A
+        candidate cell is a neighbour if one of its 3^d - 1 surrounding cells (inf-norm distance
+        one cell, diagonals included, matching the inf-norm of the epsilon-net) is covered.
+
+        :param states: candidate states, shape (N, d), e.g. from counter-example traces.
+        :param covered: the cover of the current dataset (sorted unique keys).
+        :param budget: maximum number of states to return, ``>= 0``.
+        :param rng: if given, shuffles each priority group so that the budget takes a random
+            subset; if None the input order (e.g. worst counter-example first) is kept.
+        :return: indices into ``states`` in priority order.
+        """
+        if budget < 0:
+            raise ValueError(f"budget must be >= 0, got {budget}")
+        states = _check_points(states, self.box.dim, "states")
+        candidates = self.grid_filter(states, covered)
+        if rng is not None:
+            candidates = rng.permutation(candidates)
+        near = self._touches(self.cells(states[candidates]), covered)
+        # A stable sort on "not near" keeps the order within each group.
+        order = np.argsort(~near, kind="stable")
+        return candidates[order[:budget]]
+
+    def _touches(self, cells: np.ndarray, covered: np.ndarray) -> np.ndarray:
+        """Boolean mask (N,): which cells have a covered cell among their 3^d - 1 neighbours."""
+        free = np.flatnonzero(self.shape > 1)
+        offsets = np.zeros((3**free.size - 1, self.box.dim), dtype=np.int64)
+        offsets[:, free] = [o for o in product((-1, 0, 1), repeat=free.size) if any(o)]
+        offset_keys = offsets @ self._strides
+        touches = np.zeros(len(cells), dtype=bool)
+        step = max(1, _NEIGHBOUR_CHUNK // max(1, len(offsets)))
+        for start in range(0, len(cells), step):
+            chunk = cells[start : start + step]
+            # Neighbours past the grid's border would alias other cells' keys; mask them out.
+            inside = np.ones((len(chunk), len(offsets)), dtype=bool)
+            for i in free:
+                moved = chunk[:, i, None] + offsets[None, :, i]
+                inside &= (moved >= 0) & (moved < self.shape[i])
+            neighbour_keys = (chunk @ self._strides)[:, None] + offset_keys[None, :]
+            hit = inside & _in_cover(neighbour_keys, covered)
+            touches[start : start + step] = hit.any(axis=1)
+        return touches
+
+
+def get_init_samples(x0: Box, eps: float | np.ndarray) -> np.ndarray:
+    """``getInitSamples``: an epsilon-net of X0, the centres of the cells of a grid over X0.
+
+    Every point of X0 lies within ``eps`` (inf-norm) of a sample; fixed dimensions keep their
+    value. See the module docstring for how a side that is not a multiple of ``2 eps`` is split.
+
+    :param x0: the initial set.
+    :param eps: half the cell side, a positive scalar or one value per dimension.
+    :return: samples, shape (N, d), N the product of the per-dimension cell counts, the last
+        dimension varying fastest.
+    """
+    grid = StateGrid(x0, eps)
+    cells = np.indices(grid.shape).reshape(x0.dim, -1).T
+    return grid.cell_centres(cells)
+
+
+def coverage(x0: Box, eps_fine: float | np.ndarray, start_states: np.ndarray) -> float:
+    """Share of the cells of a fine grid over X0 that hold a simulated start state.
+
+    This is the paper's coverage of the tested behaviours (Section III-B): the start states of
+    the nominal traces and of the falsifier's simulations, counted on a grid finer than the
+    epsilon-net's.
+
+    :param x0: the initial set.
+    :param eps_fine: half the side of the fine cells.
+    :param start_states: initial states that were simulated, shape (N, d); those outside X0
+        are ignored.
+    :return: a number in [0, 1].
+    """
+    grid = StateGrid(x0, eps_fine)
+    return len(grid.cover(start_states)) / grid.n_cells
+
+
+def visited_cells(grid: StateGrid, states: np.ndarray) -> int:
+    """Number of cells of ``grid`` that hold at least one of the states, e.g. of all traces."""
+    return len(grid.cover(states))
+
+
+@contextmanager
+def atomic_write(path: str | os.PathLike[str]) -> Iterator[IO[bytes]]:
+    """Open a temporary file next to ``path`` for binary writing; move it onto ``path`` on success.
+
+    A crash mid-write leaves the previous file intact, so checkpoints are never half written.
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            yield fh
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+@dataclass(frozen=True, eq=False)
+class Dataset:
+    """Samples of nominal (expert) traces: what the learner imitates.
+
+    :param obs: observations (x, u_{k-1}), shape (N, obs_dim).
+    :param actions: expert actions in the env's normalised units, shape (N, act_dim).
+    :param traj_id: id of the trace each sample comes from, shape (N,); ids are global, so
+        producers allocate new ones from :attr:`next_traj_id`.
+    :param time: time in seconds of each sample on its trace, shape (N,).
+    """
+
+    obs: np.ndarray
+    actions: np.ndarray
+    traj_id: np.ndarray
+    time: np.ndarray
+
+    def __post_init__(self) -> None:
+        fields = {
+            "obs": np.asarray(self.obs, dtype=np.float64),
+            "actions": np.asarray(self.actions, dtype=np.float64),
+            "traj_id": np.asarray(self.traj_id),
+            "time": np.asarray(self.time, dtype=np.float64),
+        }
+        for name, ndim in (("obs", 2), ("actions", 2), ("traj_id", 1), ("time", 1)):
+            if fields[name].ndim != ndim:
+                raise ValueError(f"Dataset.{name} must be {ndim}-D, got {fields[name].shape}")
+        n = len(fields["obs"])
+        lengths = {name: len(value) for name, value in fields.items()}
+        if set(lengths.values()) != {n}:
+            raise ValueError(f"Dataset fields differ in length: {lengths}")
+        if not np.issubdtype(fields["traj_id"].dtype, np.integer) and n:
+            raise ValueError(f"Dataset.traj_id must be integers, got {fields['traj_id'].dtype}")
+        fields["traj_id"] = fields["traj_id"].astype(np.int64)
+        for name in ("obs", "actions", "time"):
+            if not np.isfinite(fields[name]).all():
+                raise ValueError(f"Dataset.{name} has non-finite values")
+        for name, value in fields.items():
+            object.__setattr__(self, name, value)
+
+    @classmethod
+    def empty(cls, obs_dim: int, act_dim: int) -> Dataset:
+        """The empty dataset D_0."""
+        return cls(
+            obs=np.zeros((0, obs_dim)),
+            actions=np.zeros((0, act_dim)),
+            traj_id=np.zeros(0, dtype=np.int64),
+            time=np.zeros(0),
+        )
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+    @property
+    def states(self) -> np.ndarray:
+        """The plant states x, the first STATE_DIM observation components, shape (N, 6)."""
+        return self.obs[:, :STATE_DIM]
+
+    @property
+    def next_traj_id(self) -> int:
+        """A trace id not used in the dataset yet."""
+        return int(self.traj_id.max()) + 1 if len(self) else 0
+
+    def subset(self, index: np.ndarray) -> Dataset:
+        """The samples at ``index`` (integer indices or a boolean mask), in that order."""
+        return Dataset(self.obs[index], self.actions[index], self.traj_id[index], self.time[index])
+
+    @staticmethod
+    def concat(*datasets: Dataset) -> Dataset:
+        """All samples of the datasets, in order (trace ids are kept, not renumbered)."""
+        if not datasets:
+            raise ValueError("Dataset.concat needs at least one dataset")
+        return Dataset(
+            obs=np.concatenate([d.obs for d in datasets]),
+            actions=np.concatenate([d.actions for d in datasets]),
+            traj_id=np.concatenate([d.traj_id for d in datasets]),
+            time=np.concatenate([d.time for d in datasets]),
+        )
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the dataset to an ``.npz`` file atomically."""
+        with atomic_write(path) as fh:
+            np.savez(fh, obs=self.obs, actions=self.actions, traj_id=self.traj_id, time=self.time)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> Dataset:
+        """Read a dataset written by :meth:`save`."""
+        with np.load(path, allow_pickle=False) as data:
+            return cls(
+                obs=data["obs"], actions=data["actions"], traj_id=data["traj_id"], time=data["time"]
+            )
+
+
+def _in_cover(keys: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """Elementwise membership of ``keys`` in a cover.
+
+    A binary search in the sorted cover, rather than ``np.isin``, which would sort the many
+    neighbour keys of :meth:`StateGrid.select_neigh` on every call.
+    """
+    covered = np.asarray(covered, dtype=np.int64)
+    if covered.ndim != 1 or np.any(np.diff(covered) <= 0):
+        raise ValueError("a cover must be a 1-D array of sorted unique keys, as cover() returns")
+    if covered.size == 0:
+        return np.zeros(np.shape(keys), dtype=bool)
+    position = np.minimum(np.searchsorted(covered, keys), covered.size - 1)
+    return covered[position] == keys
+
+
+def _check_eps(eps: float | np.ndarray, dim: int) -> np.ndarray:
+    """Broadcast ``eps`` to shape (dim,), requiring finite positive values."""
+    eps_array = np.asarray(eps, dtype=np.float64)
+    if eps_array.ndim > 1 or eps_array.size not in (1, dim):
+        raise ValueError(f"eps must be a scalar or have shape ({dim},), got {eps_array.shape}")
+    if not (np.isfinite(eps_array).all() and (eps_array > 0).all()):
+        raise ValueError(f"eps must be finite and > 0, got {eps}")
+    return np.broadcast_to(eps_array, (dim,)).copy()
+
+
+def _check_points(points: np.ndarray, dim: int, name: str) -> np.ndarray:
+    """Return ``points`` as a float array whose last axis has length ``dim``."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim == 0 or points.shape[-1] != dim:
+        raise ValueError(f"{name} must have shape (..., {dim}), got {points.shape}")
+    return points
