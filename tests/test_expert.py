@@ -1,0 +1,207 @@
+"""The NMPC expert: closed-loop quality from X0, failure reporting, batching and pickling."""
+
+from __future__ import annotations
+
+import itertools
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from cegil_gym import EPISODE_STEPS
+from cegil_gym.envs import dynamics as dyn
+from cegil_gym.experts import ExpertFailure, FlyingRobotMPC
+from cegil_gym.specs import flying_robot_requirement
+
+X0_LOW = np.array([3.8, 3.8, -2.5, -1.6, -1.6, -0.8])
+X0_HIGH = np.array([3.8, 3.8, 2.5, 1.6, 1.6, 0.8])
+
+
+def random_starts(n: int, seed: int) -> np.ndarray:
+    """``n`` states drawn uniformly from X0."""
+    return np.random.default_rng(seed).uniform(X0_LOW, X0_HIGH, size=(n, dyn.STATE_DIM))
+
+
+def corner_starts() -> np.ndarray:
+    """The 16 corners of X0 (theta, x1dot, x2dot, thetadot at their bounds)."""
+    free = [(X0_LOW[i], X0_HIGH[i]) for i in range(2, 6)]
+    return np.array([(3.8, 3.8, *corner) for corner in itertools.product(*free)])
+
+
+def closed_loop(expert: FlyingRobotMPC, starts: np.ndarray) -> np.ndarray:
+    """States of the expert's closed loops from a batch of starts, at dt = 0.05 s incl. t = 0.
+
+    :return: shape (B, 1 + 38 * 8, 6).
+    """
+    x, action = starts.copy(), np.zeros((len(starts), dyn.ACTION_DIM))
+    trace = [x[:, None]]
+    for _ in range(EPISODE_STEPS):
+        action, _ = expert.predict(np.concatenate([x, action], axis=1))
+        substates = dyn.simulate_period(x, dyn.U_MAX * action.astype(float), expert.dynamics)
+        trace.append(substates)
+        x = substates[:, -1]
+    return np.concatenate(trace, axis=1)
+
+
+def requirement_robustness(trace: np.ndarray) -> np.ndarray:
+    """rho(Phi(p_bar)) of each trace, (B, T, 6) -> (B,)."""
+    spec = flying_robot_requirement()
+    dt = dyn.TS / dyn.N_SUBSTEPS
+    return np.atleast_1d(spec.formula.robustness(spec.signals(trace), dt, spec.default))
+
+
+@pytest.fixture(scope="module")
+def expert() -> FlyingRobotMPC:
+    return FlyingRobotMPC()
+
+
+@pytest.mark.parametrize(
+    "starts", [random_starts(10, seed=0), corner_starts()], ids=["random", "corners"]
+)
+def test_closed_loop_satisfies_requirement(expert: FlyingRobotMPC, starts: np.ndarray) -> None:
+    trace = closed_loop(expert, starts)
+    assert trace.shape == (len(starts), 1 + EPISODE_STEPS * dyn.N_SUBSTEPS, dyn.STATE_DIM)
+    rho = requirement_robustness(trace)
+    final = np.linalg.norm(trace[:, -1], axis=1)
+    assert np.all(rho > 0), f"rho {rho}"
+    assert np.all(final < 0.5), f"final ||x|| {final}"
+    assert expert.stats.failures == 0
+
+
+def test_closed_loop_in_env() -> None:
+    """The expert drives FlyingRobot-v0 itself: the env's a_prev convention matches u_{-1}, so
+    every step after the first is warm-started."""
+    env = gym.make("FlyingRobot-v0")
+    expert = FlyingRobotMPC()
+    obs, _ = env.reset(options={"initial_state": random_starts(1, seed=5)[0]})
+    for step in range(EPISODE_STEPS):
+        action, _ = expert.predict(obs, episode_start=step == 0)
+        obs, _, terminated, truncated, _ = env.step(action)
+        assert not terminated
+    assert truncated
+    assert np.linalg.norm(obs[: dyn.STATE_DIM]) < 0.5
+    assert expert.stats.warm_solves == EPISODE_STEPS - 1
+
+
+def test_paper_literal_dynamics_does_not_stabilise() -> None:
+    """With thetaddot = alpha u1 + beta u2 as the paper prints it, the thrusts act only through
+    their sum: the plant has effectively one input and is not stabilisable at the origin
+    (Brockett's condition fails). That is why DESIGN.md makes the MathWorks model
+    (alpha u1 - beta u2, "differential") the default and keeps this one only as a variant.
+    """
+    expert = FlyingRobotMPC(dynamics="paper-literal")
+    trace = closed_loop(expert, random_starts(3, seed=1))
+    final = np.linalg.norm(trace[:, -1], axis=1)
+    assert np.all(final > 1.0), f"final ||x|| {final}"
+    assert expert.stats.failures == 0
+
+
+def observation(seed: int = 3) -> np.ndarray:
+    """One observation from X0 with a nonzero previous action."""
+    a_prev = np.random.default_rng(seed).uniform(-1, 1, size=dyn.ACTION_DIM)
+    return np.concatenate([random_starts(1, seed)[0], a_prev])
+
+
+def test_action_converged_at_tighter_tolerance(expert: FlyingRobotMPC) -> None:
+    expert.reset()
+    obs = observation()
+    action, _ = expert.predict(obs)
+    tight, _ = FlyingRobotMPC(tol=1e-10).predict(obs)
+    assert action.dtype == np.float32 and action.shape == (dyn.ACTION_DIM,)
+    assert np.all(np.abs(action) <= 1)
+    np.testing.assert_allclose(action, tight, atol=1e-3)
+
+
+def test_warm_start_only_speeds_up(expert: FlyingRobotMPC) -> None:
+    """The step after a solve is warm-started and gives the cold solve's action."""
+    expert.reset()
+    obs = observation()
+    action, _ = expert.predict(obs)
+    x = dyn.simulate_period(obs[None, :6], dyn.U_MAX * action[None].astype(float))[0, -1]
+    successor = np.concatenate([x, action])
+    warm_before = expert.stats.warm_solves
+    warm, _ = expert.predict(successor)
+    assert expert.stats.warm_solves == warm_before + 1
+    cold, _ = expert.predict(successor, episode_start=True)
+    assert expert.stats.warm_solves == warm_before + 1
+    np.testing.assert_allclose(warm, cold, atol=1e-3)
+
+
+@pytest.mark.parametrize("column", range(8))
+def test_non_finite_observation_raises(expert: FlyingRobotMPC, column: int) -> None:
+    obs = observation()
+    obs[column] = np.nan
+    with pytest.raises(
+        ValueError,
+        match=["x1", "x2", "theta", "x1dot", "x2dot", "thetadot", "a1_prev", "a2_prev"][column],
+    ):
+        expert.predict(obs)
+
+
+@pytest.mark.parametrize("shape", [(6,), (3, 6), (2, 2, 8), ()])
+def test_wrong_observation_shape_raises(expert: FlyingRobotMPC, shape: tuple[int, ...]) -> None:
+    with pytest.raises(ValueError, match="shape"):
+        expert.predict(np.zeros(shape))
+
+
+def test_solver_failure_raises() -> None:
+    expert = FlyingRobotMPC(tol=1e-12, max_iter=1)
+    obs = observation()
+    with pytest.raises(ExpertFailure) as caught:
+        expert.predict(obs)
+    assert caught.value.status == "Maximum_Iterations_Exceeded"
+    np.testing.assert_array_equal(caught.value.observation, obs)
+    assert expert.stats.failures == 1
+    # It crosses process boundaries (joblib workers) intact.
+    copy = pickle.loads(pickle.dumps(caught.value))
+    assert copy.status == caught.value.status and str(copy) == str(caught.value)
+
+
+def test_solver_failure_flagged() -> None:
+    expert = FlyingRobotMPC(tol=1e-12, max_iter=1, on_failure="flag")
+    batch = np.stack([observation(1), observation(2)])
+    actions, _ = expert.predict(batch)
+    assert actions.shape == (2, dyn.ACTION_DIM) and np.all(np.abs(actions) <= 1)
+    np.testing.assert_array_equal(expert.last_failed, [True, True])
+    assert expert.last_status == ["Maximum_Iterations_Exceeded"] * 2
+    assert expert.stats.failures == 2
+
+
+def test_batch_equals_rows(expert: FlyingRobotMPC) -> None:
+    batch = np.stack([observation(seed) for seed in range(4)])
+    expert.reset()
+    actions, state = expert.predict(batch)
+    assert state is None and actions.shape == (4, dyn.ACTION_DIM) and actions.dtype == np.float32
+    rows = []
+    for obs in batch:
+        expert.reset()
+        rows.append(expert.predict(obs)[0])
+    np.testing.assert_allclose(actions, np.array(rows), atol=1e-4)
+    np.testing.assert_array_equal(expert.last_failed, [False])
+
+
+def test_pickle_round_trip(expert: FlyingRobotMPC) -> None:
+    expert.reset()
+    obs = observation()
+    action, _ = expert.predict(obs)
+    clone = pickle.loads(pickle.dumps(expert))
+    assert clone.dynamics == expert.dynamics and clone.horizon == expert.horizon
+    np.testing.assert_allclose(clone.predict(obs)[0], action, atol=1e-6)
+    # A joblib worker unpickles once per task; the second copy reuses the first one's solvers.
+    assert pickle.loads(pickle.dumps(expert))._solvers is clone._solvers
+
+
+@pytest.mark.slow
+def test_jit_matches_interpreted(tmp_path, expert: FlyingRobotMPC) -> None:
+    """JIT compiles once (~20 s) into the cache and loads it the second time."""
+    obs = observation()
+    expert.reset()
+    action, _ = expert.predict(obs)
+    compiled = FlyingRobotMPC(jit=True, cache_dir=tmp_path)
+    libraries = list(tmp_path.glob("*.so"))
+    assert len(libraries) == 1
+    np.testing.assert_allclose(compiled.predict(obs)[0], action, atol=1e-6)
+    reloaded = FlyingRobotMPC(jit=True, cache_dir=tmp_path)
+    assert list(tmp_path.glob("*.so")) == libraries
+    np.testing.assert_allclose(reloaded.predict(obs)[0], action, atol=1e-6)
