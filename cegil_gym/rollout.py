@@ -1,0 +1,276 @@
+"""Closed-loop simulation of any policy with ``predict`` on FlyingRobot-v0.
+
+Two paths produce the same :class:`Trajectory` objects:
+
+* :func:`rollout` with ``batched=True``: one ``predict`` call per control step on the whole
+  batch (B, 8), the robots stepped together by the vector env; for policies that take
+  batches cheaply (the network);
+* ``batched=False``: one episode at a time through the single env, so that a stateful solver
+  keeps its warm start along the trajectory (the expert); ``n_jobs > 1`` spreads the episodes
+  over worker processes with joblib.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode
+
+import cegil_gym
+from cegil_gym.envs.dynamics import N_SUBSTEPS, STATE_DIM, TS
+from cegil_gym.specs import PSTLSpec
+
+DT = TS / N_SUBSTEPS
+"""Sample period of the substep trace that the STL requirement is evaluated on."""
+
+
+class Policy(Protocol):
+    """Anything with stable-baselines3's ``predict`` signature."""
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]: ...
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """One closed-loop episode.
+
+    :param times: substep times (T,), T = 1 + 8 * steps, from 0.
+    :param states: plant states at those times (T, 6).
+    :param observations: the observation before each action, (steps, 8); the policy's input.
+    :param actions: the normalised actions taken, (steps, 2).
+    :param terminated: True if the state left the state box (the episode ended early).
+    :param robustness: rho of the requirement at t = 0 on the substep trace, if computed.
+    :param failure: why the policy stopped the episode early (an exception caught by
+        :func:`rollout`'s ``catch``), else None; the steps before it are kept.
+    """
+
+    times: np.ndarray
+    states: np.ndarray
+    observations: np.ndarray
+    actions: np.ndarray
+    terminated: bool = False
+    robustness: float | None = None
+    failure: str | None = None
+
+    @property
+    def steps(self) -> int:
+        """Number of control steps."""
+        return len(self.actions)
+
+    @property
+    def initial_state(self) -> np.ndarray:
+        """x(0), shape (6,)."""
+        return self.states[0]
+
+
+def _episode_single(
+    policy: Policy,
+    env: gym.Env,
+    state: np.ndarray,
+    prev: np.ndarray,
+    steps: int,
+    catch: tuple[type[Exception], ...],
+) -> Trajectory:
+    obs, info = env.reset(options={"initial_state": state, "previous_action": prev})
+    observations, actions, substates = [], [], [info["substates"]]
+    terminated, failure = False, None
+    episode_start = np.array([True])
+    for _ in range(steps):
+        try:
+            action, _ = policy.predict(obs, episode_start=episode_start, deterministic=True)
+        except catch as e:
+            failure = f"{type(e).__name__}: {e}"
+            break
+        episode_start = np.array([False])
+        observations.append(obs)
+        obs, _, terminated, truncated, info = env.step(action)
+        actions.append(obs[STATE_DIM:])  # the action as applied, after clipping
+        substates.append(info["substates"])
+        if terminated or truncated:
+            break
+    return _trajectory(
+        np.array(observations).reshape(-1, len(obs)),
+        np.array(actions).reshape(-1, 2),
+        np.concatenate(substates),
+        terminated,
+        failure,
+    )
+
+
+def _trajectory(
+    observations: np.ndarray,
+    actions: np.ndarray,
+    states: np.ndarray,
+    terminated: bool,
+    failure: str | None = None,
+) -> Trajectory:
+    times = np.arange(len(states)) * DT
+    return Trajectory(times, states, observations, actions, bool(terminated), failure=failure)
+
+
+def _episodes_single(
+    policy: Policy,
+    states: np.ndarray,
+    prevs: np.ndarray,
+    steps: int,
+    env_kwargs: Mapping[str, Any],
+    progress: bool,
+    catch: tuple[type[Exception], ...],
+) -> list[Trajectory]:
+    env = gym.make("FlyingRobot-v0", max_episode_steps=steps, **env_kwargs)
+    rows = zip(states, prevs, strict=True)
+    if progress:
+        from tqdm.auto import tqdm
+
+        rows = tqdm(rows, total=len(states), desc="nominal traces", unit="trace")
+    return [_episode_single(policy, env, s, p, steps, catch) for s, p in rows]
+
+
+def _episodes_batched(
+    policy: Policy, states: np.ndarray, prevs: np.ndarray, steps: int, env_kwargs: Mapping
+) -> list[Trajectory]:
+    n = len(states)
+    envs = gym.make_vec(
+        "FlyingRobot-v0",
+        num_envs=n,
+        vectorization_mode="vector_entry_point",
+        max_episode_steps=steps,
+        autoreset_mode=AutoresetMode.DISABLED,
+        **env_kwargs,
+    )
+    obs, info = envs.reset(options={"initial_state": states, "previous_action": prevs})
+    observations = np.empty((steps, n, obs.shape[1]))
+    actions = np.empty((steps, n, 2))
+    substates = np.empty((steps, n, N_SUBSTEPS, STATE_DIM))
+    # An env that terminates keeps being stepped (autoreset off); its data is cut there.
+    ended_at = np.full(n, steps)
+    for k in range(steps):
+        action, _ = policy.predict(obs, deterministic=True)
+        observations[k] = obs
+        obs, _, terminated, _, info = envs.step(action)
+        actions[k] = obs[:, STATE_DIM:]  # the action as applied, after clipping
+        substates[k] = info["substates"]
+        ended_at[(ended_at == steps) & terminated] = k + 1
+        if (ended_at < steps).all():
+            break
+    envs.close()
+    out = []
+    for i in range(n):
+        m = ended_at[i]
+        trace = np.concatenate([states[i][None], substates[:m, i].reshape(-1, STATE_DIM)])
+        out.append(_trajectory(observations[:m, i], actions[:m, i], trace, m < steps))
+    return out
+
+
+def rollout(
+    policy: Policy,
+    initial_states: Sequence[np.ndarray] | np.ndarray,
+    *,
+    previous_actions: np.ndarray | None = None,
+    steps: int = cegil_gym.EPISODE_STEPS,
+    spec: PSTLSpec | None = None,
+    params: Mapping[str, float] | None = None,
+    batched: bool = True,
+    n_jobs: int = 1,
+    progress: bool = False,
+    env_kwargs: Mapping[str, Any] | None = None,
+    catch: tuple[type[Exception], ...] = (),
+) -> list[Trajectory]:
+    """Simulate ``policy`` in closed loop from each initial state.
+
+    :param policy: any object with SB3's ``predict``.
+    :param initial_states: (N, 6) states inside the env's state box.
+    :param previous_actions: (N, 2) u_{-1} in normalised units (default 0).
+    :param steps: control steps per episode (default: the registered 38).
+    :param spec: if given, each trajectory's ``robustness`` is rho(spec(params)) at t = 0.
+    :param params: the valuation (default: the spec's p_bar).
+    :param batched: one ``predict`` on the whole batch per step (vector env), else one
+        episode at a time (single env, warm starts kept along each episode).
+    :param n_jobs: worker processes for the unbatched path (joblib).
+    :param progress: show a progress bar (unbatched path).
+    :param env_kwargs: passed to ``gymnasium.make`` (e.g. ``dynamics``).
+    :param catch: exceptions of ``predict`` that end an episode early instead of the whole
+        rollout (unbatched path), e.g. the expert's ``ExpertFailure``; the trajectory keeps
+        the steps before and says why in ``failure``.
+    """
+    states = np.atleast_2d(np.asarray(initial_states, dtype=np.float64))
+    prevs = (
+        np.zeros((len(states), 2))
+        if previous_actions is None
+        else np.atleast_2d(np.asarray(previous_actions, dtype=np.float64))
+    )
+    if prevs.shape != (len(states), 2):
+        raise ValueError(f"previous_actions must have shape ({len(states)}, 2), got {prevs.shape}")
+    env_kwargs = dict(env_kwargs or {})
+    if len(states) == 0:
+        return []
+    if batched:
+        trajectories = _episodes_batched(policy, states, prevs, steps, env_kwargs)
+    elif n_jobs == 1:
+        trajectories = _episodes_single(policy, states, prevs, steps, env_kwargs, progress, catch)
+    else:
+        trajectories = _parallel(policy, states, prevs, steps, env_kwargs, n_jobs, progress, catch)
+    return with_robustness(trajectories, spec, params) if spec is not None else trajectories
+
+
+def _parallel(
+    policy: Policy,
+    states: np.ndarray,
+    prevs: np.ndarray,
+    steps: int,
+    env_kwargs: Mapping[str, Any],
+    n_jobs: int,
+    progress: bool,
+    catch: tuple[type[Exception], ...],
+) -> list[Trajectory]:
+    from joblib import Parallel, delayed
+
+    chunks = np.array_split(np.arange(len(states)), min(len(states), 4 * max(n_jobs, 1)))
+    jobs = (
+        delayed(_episodes_single)(policy, states[c], prevs[c], steps, env_kwargs, False, catch)
+        for c in chunks
+    )
+    runner = Parallel(n_jobs=n_jobs, return_as="generator")
+    results = runner(jobs)
+    if progress:
+        from tqdm.auto import tqdm
+
+        results = tqdm(results, total=len(chunks), desc="nominal traces", unit="chunk")
+    return [t for chunk in results for t in chunk]
+
+
+def with_robustness(
+    trajectories: Sequence[Trajectory], spec: PSTLSpec, params: Mapping[str, float] | None = None
+) -> list[Trajectory]:
+    """Copies of ``trajectories`` with ``robustness`` set, all traces in one batched call."""
+    rho = trace_robustness([t.states for t in trajectories], spec, params)
+    return [
+        dataclasses.replace(t, robustness=float(r)) for t, r in zip(trajectories, rho, strict=True)
+    ]
+
+
+def trace_robustness(
+    state_traces: Sequence[np.ndarray], spec: PSTLSpec, params: Mapping[str, Any] | None = None
+) -> np.ndarray:
+    """rho at t = 0 of each state trace (T_i, 6) at dt = 0.05 s; traces may differ in length.
+
+    With ``params`` holding arrays of K valuations the result is (K, N), else (N,).
+    """
+    lengths = {len(s) for s in state_traces}
+    if len(lengths) == 1:
+        signals = spec.signals(np.stack(state_traces))
+    else:
+        per_trace = [spec.signals(s) for s in state_traces]
+        signals = {name: [p[name] for p in per_trace] for name in per_trace[0]}
+    return np.asarray(spec.formula.robustness(signals, DT, {**spec.default, **(params or {})}))
