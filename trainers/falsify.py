@@ -1,0 +1,246 @@
+"""``falsify``: search the initial set for closed-loop traces that violate the requirement.
+
+The objective is rho(Phi(p_bar)) at t = 0 of the learner's closed loop from x0 in X0, to be
+minimised; a trace with rho < 0 is a counter-example. The budget is counted in simulations
+(closed-loop episodes), as falsification tools are compared (ARCH-COMP). Candidates are
+evaluated in batches through the vector env. Methods:
+
+* ``global-nelder-mead`` (Breach's default): the corners of X0 and quasi-random Sobol points
+  first, then Nelder-Mead from the best point found, restarted from the next best when it
+  converges;
+* ``cmaes``: CMA-ES (the ``cma`` package) with one generation per batch;
+* ``random``: uniform sampling, the baseline.
+
+The search runs on the free dimensions of X0 scaled to [0, 1]^d.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.stats import qmc
+from tqdm.auto import tqdm
+
+from cegil_gym.rollout import Policy, Trajectory, rollout
+from cegil_gym.specs import PSTLSpec
+from trainers.grid import Box
+
+METHODS = ("global-nelder-mead", "cmaes", "random")
+
+
+@dataclass(frozen=True)
+class FalsificationResult:
+    """What a falsification run found.
+
+    :param counter_examples: every trace with rho < 0, worst (lowest rho) first.
+    :param simulations: closed-loop simulations spent.
+    :param starts: every initial state tried, (simulations, 6), in order.
+    :param robustness: rho of each of them, (simulations,).
+    """
+
+    counter_examples: list[Trajectory]
+    simulations: int
+    starts: np.ndarray
+    robustness: np.ndarray
+
+    @property
+    def min_robustness(self) -> float:
+        """The lowest rho found (inf if nothing was simulated)."""
+        return float(self.robustness.min()) if self.robustness.size else float("inf")
+
+
+class _Budget(Exception):
+    """Raised inside an optimiser's callback when the budget or the requested count is hit."""
+
+
+class _Objective:
+    """Simulates batches of points of [0, 1]^d and keeps every start, rho and counter-example."""
+
+    def __init__(
+        self,
+        policy: Policy,
+        x0: Box,
+        spec: PSTLSpec,
+        params: Mapping[str, float] | None,
+        budget: int,
+        stop_after: int | None,
+        env_kwargs: Mapping[str, Any] | None,
+        bar: Any,
+    ):
+        self.policy, self.x0, self.spec, self.params = policy, x0, spec, params
+        self.budget, self.stop_after, self.env_kwargs = budget, stop_after, env_kwargs
+        self.bar = bar
+        self.free = ~x0.fixed
+        self.starts: list[np.ndarray] = []
+        self.rho: list[float] = []
+        self.counter_examples: list[Trajectory] = []
+
+    @property
+    def used(self) -> int:
+        return len(self.rho)
+
+    @property
+    def done(self) -> bool:
+        enough = self.stop_after is not None and len(self.counter_examples) >= self.stop_after
+        return enough or self.used >= self.budget
+
+    def to_state(self, u: np.ndarray) -> np.ndarray:
+        """Points of [0, 1]^d (n, d) -> initial states (n, 6) in X0."""
+        states = np.tile(self.x0.low, (len(u), 1))
+        span = self.x0.high[self.free] - self.x0.low[self.free]
+        states[:, self.free] += np.clip(u, 0.0, 1.0) * span
+        return states
+
+    def __call__(self, u: np.ndarray) -> np.ndarray:
+        """rho of each point (n, d); only the points within the budget are simulated."""
+        u = np.atleast_2d(u)[: self.budget - self.used]
+        if len(u) == 0:
+            raise _Budget
+        trajectories = rollout(
+            self.policy,
+            self.to_state(u),
+            spec=self.spec,
+            params=self.params,
+            env_kwargs=self.env_kwargs,
+        )
+        rho = np.array([t.robustness for t in trajectories])
+        self.starts.extend(t.initial_state for t in trajectories)
+        self.rho.extend(rho.tolist())
+        self.counter_examples.extend(t for t, r in zip(trajectories, rho, strict=True) if r < 0)
+        self.bar.update(len(rho))
+        self.bar.set_postfix(cex=len(self.counter_examples), min_rho=f"{min(self.rho):.3g}")
+        return rho
+
+    def result(self) -> FalsificationResult:
+        cex = sorted(self.counter_examples, key=lambda t: t.robustness)
+        starts = np.array(self.starts).reshape(-1, self.x0.dim)
+        return FalsificationResult(cex, self.used, starts, np.array(self.rho))
+
+
+def _random(f: _Objective, rng: np.random.Generator, batch_size: int) -> None:
+    d = int(f.free.sum())
+    while not f.done:
+        f(rng.uniform(size=(batch_size, d)))
+
+
+def corners(d: int) -> np.ndarray:
+    """The 2^d corners of [0, 1]^d, (2^d, d)."""
+    return np.array(np.meshgrid(*[[0.0, 1.0]] * d, indexing="ij")).reshape(d, -1).T
+
+
+def _global_nelder_mead(f: _Objective, rng: np.random.Generator, batch_size: int) -> None:
+    d = int(f.free.sum())
+    vertices = corners(d)
+    # About a third of the budget for the global phase, a power of 2 to keep Sobol's balance.
+    m = int(np.log2(max(batch_size, f.budget // 3 - len(vertices), 1)))
+    sobol = qmc.Sobol(d, scramble=True, seed=rng).random_base2(m)
+    phase1 = np.concatenate([vertices, sobol])
+    for start in range(0, len(phase1), batch_size):
+        if f.done:
+            return
+        f(phase1[start : start + batch_size])
+    # Nelder-Mead from the best points in turn; each run stops at convergence or the budget.
+    tried = np.array(f.starts)[:, f.free]
+    lows, span = f.x0.low[f.free], f.x0.high[f.free] - f.x0.low[f.free]
+    seeds = (tried[np.argsort(f.rho)] - lows) / span
+
+    def scalar(u: np.ndarray) -> float:
+        if f.done:
+            raise _Budget
+        return float(f(u[None])[0])
+
+    for seed in seeds:
+        if f.done:
+            return
+        try:
+            minimize(
+                scalar,
+                seed,
+                method="Nelder-Mead",
+                bounds=[(0.0, 1.0)] * d,
+                options={"xatol": 1e-3, "fatol": 1e-4, "initial_simplex": _simplex(seed, 0.1)},
+            )
+        except _Budget:
+            return
+
+
+def _simplex(centre: np.ndarray, size: float) -> np.ndarray:
+    """A simplex of side ``size`` at ``centre``, pointing into [0, 1]^d."""
+    steps = np.where(centre + size <= 1.0, size, -size)
+    return np.vstack([centre, centre + np.diag(steps)])
+
+
+def _cmaes(f: _Objective, rng: np.random.Generator, batch_size: int) -> None:
+    import cma
+
+    d = int(f.free.sum())
+    while not f.done:
+        es = cma.CMAEvolutionStrategy(
+            rng.uniform(0.2, 0.8, d),
+            0.3,
+            {
+                "bounds": [0.0, 1.0],
+                "popsize": batch_size,
+                "seed": int(rng.integers(2**31)),
+                "verbose": -9,
+            },
+        )
+        while not (f.done or es.stop()):
+            candidates = np.array(es.ask())
+            rho = f(candidates)
+            if len(rho) < len(candidates):
+                return
+            es.tell(list(candidates), rho.tolist())
+
+
+_SEARCH: dict[str, Callable[[_Objective, np.random.Generator, int], None]] = {
+    "global-nelder-mead": _global_nelder_mead,
+    "cmaes": _cmaes,
+    "random": _random,
+}
+
+
+def falsify(
+    policy: Policy,
+    x0: Box,
+    spec: PSTLSpec,
+    *,
+    params: Mapping[str, float] | None = None,
+    budget: int = 300,
+    method: str = "global-nelder-mead",
+    batch_size: int = 64,
+    stop_after: int | None = None,
+    seed: int = 0,
+    env_kwargs: Mapping[str, Any] | None = None,
+    progress: bool = False,
+) -> FalsificationResult:
+    """Minimise rho(spec(params)) of ``policy``'s closed loop over ``x0``.
+
+    :param policy: the controller under test (any object with SB3's ``predict``).
+    :param x0: the initial set; its fixed dimensions stay fixed.
+    :param spec: the requirement; ``params`` its valuation (default p_bar).
+    :param budget: the most closed-loop simulations to spend.
+    :param method: one of ``global-nelder-mead``, ``cmaes``, ``random``.
+    :param batch_size: candidates simulated together (vector env).
+    :param stop_after: stop once this many counter-examples are found (default: spend the
+        budget).
+    :param seed: seeds the random, Sobol and CMA-ES draws.
+    :param progress: show a progress bar over the simulations.
+    :return: every falsifying trace, worst first, and the simulations used.
+    """
+    if method not in _SEARCH:
+        raise ValueError(f"unknown falsification method {method!r}; expected one of {METHODS}")
+    if budget < 1 or batch_size < 1:
+        raise ValueError(f"budget and batch_size must be >= 1, got {budget} and {batch_size}")
+    if x0.fixed.all():
+        raise ValueError("X0 has no free dimension to search")
+    with tqdm(total=budget, desc=f"falsify ({method})", unit="sim", disable=not progress) as bar:
+        objective = _Objective(policy, x0, spec, params, budget, stop_after, env_kwargs, bar)
+        with contextlib.suppress(_Budget):
+            _SEARCH[method](objective, np.random.default_rng(seed), batch_size)
+    return objective.result()
