@@ -1,0 +1,141 @@
+"""The CEGIL trainer end to end on small settings: Algorithms 1-3, checkpoints, CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cegil_gym.rollout import Trajectory
+from trainers import load_policy
+from trainers.cegil_dagger import (
+    EXIT_CODES,
+    NEW_DATA,
+    NO_COUNTER_EXAMPLE,
+    NO_NEW_DATA,
+    Config,
+    Run,
+    fix_and_merge,
+    get_new_data,
+    main,
+)
+from trainers.grid import Dataset
+
+TINY = [
+    "--eps",
+    "1.2",
+    "--budget",
+    "24",
+    "--epochs",
+    "15",
+    "--neigh-budget",
+    "4",
+    "--n-jobs",
+    "1",
+    "--no-progress",
+]
+STATUSES = {NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA}
+
+
+def run_dir(output: Path) -> Path:
+    (directory,) = output.iterdir()
+    return directory
+
+
+def test_end_to_end_run_and_resume(tmp_path, capsys):
+    code = main([*TINY, "--k-max", "2", "--output-dir", str(tmp_path)])
+    directory = run_dir(tmp_path)
+    assert directory.name.startswith("FlyingRobot-v0__cegil__0__")
+    report = json.loads((directory / "report.json").read_text())
+    rows = report["iterations"]
+    assert code == EXIT_CODES[rows[-1]["status"]]
+    assert [r["iteration"] for r in rows] == list(range(1, len(rows) + 1))
+    assert rows[0]["status"] == NEW_DATA and rows[0]["simulations"] == 0
+    assert rows[0]["expert_solves"] == 12 * 38  # the epsilon-net of X0 at eps 1.2: 3x2x2x1
+    assert {r["status"] for r in rows} <= STATUSES
+    for name in ("policy.pt", "dataset.npz", "checkpoint.json", "progress.csv", "state.npz"):
+        assert (directory / name).stat().st_size > 0
+    out = capsys.readouterr().out
+    assert "iter 1 | data" in out and rows[-1]["status"] in out
+    policy = load_policy(directory / "policy.pt")
+    action, _ = policy.predict(np.zeros(8, np.float32), deterministic=True)
+    assert action.shape == (2,)
+
+    before = Dataset.load(directory / "dataset.npz")
+    if rows[-1]["status"] == NEW_DATA:  # k_max stopped it: resume for one more iteration
+        assert main(["--resume", str(directory), "--k-max", "3", "--no-progress"]) in (0, 3, 4)
+        rows = json.loads((directory / "report.json").read_text())["iterations"]
+        assert [r["iteration"] for r in rows] == [1, 2, 3]
+        after = Dataset.load(directory / "dataset.npz")
+        assert len(after) >= len(before)
+        np.testing.assert_array_equal(after.obs[: len(before)], before.obs)
+
+
+def test_counter_examples_in_covered_cells_add_no_data(tmp_path):
+    config = Config(eps=1.2, n_jobs=1, progress=False, output_dir=str(tmp_path))
+    run = Run(config, tmp_path)
+    data, status = get_new_data(run)
+    assert status == NEW_DATA and len(data) > 0
+    # A "counter-example" that only visits states of D: every cell it touches is covered.
+    (nominal,) = run.sim_nominal(data.obs[:1, :6])
+    visited_covered = Trajectory(nominal.times, nominal.states, data.obs[:20], data.actions[:20])
+    merged, status = fix_and_merge(run, data, [visited_covered])
+    assert status == NO_NEW_DATA and merged is data
+
+
+def test_fix_and_merge_adds_cells_next_to_the_data(tmp_path):
+    config = Config(eps=1.2, n_jobs=1, progress=False, neigh_budget=3, output_dir=str(tmp_path))
+    run = Run(config, tmp_path)
+    run.dataset, _ = get_new_data(run)
+    start = run.dataset.obs[5].copy()
+    start[:6] += run.grid.cell_side * 1.01  # the diagonal neighbour cell of a covered one
+    traces = run.sim_nominal(start[None, :6], start[None, 6:])
+    merged, status = fix_and_merge(run, run.dataset, traces)
+    assert status == NEW_DATA and len(merged) > len(run.dataset)
+    np.testing.assert_array_equal(merged.obs[: len(run.dataset)], run.dataset.obs)
+    assert len(run.grid.grid_filter(merged.states)) == len(merged)  # still one per cell
+
+
+def test_dagger_baseline_runs(tmp_path):
+    code = main(
+        [
+            *TINY,
+            "--algorithm",
+            "dagger",
+            "--k-max",
+            "2",
+            "--dagger-rollouts",
+            "3",
+            "--output-dir",
+            str(tmp_path),
+        ]
+    )
+    rows = json.loads((run_dir(tmp_path) / "report.json").read_text())["iterations"]
+    assert code == EXIT_CODES[rows[-1]["status"]]
+    if len(rows) == 2:
+        assert rows[1]["expert_solves"] >= 3 * 1  # every visited state labelled
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--method", "breach"], "method must be one of"),
+        (["--eps", "0"], "eps must be > 0"),
+        (["--env-id", "CartPole-v1"], "unknown env_id 'CartPole-v1'"),
+    ],
+)
+def test_bad_arguments_exit_2_with_a_message(tmp_path, capsys, args, message):
+    with pytest.raises(SystemExit) as stop:
+        main([*args, "--output-dir", str(tmp_path)])
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_toml_config_and_unknown_keys(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("eps = 0.5\nepsilon = 2\n")
+    with pytest.raises(SystemExit):
+        main(["--config", str(bad), "--output-dir", str(tmp_path)])
+    assert "unknown settings ['epsilon']" in capsys.readouterr().err
