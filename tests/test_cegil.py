@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -21,21 +22,11 @@ from trainers.cegil_dagger import (
     get_new_data,
     main,
 )
+from trainers.evaluate import main as evaluate_main
 from trainers.grid import Dataset
 
-TINY = [
-    "--eps",
-    "1.2",
-    "--budget",
-    "24",
-    "--epochs",
-    "15",
-    "--neigh-budget",
-    "4",
-    "--n-jobs",
-    "1",
-    "--no-progress",
-]
+from .conftest import TINY_RUN
+
 STATUSES = {NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA}
 
 
@@ -44,9 +35,8 @@ def run_dir(output: Path) -> Path:
     return directory
 
 
-def test_end_to_end_run_and_resume(tmp_path, capsys):
-    code = main([*TINY, "--k-max", "2", "--output-dir", str(tmp_path)])
-    directory = run_dir(tmp_path)
+def test_end_to_end_run_and_resume(tiny_run, tmp_path):
+    directory, code = tiny_run
     assert directory.name.startswith("FlyingRobot-v0__cegil__0__")
     report = json.loads((directory / "report.json").read_text())
     rows = report["iterations"]
@@ -57,20 +47,21 @@ def test_end_to_end_run_and_resume(tmp_path, capsys):
     assert {r["status"] for r in rows} <= STATUSES
     for name in ("policy.pt", "dataset.npz", "checkpoint.json", "progress.csv", "state.npz"):
         assert (directory / name).stat().st_size > 0
-    out = capsys.readouterr().out
-    assert "iter 1 | data" in out and rows[-1]["status"] in out
     policy = load_policy(directory / "policy.pt")
     action, _ = policy.predict(np.zeros(8, np.float32), deterministic=True)
     assert action.shape == (2,)
 
+    # Resume a copy with a larger k_max: a run stopped by k_max goes on, a finished one stays.
     before = Dataset.load(directory / "dataset.npz")
-    if rows[-1]["status"] == NEW_DATA:  # k_max stopped it: resume for one more iteration
-        assert main(["--resume", str(directory), "--k-max", "3", "--no-progress"]) in (0, 3, 4)
-        rows = json.loads((directory / "report.json").read_text())["iterations"]
-        assert [r["iteration"] for r in rows] == [1, 2, 3]
-        after = Dataset.load(directory / "dataset.npz")
-        assert len(after) >= len(before)
-        np.testing.assert_array_equal(after.obs[: len(before)], before.obs)
+    copy = Path(shutil.copytree(directory, tmp_path / directory.name))
+    code = main(["--resume", str(copy), "--k-max", "3", "--no-progress"])
+    resumed = json.loads((copy / "report.json").read_text())["iterations"]
+    assert resumed[: len(rows)] == rows
+    assert code == EXIT_CODES[resumed[-1]["status"]]
+    expected = [1, 2, 3] if rows[-1]["status"] == NEW_DATA else [1, 2]
+    assert [r["iteration"] for r in resumed] == expected
+    after = Dataset.load(copy / "dataset.npz")
+    np.testing.assert_array_equal(after.obs[: len(before)], before.obs)
 
 
 def test_counter_examples_in_covered_cells_add_no_data(tmp_path):
@@ -101,7 +92,7 @@ def test_fix_and_merge_adds_cells_next_to_the_data(tmp_path):
 def test_dagger_baseline_runs(tmp_path):
     code = main(
         [
-            *TINY,
+            *TINY_RUN,
             "--algorithm",
             "dagger",
             "--k-max",
@@ -139,3 +130,19 @@ def test_toml_config_and_unknown_keys(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--config", str(bad), "--output-dir", str(tmp_path)])
     assert "unknown settings ['epsilon']" in capsys.readouterr().err
+
+
+def test_summary_lines_and_evaluation(tiny_run, capsys):
+    directory, _ = tiny_run
+    rows = json.loads((directory / "report.json").read_text())["iterations"]
+    code = evaluate_main([str(directory), "--samples", "40"])
+    out = capsys.readouterr().out
+    assert "violations of Phi(p_bar) out of 56 starts" in out  # 40 uniform + 16 corners
+    assert code == (0 if out.startswith("0 violations") else 1)
+    assert rows[-1]["coverage_x0"] > 0 and rows[-1]["visited_cells"] > 0
+
+
+def test_evaluate_rejects_a_directory_that_is_no_run(tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        evaluate_main([str(tmp_path)])
+    assert stop.value.code == 2 and "is not a finished run directory" in capsys.readouterr().err

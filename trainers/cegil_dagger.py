@@ -351,9 +351,12 @@ def fix_and_merge(run: Run, data: Dataset, cex_traces: list[Trajectory]) -> tupl
     """Algorithm 3, ``fixAndMerge(D, CexTraces)``: replay the expert from counter-examples.
 
     The samples are the observations (x, u_{k-1}) at the control steps of the counter-example
-    traces, worst trace first; the expert restarts from x with the learner's u_{k-1}.
+    traces, ordered by time and, at each time, worst trace first: the selectNeigh budget then
+    goes to where each trace starts to leave the data, not to the far end of the worst one.
+    The expert restarts from x with the learner's u_{k-1}. If the fixed traces land only in
+    covered cells, the status is "Counter-examples do not add new data." (D is unchanged).
     """
-    samples = np.concatenate([t.observations for t in cex_traces])
+    samples = _time_major(cex_traces)
     covered = run.cover(data)
     neigh = run.grid.grid_filter(samples[:, :6], covered)  # gridFilter(CexTraces) \ Cover(D)
     if len(neigh) == 0:
@@ -361,25 +364,34 @@ def fix_and_merge(run: Run, data: Dataset, cex_traces: list[Trajectory]) -> tupl
     neigh = neigh[run.grid.select_neigh(samples[neigh, :6], covered, run.config.neigh_budget)]
     fixed_traces = run.sim_nominal(samples[neigh, :6], samples[neigh, 6:])
     merged = Dataset.concat(data, run.to_dataset(fixed_traces))  # D first: it keeps its cells
-    return run.grid_filter(merged), NEW_DATA
+    new_data = run.grid_filter(merged)
+    # The paper reports new data here even if every fixed sample fell in a covered cell; then
+    # D_new = D and the loop stops, so say what happened.
+    return (new_data, NEW_DATA) if len(new_data) > len(data) else (data, NO_NEW_DATA)
+
+
+def _time_major(traces: Sequence[Trajectory]) -> np.ndarray:
+    """The traces' observations interleaved by control step, in the traces' order at each."""
+    steps = np.concatenate([np.arange(t.steps) for t in traces])
+    rank = np.concatenate([np.full(t.steps, i) for i, t in enumerate(traces)])
+    order = np.lexsort((rank, steps))
+    return np.concatenate([t.observations for t in traces])[order]
 
 
 def cegil(run: Run) -> str:
     """Algorithm 1: aggregate data and retrain until no new data or k > k_max."""
     status = run.history[-1].status if run.history else NEW_DATA
-    while run.iteration < run.config.k_max:
+    while status == NEW_DATA and run.iteration < run.config.k_max:
         run.iteration += 1  # k
         started = time.perf_counter()
         new_data, status = get_new_data(run)  # (D_k, Status) <- getNewData(N_{k-1}, D_{k-1})
-        changed = len(new_data) != len(run.dataset)  # D_{k-1} ⊂ D_k, so sizes tell
+        changed = status == NEW_DATA  # D_k != D_{k-1} (then D_{k-1} ⊂ D_k)
         run.dataset = new_data
         if changed:
             run.policy = run.train(run.dataset)  # N_k <- Train(D_k)
         run.record(status, started, trained=changed)
         run.save()
-        if not changed:  # until D_k = D_{k-1}
-            break
-    return status
+    return status  # the loop ends when D_k = D_{k-1}, i.e. the status is no longer NEW_DATA
 
 
 class _Mixture:
@@ -426,7 +438,7 @@ def dagger(run: Run) -> str:
     """
     status = run.history[-1].status if run.history else NEW_DATA
     rng = np.random.default_rng(run.config.seed)
-    while run.iteration < run.config.k_max:
+    while status == NEW_DATA and run.iteration < run.config.k_max:
         run.iteration += 1
         started = time.perf_counter()
         if len(run.dataset) == 0:
@@ -449,8 +461,6 @@ def dagger(run: Run) -> str:
         status = NEW_DATA if run.falsify() else NO_COUNTER_EXAMPLE
         run.record(status, started, trained=True)
         run.save()
-        if status == NO_COUNTER_EXAMPLE:
-            break
     return status
 
 
