@@ -1,0 +1,84 @@
+"""The run report: judging against the cached expert, pictures and the page of a tiny run."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from cegil_gym.stl.mining import ParetoFront, similarity_from_fronts
+from trainers import load_policy
+from trainers.cegil_dagger import PROBLEMS, Config
+from trainers.grid import get_init_samples
+from trainers.report import (
+    EXPERT_TRACES,
+    PICTURES,
+    expert_reference,
+    judging_starts,
+    learner_front,
+    main,
+)
+
+REPORT = ["--max-starts", "8", "--samples", "48", "--n-jobs", "1"]
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def run_dir(tiny_run: tuple[Path, int], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A copy of the shared tiny run: these tests add files and per-iteration fronts to it."""
+    return Path(shutil.copytree(tiny_run[0], tmp_path_factory.mktemp("report") / "run"))
+
+
+def test_report_writes_every_picture_and_the_page(run_dir: Path) -> None:
+    assert main([str(run_dir), *REPORT]) == 0
+    for file in PICTURES.values():
+        data = (run_dir / file).read_bytes()
+        assert data.startswith(PNG_SIGNATURE) and len(data) > 1000
+    page = (run_dir / "report.md").read_text()
+    assert all(f"]({file})" in page for file in PICTURES.values())
+    assert "sigma(C, N)" in page
+    assert (run_dir / EXPERT_TRACES).exists()
+
+
+def test_per_iteration_fronts_from_the_cached_expert(run_dir: Path) -> None:
+    """The trainer's wiring: judge against the cache, store fronts, the report draws them."""
+    report_path = run_dir / "report.json"
+    run = json.loads(report_path.read_text())
+    config = Config(**run["config"])
+    problem = PROBLEMS[config.env_id]
+    expert_reference(run_dir, problem, config, max_starts=8, n_jobs=1)  # fills the cache
+    no_expert = SimpleNamespace(x0=problem.x0, spec=problem.spec, expert=_no_expert)
+    reference = expert_reference(run_dir, no_expert, config, max_starts=8)  # from the cache
+    front = learner_front(load_policy(run_dir / "policy.pt"), reference.starts, problem.spec)
+    sigma = similarity_from_fronts(reference.front, front)
+    assert sigma > 0
+    assert similarity_from_fronts(reference.front, reference.front) == 1.0
+    for row in run["iterations"]:
+        row["front"], row["sigma"] = front.to_dict(), sigma
+    report_path.write_text(json.dumps(run))
+    assert ParetoFront.from_dict(run["iterations"][0]["front"]).points.shape == front.points.shape
+    assert main([str(run_dir), *REPORT]) == 0
+    assert (run_dir / PICTURES["fronts"]).stat().st_size > 1000
+
+
+def _no_expert(config: Config) -> None:
+    raise AssertionError("the expert's traces should have come from the cache")
+
+
+def test_judging_starts_are_a_fixed_subset_of_the_epsilon_net() -> None:
+    x0 = PROBLEMS["FlyingRobot-v0"].x0
+    net = get_init_samples(x0, 0.8)
+    starts = judging_starts(x0, 0.8, 5)
+    assert len(starts) == 5
+    assert (starts[:, None] == net[None]).all(-1).any(-1).all()
+    np.testing.assert_array_equal(starts, judging_starts(x0, 0.8, 5))
+    np.testing.assert_array_equal(judging_starts(x0, 0.8, len(net)), net)
+
+
+def test_report_rejects_an_unfinished_directory(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit):
+        main([str(tmp_path)])
