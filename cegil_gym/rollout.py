@@ -24,6 +24,7 @@ from gymnasium.vector import AutoresetMode
 import cegil_gym
 from cegil_gym.envs.dynamics import N_SUBSTEPS, STATE_DIM, TS
 from cegil_gym.specs import PSTLSpec
+from cegil_gym.stl.mining import trace_signals
 
 DT = TS / N_SUBSTEPS
 """Sample period of the substep trace that the STL requirement is evaluated on."""
@@ -267,10 +268,5 @@ def trace_robustness(
 
     With ``params`` holding arrays of K valuations the result is (K, N), else (N,).
     """
-    lengths = {len(s) for s in state_traces}
-    if len(lengths) == 1:
-        signals = spec.signals(np.stack(state_traces))
-    else:
-        per_trace = [spec.signals(s) for s in state_traces]
-        signals = {name: [p[name] for p in per_trace] for name in per_trace[0]}
+    signals = trace_signals(spec, state_traces)
     return np.asarray(spec.formula.robustness(signals, DT, {**spec.default, **(params or {})}))

@@ -42,9 +42,11 @@ from cegil_gym.envs.flying_robot import STATE_BOUND
 from cegil_gym.experts import ExpertFailure, FlyingRobotMPC
 from cegil_gym.rollout import Trajectory, rollout
 from cegil_gym.specs import PSTLSpec, flying_robot_requirement
+from cegil_gym.stl.mining import similarity_from_fronts
 from trainers.falsify import METHODS, falsify
 from trainers.grid import Box, Dataset, StateGrid, atomic_write, coverage, get_init_samples
 from trainers.policies import fit_policy, load_policy, make_policy, save_policy
+from trainers.report import ExpertReference, expert_reference, learner_front, report
 
 NEW_DATA = "New data available for training."
 NO_COUNTER_EXAMPLE = "No counter-example found."
@@ -149,15 +151,18 @@ class IterationReport:
     expert_solves: int
     expert_failures: int
     wall_time: float
+    sigma: float | None = None
+    front: dict[str, Any] | None = None
 
     def summary(self) -> str:
         rmse = "-" if self.train_rmse is None else f"{self.train_rmse:.4f}/{self.val_rmse:.4f}"
         rho = "-" if self.min_robustness is None else f"{self.min_robustness:+.3f}"
+        sigma = "-" if self.sigma is None else f"{self.sigma:.3f}"
         return (
             f"iter {self.iteration} | data {self.dataset_size} | rmse train/val {rmse} | "
             f"sims {self.simulations} | cex {self.counter_examples} | min rho {rho} | "
             f"coverage {100 * self.coverage_x0:.1f}% of X0, {self.visited_cells} cells | "
-            f"{self.status}"
+            f"sigma {sigma} | {self.status}"
         )
 
 
@@ -183,6 +188,7 @@ class Run:
         self._expert_failures = 0
         self._sims = 0
         self._cex: list[Trajectory] = []
+        self._reference: ExpertReference | None = None
 
     # -- the paper's helper functions -------------------------------------------------
 
@@ -304,8 +310,23 @@ class Run:
             run.starts, run.visited = state["starts"], state["visited"]
         return run
 
+    def judge(self) -> tuple[float, dict[str, Any]]:
+        """sigma(expert, N_k) and N_k's Pareto front, from the expert's judging starts.
+
+        The expert's traces and front are computed once per run (cached in the run dir).
+        """
+        if self._reference is None:
+            self._reference = expert_reference(
+                self.dir, self.problem, self.config, n_jobs=self.config.n_jobs
+            )
+        front = learner_front(
+            self.policy, self._reference.starts, self.problem.spec, self.config.dynamics
+        )
+        return similarity_from_fronts(self._reference.front, front), front.to_dict()
+
     def record(self, status: str, started: float, trained: bool) -> IterationReport:
         """Append this iteration's figures to the report, the logger and stdout."""
+        sigma, front = self.judge() if trained else (None, None)
         report = IterationReport(
             iteration=self.iteration,
             status=status,
@@ -320,6 +341,8 @@ class Run:
             expert_solves=self._expert_solves,
             expert_failures=self._expert_failures,
             wall_time=time.perf_counter() - started,
+            sigma=sigma,
+            front=front,
         )
         self.history.append(report)
         for key, value in dataclasses.asdict(report).items():
@@ -548,9 +571,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return EXIT_INTERRUPTED
+    elapsed = time.perf_counter() - started
+    report(run.dir, n_jobs=run.config.n_jobs)
     print(
-        f"{status} ({run.iteration} iterations, {time.perf_counter() - started:.0f} s; "
-        f"policy: {run.dir / 'policy.pt'})",
+        f"{status} ({run.iteration} iterations, {elapsed:.0f} s; policy: "
+        f"{run.dir / 'policy.pt'}; report: {run.dir / 'report.md'})",
         flush=True,
     )
     return EXIT_CODES[status]
