@@ -31,6 +31,7 @@ from cegil_gym.stl import (
     Until,
     Var,
     parse,
+    sliding,
 )
 
 PHI = parse(FLYING_ROBOT_FORMULA)
@@ -276,6 +277,21 @@ def test_batched_equals_one_by_one(formula: Formula, batch: list[np.ndarray]) ->
     for b, trace in enumerate(batch):
         alone = formula.robustness_trace(dict(zip(SIGNALS, trace, strict=True)), 0.5)
         np.testing.assert_array_equal(together[b], alone)
+
+
+@settings(SETTINGS, max_examples=25)
+@given(formulas(3), st.integers(0, 2**32 - 1))
+def test_wide_batch_scans_equal_narrow_ones(formula: Formula, seed: int) -> None:
+    # Over SCAN_LOOP_WIDTH traces the scans loop over time; below, they use accumulate.
+    rng = np.random.default_rng(seed)
+    n_traces = sliding.SCAN_LOOP_WIDTH + 1
+    signals = {name: rng.integers(-20, 21, (n_traces, 12)) / 4 for name in SIGNALS}
+    lengths = rng.integers(1, 13, n_traces)
+    wide = formula.robustness_trace(signals, 1.0, lengths=lengths)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(sliding, "SCAN_LOOP_WIDTH", 10 * n_traces)
+        narrow = formula.robustness_trace(signals, 1.0, lengths=lengths)
+    np.testing.assert_array_equal(wide, narrow)
 
 
 @SETTINGS

@@ -72,16 +72,20 @@ def _listing(names: Sequence[str] | frozenset[str]) -> str:
 
 @dataclass(frozen=True)
 class _Context:
-    """Everything the node evaluators share: inputs already shaped for broadcasting."""
+    """Everything the node evaluators share: inputs already shaped for broadcasting.
 
-    signals: dict[str, np.ndarray]  # (1, B, T)
+    Arrays are time-major, (T, K or 1, B), so that the scans in :mod:`sliding` step through
+    time with one vectorised call per step across all traces and valuations.
+    """
+
+    signals: dict[str, np.ndarray]  # (T, 1, B), C-contiguous
     params: dict[str, float | np.ndarray]  # scalars, or (K,) valuations
     dt: float
-    past_end: np.ndarray | None  # (1, B, T), True past each trace's own end; None if none
+    past_end: np.ndarray | None  # (T, 1, B), True past each trace's own end; None if none
 
     @property
     def shape(self) -> tuple[int, int, int]:
-        return (1, *next(iter(self.signals.values())).shape[1:])
+        return next(iter(self.signals.values())).shape
 
     def neutral_past_end(self, x: np.ndarray, fill: float) -> np.ndarray:
         """``x`` with ``fill`` past each trace's end, so windows stop at each trace's end."""
@@ -92,7 +96,7 @@ class _Context:
 
     def windows(self, interval: Interval) -> tuple[np.ndarray, np.ndarray]:
         """Per valuation, the window's first and last offsets in samples, clipped to T."""
-        n = self.shape[-1]
+        n = self.shape[0]
         lo_s = self.bound_seconds(interval.lo)
         hi_s = self.bound_seconds(np.inf if interval.hi is None else interval.hi)
         if np.any(lo_s < 0) or np.any(~(lo_s <= hi_s)) or not np.all(np.isfinite(lo_s)):
@@ -126,8 +130,8 @@ def _(expr: Const, ctx: _Context) -> float:
 def _(expr: Var, ctx: _Context) -> np.ndarray | float:
     if expr.name in ctx.params:
         value = ctx.params[expr.name]
-        # (K,) valuations go on the leading axis of the (K, B, T) result.
-        return value[:, None, None] if isinstance(value, np.ndarray) else value
+        # (K,) valuations go on the middle axis of the (T, K, B) result.
+        return value[None, :, None] if isinstance(value, np.ndarray) else value
     return ctx.signals[expr.name]
 
 
@@ -151,7 +155,7 @@ def _(expr: BinOp, ctx: _Context) -> np.ndarray | float:
 
 @singledispatch
 def _rho(formula: Formula, ctx: _Context) -> np.ndarray:
-    """Robustness trace of ``formula``, shape (K or 1, B, T)."""
+    """Robustness trace of ``formula``, shape (T, K or 1, B)."""
     raise TypeError(f"not an STL formula: {formula!r}")
 
 
@@ -196,11 +200,11 @@ def _windowed(
     windows, group = np.unique(np.stack([lo, hi], axis=1), axis=0, return_inverse=True)
     group = group.reshape(-1)
     shape = np.broadcast_shapes(*(x.shape for x in operands))
-    out = np.empty((lo.size, *shape[1:]))
+    out = np.empty((shape[0], lo.size, shape[2]))
     for g, (glo, ghi) in enumerate(windows):
         members = np.flatnonzero(group == g)
-        selected = [x if x.shape[0] == 1 else x[members] for x in operands]
-        out[members] = kernel(*selected, int(glo), int(ghi))
+        selected = [x if x.shape[1] == 1 else x[:, members] for x in operands]
+        out[:, members] = kernel(*selected, int(glo), int(ghi))
     return out
 
 
@@ -230,7 +234,7 @@ def _is_ragged(value: object) -> bool:
 def _prepare_signals(
     signals: Mapping[str, ArrayLike], lengths: ArrayLike | None
 ) -> tuple[dict[str, np.ndarray], np.ndarray | None, bool]:
-    """Signals as (1, B, T) arrays, per-trace lengths (None if all are T), single-trace flag."""
+    """Signals as (T, 1, B) arrays, per-trace lengths (None if all are T), single-trace flag."""
     if not signals:
         raise ValueError("at least one signal is needed (it fixes the number of samples)")
     arrays, ragged_lengths = {}, {}
@@ -257,7 +261,10 @@ def _prepare_signals(
     if ragged_lengths:
         lengths = next(iter(ragged_lengths.values()))
     single = len(shape) == 1
-    batch = {name: (a[None] if single else a)[None] for name, a in arrays.items()}
+    batch = {
+        name: np.ascontiguousarray((a[None] if single else a).T)[:, None]
+        for name, a in arrays.items()
+    }
     if lengths is None:
         return batch, None, single
     lengths = np.asarray(lengths, dtype=int).reshape(-1)
@@ -319,20 +326,20 @@ def _evaluate(
     _check_names(formula, batch, prepared)
     past_end = None
     if lengths is not None:
-        n = next(iter(batch.values())).shape[-1]
-        past_end = (np.arange(n) >= lengths[:, None])[None]
+        n = next(iter(batch.values())).shape[0]
+        past_end = (np.arange(n)[:, None] >= lengths)[:, None]
     ctx = _Context(batch, prepared, float(dt), past_end)
     if at_zero:
-        rho = _rho_at_zero(formula, ctx)
+        rho = np.broadcast_to(_rho_at_zero(formula, ctx), (k or 1, ctx.shape[2]))
     else:
         rho = _rho(formula, ctx)
         rho = rho if past_end is None else np.where(past_end, np.nan, rho)
-    rho = np.broadcast_to(rho, (k or 1, *ctx.shape[1 : rho.ndim]))
+        rho = np.broadcast_to(rho, (ctx.shape[0], k or 1, ctx.shape[2])).transpose(1, 2, 0)
     if k is None:
         rho = rho[0]
     if single:
         rho = rho[..., 0, :] if not at_zero else rho[..., 0]
-    return np.array(rho)  # a writable copy, never a broadcast view
+    return np.array(rho)  # a writable C-order copy, never a broadcast view
 
 
 @singledispatch
@@ -341,7 +348,7 @@ def _rho_at_zero(formula: Formula, ctx: _Context) -> np.ndarray:
 
     The falsifier only needs t = 0, and a reduction is much cheaper than a sliding scan.
     """
-    return _rho(formula, ctx)[..., 0]
+    return _rho(formula, ctx)[0]
 
 
 @_rho_at_zero.register
@@ -369,10 +376,10 @@ def _(formula: Implies, ctx: _Context) -> np.ndarray:
 def _(formula: Always | Eventually, ctx: _Context) -> np.ndarray:
     lo, hi = ctx.windows(formula.interval)
     if lo.size > 1:  # several windows: the general path groups them
-        return _rho(formula, ctx)[..., 0]
+        return _rho(formula, ctx)[0]
     reduce, neutral = (np.min, np.inf) if isinstance(formula, Always) else (np.max, -np.inf)
     arg = ctx.neutral_past_end(_rho(formula.arg, ctx), neutral)
-    return reduce(arg[..., lo[0] : hi[0] + 1], axis=-1, initial=neutral)
+    return reduce(arg[lo[0] : hi[0] + 1], axis=0, initial=neutral)
 
 
 def robustness_trace(
