@@ -167,26 +167,6 @@ def _(formula: Predicate, ctx: _Context) -> np.ndarray:
     return np.broadcast_to(margin, np.broadcast_shapes(np.shape(margin), ctx.shape))
 
 
-@_rho.register
-def _(formula: Not, ctx: _Context) -> np.ndarray:
-    return -_rho(formula.arg, ctx)
-
-
-@_rho.register
-def _(formula: And, ctx: _Context) -> np.ndarray:
-    return np.minimum(_rho(formula.left, ctx), _rho(formula.right, ctx))
-
-
-@_rho.register
-def _(formula: Or, ctx: _Context) -> np.ndarray:
-    return np.maximum(_rho(formula.left, ctx), _rho(formula.right, ctx))
-
-
-@_rho.register
-def _(formula: Implies, ctx: _Context) -> np.ndarray:
-    return np.maximum(-_rho(formula.left, ctx), _rho(formula.right, ctx))
-
-
 def _windowed(
     ctx: _Context,
     interval: Interval,
@@ -351,24 +331,28 @@ def _rho_at_zero(formula: Formula, ctx: _Context) -> np.ndarray:
     return _rho(formula, ctx)[0]
 
 
-@_rho_at_zero.register
-def _(formula: Not, ctx: _Context) -> np.ndarray:
-    return -_rho_at_zero(formula.arg, ctx)
+_COMBINE: dict[type, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
+    And: np.minimum,
+    Or: np.maximum,
+    Implies: lambda left, right: np.maximum(-left, right),
+}
 
 
-@_rho_at_zero.register
-def _(formula: And, ctx: _Context) -> np.ndarray:
-    return np.minimum(_rho_at_zero(formula.left, ctx), _rho_at_zero(formula.right, ctx))
+def _boolean(evaluate: Callable[[Formula, _Context], np.ndarray]):
+    """The Boolean connectives over ``evaluate``, for both the whole-trace and the t = 0
+    evaluators: they act sample by sample, so they commute with taking t = 0."""
+
+    def combine(formula: Formula, ctx: _Context) -> np.ndarray:
+        if isinstance(formula, Not):
+            return -evaluate(formula.arg, ctx)
+        return _COMBINE[type(formula)](evaluate(formula.left, ctx), evaluate(formula.right, ctx))
+
+    return combine
 
 
-@_rho_at_zero.register
-def _(formula: Or, ctx: _Context) -> np.ndarray:
-    return np.maximum(_rho_at_zero(formula.left, ctx), _rho_at_zero(formula.right, ctx))
-
-
-@_rho_at_zero.register
-def _(formula: Implies, ctx: _Context) -> np.ndarray:
-    return np.maximum(-_rho_at_zero(formula.left, ctx), _rho_at_zero(formula.right, ctx))
+for _node in (Not, *_COMBINE):
+    _rho.register(_node, _boolean(_rho))
+    _rho_at_zero.register(_node, _boolean(_rho_at_zero))
 
 
 @_rho_at_zero.register(Always)
