@@ -1,0 +1,215 @@
+"""Falsifiers on frozen closed loops, compared as in ARCH-COMP: ours vs uniform vs psy-taliro.
+
+Run: ``python -m benchmarks.bench_falsify [--quick] [--policy PATH ...]``; writes the
+"Falsification" section of BENCHMARKS.md (not with ``--quick``). The closed loops are the saved
+learners named by ``--policy``, by default an early CEGIL learner (behaviour cloning on the
+epsilon-net data, iteration 1) at ``benchmarks/.cache/early_learner.pt``, trained on first use
+(~2-3 min) when that path is asked for and missing. Each tool gets 10 trials
+(seeds) of at most 300 simulations and stops at its first counter-example (rho < 0); reported are
+the falsification rate and the mean and median simulations to that first counter-example over
+the trials that falsified. psy-taliro's ``DualAnnealing`` and ``UniformRandom`` drive our
+simulator through a cost function whose value is our robustness, searching the 4 free
+dimensions of X0; they simulate one start per call, ours in batches, so only the simulation
+counts compare like with like. Goal: ours needs <= 0.3x the simulations of uniform random.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import write_section
+from cegil_gym.envs import X0_HIGH, X0_LOW
+from cegil_gym.rollout import Policy, rollout
+from cegil_gym.specs import flying_robot_requirement
+from trainers import load_policy
+from trainers.falsify import falsify
+from trainers.grid import Box
+
+CACHE = Path(__file__).resolve().parent / ".cache"
+EARLY_LEARNER = CACHE / "early_learner.pt"
+TRAIN_COMMAND = ["-m", "trainers.cegil_dagger", "--eps", "0.4", "--k-max", "1", "--no-progress"]
+X0 = Box(X0_LOW, X0_HIGH)
+FREE = np.flatnonzero(~X0.fixed)
+FREE_NAMES = ("theta", "x1dot", "x2dot", "thetadot")
+SPEC = flying_robot_requirement()
+BASELINE = "ours, random (uniform)"
+"""The tool every ratio is taken to."""
+# A tool maps (policy, budget, seed) to the rho of each simulation, in the order it ran them.
+Tool = Callable[[Policy, int, int], np.ndarray]
+
+
+@dataclass(frozen=True)
+class Trials:
+    """One tool's trials on one closed loop.
+
+    :param first: per trial, the simulations spent up to and including the first
+        counter-example; 0 if the trial did not falsify within the budget.
+    :param wall_s: wall time of each trial, s.
+    """
+
+    first: np.ndarray
+    wall_s: np.ndarray
+
+    @property
+    def falsified(self) -> np.ndarray:
+        return self.first[self.first > 0]
+
+
+def build_early_learner() -> None:
+    """Train CEGIL's iteration 1 and save its policy at :data:`EARLY_LEARNER`."""
+    runs = CACHE / "runs"
+    command = [sys.executable, *TRAIN_COMMAND, "--output-dir", str(runs)]
+    # Exit code 4: k_max reached with new data, the expected end of a one-iteration run.
+    if subprocess.run(command, check=False).returncode not in (0, 3, 4):
+        raise RuntimeError(f"training the early learner failed: {' '.join(command)}")
+    newest = max(runs.glob("*/policy.pt"), key=lambda p: p.stat().st_mtime)
+    shutil.copyfile(newest, EARLY_LEARNER)
+
+
+def ours(method: str) -> Tool:
+    """``trainers.falsify.falsify`` with ``method``, stopping at the first counter-example."""
+
+    def run(policy: Policy, budget: int, seed: int) -> np.ndarray:
+        result = falsify(policy, X0, SPEC, budget=budget, method=method, stop_after=1, seed=seed)
+        return result.robustness
+
+    return run
+
+
+def psy_taliro(optimizer_name: str) -> Tool:
+    """A psy-taliro optimizer searching X0's free dimensions, its cost our rho at t = 0."""
+
+    def run(policy: Policy, budget: int, seed: int) -> np.ndarray:
+        import staliro
+        from staliro import optimizers
+
+        @staliro.costfunc
+        def cost(inputs: staliro.Inputs) -> float:
+            state = X0.low.copy()
+            state[FREE] = [inputs.static[name] for name in FREE_NAMES]
+            return rollout(policy, state[None], spec=SPEC)[0].robustness
+
+        options = staliro.TestOptions(
+            runs=1,
+            iterations=budget,
+            seed=seed + 1,  # psy-taliro wants a positive seed
+            static_inputs={
+                name: (X0.low[i], X0.high[i]) for name, i in zip(FREE_NAMES, FREE, strict=True)
+            },
+        )
+        # min_cost stops the search at the first cost below 0, a counter-example.
+        optimizer = getattr(optimizers, optimizer_name)(min_cost=0.0)
+        (result,) = staliro.staliro(cost, optimizer, options)
+        return np.array([evaluation.cost for evaluation in result.evaluations])
+
+    return run
+
+
+def tools() -> dict[str, Tool]:
+    """Every tool to compare; psy-taliro's only if it is installed (``pip install .[bench]``)."""
+    found: dict[str, Tool] = {
+        "ours, global-nelder-mead": ours("global-nelder-mead"),
+        "ours, cmaes": ours("cmaes"),
+        BASELINE: ours("random"),
+    }
+    try:
+        import staliro  # noqa: F401
+    except ImportError:
+        print("psy-taliro is not installed: its rows are skipped", file=sys.stderr)
+    else:
+        found["psy-taliro DualAnnealing"] = psy_taliro("DualAnnealing")
+        found["psy-taliro UniformRandom"] = psy_taliro("UniformRandom")
+    return found
+
+
+def run_trials(tool: Tool, policy: Policy, budget: int, trials: int) -> Trials:
+    """``trials`` seeded runs of ``tool``; simulations past the budget do not count."""
+    first, wall = [], []
+    for seed in range(trials):
+        start = time.perf_counter()
+        rho = tool(policy, budget, seed)[:budget]
+        wall.append(time.perf_counter() - start)
+        hits = np.flatnonzero(rho < 0)
+        first.append(hits[0] + 1 if hits.size else 0)
+    return Trials(np.array(first), np.array(wall))
+
+
+def violating_share(policy: Policy, n: int) -> float:
+    """Share of ``n`` uniform starts in X0 whose closed loop violates the requirement."""
+    starts = np.random.default_rng(12345).uniform(X0.low, X0.high, (n, X0.dim))
+    return float(np.mean([t.robustness < 0 for t in rollout(policy, starts, spec=SPEC)]))
+
+
+def table(results: dict[str, Trials], trials: int) -> str:
+    """The ARCH-COMP table of one closed loop, with ratios to our uniform random."""
+    base = results[BASELINE].falsified
+    lines = [
+        "| tool | FR | mean sims | median sims | mean / uniform | median / uniform "
+        "| median wall s / trial |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, r in results.items():
+        sims = r.falsified
+        if sims.size:
+            mean, median = f"{sims.mean():.1f}", f"{np.median(sims):.1f}"
+            ratio_mean = f"{sims.mean() / base.mean():.2f}x" if base.size else "-"
+            ratio_median = f"{np.median(sims) / np.median(base):.2f}x" if base.size else "-"
+        else:
+            mean = median = ratio_mean = ratio_median = "-"
+        lines.append(
+            f"| {name} | {sims.size}/{trials} | {mean} | {median} | {ratio_mean} "
+            f"| {ratio_median} | {np.median(r.wall_s):.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, no BENCHMARKS.md")
+    parser.add_argument(
+        "--policy", type=Path, nargs="+", help="saved learners to test (default: the early one)"
+    )
+    args = parser.parse_args(argv)
+    trials, budget, share_n = (2, 20, 64) if args.quick else (10, 300, 10_000)
+    sections = []
+    for path in args.policy or [EARLY_LEARNER]:
+        if path.resolve() == EARLY_LEARNER and not path.exists():
+            build_early_learner()
+        policy = load_policy(path)
+        share = violating_share(policy, share_n)
+        results = {name: run_trials(tool, policy, budget, trials) for name, tool in tools().items()}
+        body = table(results, trials)
+        print(f"{path}: {100 * share:.1f}% of {share_n} uniform starts violate\n{body}")
+        sections.append(
+            f"Closed loop: `{path.name}`; {100 * share:.1f}% of {share_n:,} uniform starts in "
+            f"X0 violate Phi(p_bar) (uniform sampling then needs 1/p = "
+            f"{1 / share if share else float('inf'):.1f} simulations on average).\n\n{body}"
+        )
+    if args.quick:
+        return
+    write_section(
+        "Falsification",
+        f"{trials} trials (seeds 0-{trials - 1}) per tool, budget {budget} simulations, each "
+        "trial stopping at its first counter-example (rho < 0). FR: trials that falsified; "
+        "sims: simulations up to and including the first counter-example, over the trials "
+        "that falsified; ratios to our uniform random in the same run (goal: <= 0.3x). "
+        "psy-taliro 3.x optimizers drive our simulator (cost = our rho at t = 0, one "
+        "simulation per call, searching theta, x1dot, x2dot, thetadot over X0); ours simulate "
+        "batches of 64 in the vector env, so wall times do not compare like with like.\n\n"
+        + "\n\n".join(sections),
+        "python -m benchmarks.bench_falsify"
+        + (" --policy " + " ".join(map(str, args.policy)) if args.policy else ""),
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,53 @@
+"""Smoke tests of the benchmarks' ``--quick`` modes, so that their code cannot rot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import ModuleType
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import cegil_gym  # noqa: F401  (registers the env)
+from benchmarks import bench_controller, bench_falsify
+from benchmarks.common import BENCHMARKS_MD
+from trainers.policies import act, make_policy, save_policy
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An untrained one-layer imitation network, saved."""
+    env = gym.make("FlyingRobot-v0")
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        policy = make_policy("imitation", env.observation_space, env.action_space, net_arch=[16])
+    path = tmp_path_factory.mktemp("policy") / "tiny.pt"
+    save_policy(policy, path)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("bench", "row"),
+    [(bench_falsify, "| ours, global-nelder-mead |"), (bench_controller, "| learner, NumPy")],
+)
+def test_quick_mode_runs_without_writing(
+    bench: ModuleType, row: str, tiny_policy: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    before = BENCHMARKS_MD.read_text() if BENCHMARKS_MD.exists() else None
+    bench.main(["--quick", "--policy", str(tiny_policy)])
+    assert row in capsys.readouterr().out
+    assert (BENCHMARKS_MD.read_text() if BENCHMARKS_MD.exists() else None) == before
+
+
+def test_numpy_forward_matches_act() -> None:
+    env = gym.make("FlyingRobot-v0")
+    with torch.random.fork_rng():
+        torch.manual_seed(1)
+        policy = make_policy("imitation", env.observation_space, env.action_space)
+    obs = np.random.default_rng(0).uniform(-3, 3, (32, 8)).astype(np.float32)
+    policy.normalizer.fit(torch.as_tensor(obs))
+    forward = bench_controller.numpy_forward(policy)
+    np.testing.assert_allclose(forward(obs), act(policy, obs), atol=1e-5)
+    np.testing.assert_allclose(forward(obs[0]), act(policy, obs[0]), atol=1e-5)
