@@ -62,6 +62,8 @@ def test_end_to_end_run_and_resume(tiny_run, tmp_path):
     assert [r["iteration"] for r in resumed] == expected
     after = Dataset.load(copy / "dataset.npz")
     np.testing.assert_array_equal(after.obs[: len(before)], before.obs)
+    logged = (copy / "progress.csv").read_text().splitlines()
+    assert len(logged) == 1 + len(resumed)  # the header, then every iteration, old ones too
 
 
 def test_counter_examples_in_covered_cells_add_no_data(tmp_path):

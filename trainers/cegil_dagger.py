@@ -66,18 +66,18 @@ class Config:
     )
     eps: float = field(default=0.4, metadata={"help": "half side of the epsilon-net cells over X0"})
     state_eps: float = field(
-        default=0.4, metadata={"help": "half side of the state-space grid cells (gridFilter)"}
+        default=0.2, metadata={"help": "half side of the state-space grid cells (gridFilter)"}
     )
     fine_eps: float = field(
         default=0.1, metadata={"help": "half side of the finer grid of the coverage measure"}
     )
-    k_max: int = field(default=8, metadata={"help": "most iterations of Algorithm 1"})
-    budget: int = field(default=300, metadata={"help": "falsification budget, simulations"})
+    k_max: int = field(default=10, metadata={"help": "most iterations of Algorithm 1"})
+    budget: int = field(default=2000, metadata={"help": "falsification budget, simulations"})
     method: str = field(
         default="global-nelder-mead", metadata={"help": f"falsifier: {', '.join(METHODS)}"}
     )
     neigh_budget: int = field(
-        default=64, metadata={"help": "selectNeigh: most new nominal traces per iteration"}
+        default=128, metadata={"help": "selectNeigh: most new nominal traces per iteration"}
     )
     policy: str = field(
         default="imitation",
@@ -94,6 +94,10 @@ class Config:
         default=0.5, metadata={"help": "dagger: expert share of the mixture, decays as beta^k"}
     )
     n_jobs: int = field(default=2, metadata={"help": "worker processes for the expert"})
+    torch_threads: int = field(
+        default=1,
+        metadata={"help": "torch threads for training (1: 3x faster than 2 on a busy 2-core box)"},
+    )
     seed: int = field(default=0, metadata={"help": "seed of everything random"})
     output_dir: str = field(default="runs", metadata={"help": "where run directories go"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
@@ -108,7 +112,15 @@ class Config:
         for name in ("eps", "state_eps", "fine_eps", "lr"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("k_max", "budget", "neigh_budget", "epochs", "batch_size", "n_jobs"):
+        for name in (
+            "k_max",
+            "budget",
+            "neigh_budget",
+            "epochs",
+            "batch_size",
+            "n_jobs",
+            "torch_threads",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
@@ -173,6 +185,8 @@ class Run:
         self.config = config
         self.dir = directory
         self.problem = PROBLEMS[config.env_id]
+        # Training and the batched rollouts of the network share the process's torch threads.
+        torch.set_num_threads(config.torch_threads)
         self.grid = StateGrid(self.problem.state_box, config.state_eps)
         env = gym.make(config.env_id, dynamics=config.dynamics)
         self.observation_space, self.action_space = env.observation_space, env.action_space
@@ -303,6 +317,8 @@ class Run:
         checkpoint = json.loads((directory / "checkpoint.json").read_text())
         run.iteration = checkpoint["iteration"]
         run.history = [IterationReport(**r) for r in report["iterations"]]
+        for row in run.history:  # SB3's CSV logger starts a new file: write the rows back
+            run._log(row)
         run.dataset = Dataset.load(directory / "dataset.npz")
         if (directory / "policy.pt").exists():
             run.policy = load_policy(directory / "policy.pt")
@@ -323,6 +339,13 @@ class Run:
             self.policy, self._reference.starts, self.problem.spec, self.config.dynamics
         )
         return similarity_from_fronts(self._reference.front, front), front.to_dict()
+
+    def _log(self, report: IterationReport) -> None:
+        """One row of SB3's logger (progress.csv, tensorboard) for an iteration."""
+        for key, value in dataclasses.asdict(report).items():
+            if isinstance(value, int | float):
+                self.logger.record(f"cegil/{key}", value)
+        self.logger.dump(step=report.iteration)
 
     def record(self, status: str, started: float, trained: bool) -> IterationReport:
         """Append this iteration's figures to the report, the logger and stdout."""
@@ -345,10 +368,7 @@ class Run:
             front=front,
         )
         self.history.append(report)
-        for key, value in dataclasses.asdict(report).items():
-            if isinstance(value, int | float) and value is not None:
-                self.logger.record(f"cegil/{key}", value)
-        self.logger.dump(step=self.iteration)
+        self._log(report)
         print(report.summary(), flush=True)
         self._expert_solves, self._expert_failures, self._sims, self._cex = 0, 0, 0, []
         return report
