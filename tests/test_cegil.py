@@ -18,12 +18,13 @@ from trainers.cegil_dagger import (
     NO_NEW_DATA,
     Config,
     Run,
+    _departure_order,
     fix_and_merge,
     get_new_data,
     main,
 )
 from trainers.evaluate import main as evaluate_main
-from trainers.grid import Dataset
+from trainers.grid import Box, Dataset, StateGrid
 
 from .conftest import TINY_RUN
 
@@ -148,3 +149,19 @@ def test_evaluate_rejects_a_directory_that_is_no_run(tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
         evaluate_main([str(tmp_path)])
     assert stop.value.code == 2 and "is not a finished run directory" in capsys.readouterr().err
+
+
+def test_counter_example_samples_start_where_each_trace_leaves_the_data():
+    grid = StateGrid(Box(np.full(6, -20.0), np.full(6, 20.0)), 0.5)
+    covered = grid.cover(np.zeros((1, 6)))
+
+    def trace(x1: list[float]) -> Trajectory:
+        obs = np.zeros((len(x1), 8))
+        obs[:, 0] = x1
+        return Trajectory(np.zeros(1), np.zeros((1, 6)), obs, np.zeros((len(x1), 2)))
+
+    worst, other = trace([0, 0, 5, 6, 7]), trace([0, 3, 0, 9])
+    order = _departure_order(grid, [worst, other], covered)[:, 0]
+    uncovered = order[order != 0]
+    # first departures of both traces (worst first), then the second ones, then the third
+    np.testing.assert_array_equal(uncovered, [5, 3, 6, 9, 7])

@@ -20,6 +20,7 @@ Exit codes: 0 "No counter-example found.", 3 "Counter-examples do not add new da
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import sys
@@ -87,6 +88,9 @@ class Config:
     batch_size: int = field(default=512, metadata={"help": "training minibatch size"})
     lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
     patience: int = field(default=30, metadata={"help": "early-stopping patience, epochs"})
+    warm_start: bool = field(
+        default=False, metadata={"help": "continue training the previous network each iteration"}
+    )
     dagger_rollouts: int = field(
         default=32, metadata={"help": "dagger: learner rollouts labelled per iteration"}
     )
@@ -266,19 +270,23 @@ class Run:
         return result.counter_examples
 
     def train(self, data: Dataset) -> BasePolicy:
-        """``Train(D)``: a fresh network fitted to D by RMSE (validation split, early stop)."""
+        """``Train(D)``: fit the network to D by RMSE (validation split, early stopping).
+
+        A fresh network each iteration by default; with ``warm_start`` the previous network
+        goes on training on the aggregated data (as DAgger implementations usually do).
+        """
         torch.manual_seed(self.config.seed + self.iteration)
-        policy = make_policy(self.config.policy, self.observation_space, self.action_space)
-        self._fit = fit_policy(
-            policy,
-            data,
-            epochs=self.config.epochs,
-            batch_size=self.config.batch_size,
-            lr=self.config.lr,
-            patience=self.config.patience,
-            seed=self.config.seed,
-            progress=self.config.progress,
+        warm = self.config.warm_start and self.policy is not None
+        policy = (
+            copy.deepcopy(self.policy)
+            if warm
+            else make_policy(self.config.policy, self.observation_space, self.action_space)
         )
+        self._fit = fit_policy(
+            policy, data, epochs=self.config.epochs, batch_size=self.config.batch_size,
+            lr=self.config.lr, patience=self.config.patience, seed=self.config.seed,
+            progress=self.config.progress, prepare=not warm,
+        )  # fmt: skip
         return policy
 
     def _visit(self, traces: Sequence[Trajectory]) -> None:
@@ -394,13 +402,14 @@ def fix_and_merge(run: Run, data: Dataset, cex_traces: list[Trajectory]) -> tupl
     """Algorithm 3, ``fixAndMerge(D, CexTraces)``: replay the expert from counter-examples.
 
     The samples are the observations (x, u_{k-1}) at the control steps of the counter-example
-    traces, ordered by time and, at each time, worst trace first: the selectNeigh budget then
-    goes to where each trace starts to leave the data, not to the far end of the worst one.
-    The expert restarts from x with the learner's u_{k-1}. If the fixed traces land only in
-    covered cells, the status is "Counter-examples do not add new data." (D is unchanged).
+    traces, ordered by how far each trace has gone since it left Cover(D) (see
+    :func:`_departure_order`), so that the selectNeigh budget goes to where the learner leaves
+    the data. The expert restarts from x with the learner's u_{k-1}. If the fixed traces land
+    only in covered cells, the status is "Counter-examples do not add new data." (D is
+    unchanged).
     """
-    samples = _time_major(cex_traces)
     covered = run.cover(data)
+    samples = _departure_order(run.grid, cex_traces, covered)
     neigh = run.grid.grid_filter(samples[:, :6], covered)  # gridFilter(CexTraces) \ Cover(D)
     if len(neigh) == 0:
         return data, NO_NEW_DATA
@@ -413,12 +422,24 @@ def fix_and_merge(run: Run, data: Dataset, cex_traces: list[Trajectory]) -> tupl
     return (new_data, NEW_DATA) if len(new_data) > len(data) else (data, NO_NEW_DATA)
 
 
-def _time_major(traces: Sequence[Trajectory]) -> np.ndarray:
-    """The traces' observations interleaved by control step, in the traces' order at each."""
-    steps = np.concatenate([np.arange(t.steps) for t in traces])
-    rank = np.concatenate([np.full(t.steps, i) for i, t in enumerate(traces)])
-    order = np.lexsort((rank, steps))
-    return np.concatenate([t.observations for t in traces])[order]
+def _departure_order(
+    grid: StateGrid, traces: Sequence[Trajectory], covered: np.ndarray
+) -> np.ndarray:
+    """The traces' observations, ordered by their rank among the trace's uncovered states.
+
+    Rank 0 is where a trace first leaves Cover(D), rank 1 the next uncovered state, and so on;
+    ties go to the worse trace. A trace that drifts off after following the data for seconds
+    thus gets its budget at the drift, not at its (covered or far) start or end.
+    """
+    obs = np.concatenate([t.observations for t in traces])
+    trace = np.concatenate([np.full(t.steps, i) for i, t in enumerate(traces)])
+    uncovered = ~np.isin(grid.keys(obs[:, :6]), covered)
+    # Rank of each uncovered state within its own trace (cumulative count restarted per trace).
+    count = np.cumsum(uncovered)
+    starts = np.concatenate([[0], np.cumsum([t.steps for t in traces])[:-1]])
+    before = (count - uncovered)[starts][trace]
+    rank = count - uncovered - before
+    return obs[np.lexsort((trace, rank))]
 
 
 def cegil(run: Run) -> str:

@@ -278,6 +278,7 @@ def fit_policy(
     progress: bool = False,
     logger: Logger | None = None,
     num_threads: int | None = None,
+    prepare: bool = True,
 ) -> FitReport:
     """``Train``: fit ``policy`` to the expert's actions by minimising the RMSE with Adam.
 
@@ -299,6 +300,9 @@ def fit_policy(
     :param num_threads: torch's intra-op threads during the fit, restored afterwards; None keeps
         the current setting. Use 1 when other processes load the CPU (e.g. expert workers):
         OpenMP threads that outnumber the free cores made an epoch ~10x slower here.
+    :param prepare: run the adapter's ``before_fit`` (the imitation network refits its input
+        scaling); False when continuing to train a fitted policy, whose scaling its weights
+        were trained for.
     :return: the RMSEs of the returned policy and the learning curves.
     """
     obs, actions = (data.obs, data.actions) if isinstance(data, Dataset) else data
@@ -315,7 +319,7 @@ def fit_policy(
 
     with _torch_threads(num_threads):
         adapter = adapter_for(policy)
-        if adapter.before_fit is not None:
+        if prepare and adapter.before_fit is not None:
             adapter.before_fit(policy, train_obs)
         optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=lr)
         generator = torch.Generator().manual_seed(seed)
