@@ -14,7 +14,14 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-BENCHMARKS = ("bench_env", "bench_stl", "bench_expert", "bench_falsify", "bench_controller")
+BENCHMARKS = (
+    "bench_env",
+    "bench_stl",
+    "bench_expert",
+    "bench_falsify",
+    "bench_controller",
+    "bench_learning",
+)
 """Every benchmark module, in the order they run; missing ones are skipped."""
 ROOT = Path(__file__).resolve().parent
 

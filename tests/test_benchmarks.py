@@ -51,3 +51,14 @@ def test_numpy_forward_matches_act() -> None:
     forward = bench_controller.numpy_forward(policy)
     np.testing.assert_allclose(forward(obs), act(policy, obs), atol=1e-5)
     np.testing.assert_allclose(forward(obs[0]), act(policy, obs[0]), atol=1e-5)
+
+
+@pytest.mark.slow
+def test_learning_benchmark_quick_mode(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Three tiny training runs (~2 min): CEGIL, behaviour cloning and DAgger rows."""
+    from benchmarks import bench_learning
+
+    bench_learning.main(["--quick", "--output", str(tmp_path)])
+    out = capsys.readouterr().out
+    for learner in ("| CEGIL |", "| behaviour cloning |", "| DAgger |"):
+        assert learner in out

@@ -1,0 +1,144 @@
+"""CEGIL vs classic DAgger vs behaviour cloning at equal expert cost.
+
+Run: ``python -m benchmarks.bench_learning [--quick]``; writes the "Learning" section of
+BENCHMARKS.md. CEGIL runs first on its default settings; its expert solves S set the budget
+of the others:
+
+* behaviour cloning: one iteration (the epsilon-net traces of the expert, filtered, trained
+  once) on an epsilon-net fine enough to cost about S solves;
+* DAgger: ``--algorithm dagger`` with ``dagger_rollouts`` labelled learner rollouts per
+  iteration and as many iterations as S allows.
+
+Each final policy is judged the same way: violations of Phi(p_bar) out of 10,000 uniform
+starts in X0 plus its corners, minimum robustness, sigma against the expert, wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from tempfile import mkdtemp
+
+from benchmarks.common import write_section
+from trainers import cegil_dagger
+from trainers.cegil_dagger import PROBLEMS, Config
+from trainers.evaluate import evaluate, evaluation_starts
+from trainers.grid import get_init_samples
+from trainers.policies import load_policy
+
+STEPS = 38
+
+
+def train(flags: Sequence[str], output: Path) -> tuple[Path, float]:
+    """Run the trainer with ``flags`` into a fresh folder; (run directory, wall time)."""
+    folder = Path(mkdtemp(dir=output))
+    started = time.perf_counter()
+    cegil_dagger.main([*flags, "--output-dir", str(folder), "--no-progress"])
+    (directory,) = folder.iterdir()
+    return directory, time.perf_counter() - started
+
+
+def expert_solves(directory: Path) -> int:
+    rows = json.loads((directory / "report.json").read_text())["iterations"]
+    return sum(r["expert_solves"] for r in rows)
+
+
+def bc_eps(solves: int, config: Config) -> float:
+    """The largest epsilon (to 5%) whose epsilon-net of X0 costs at least ``solves`` solves."""
+    x0 = PROBLEMS[config.env_id].x0
+    eps = float((x0.high - x0.low).max())
+    while len(get_init_samples(x0, eps)) * STEPS < solves:
+        eps *= 0.95
+    return eps
+
+
+def judge(directory: Path, samples: int) -> dict[str, float]:
+    """Violations, min robustness and sigma of the run's final policy."""
+    rows = json.loads((directory / "report.json").read_text())["iterations"]
+    problem = PROBLEMS["FlyingRobot-v0"]
+    result = evaluate(
+        load_policy(directory / "policy.pt"), problem, evaluation_starts(problem, samples, 7)
+    )
+    sigma = next((r["sigma"] for r in reversed(rows) if r.get("sigma") is not None), math.nan)
+    return {
+        "violations": result.violations,
+        "starts": len(result.starts),
+        "min_rho": float(result.robustness.min()),
+        "sigma": sigma,
+        "status": rows[-1]["status"],
+        "iterations": len(rows),
+    }
+
+
+def run(flags: Sequence[str], samples: int, output: Path) -> list[tuple[str, dict]]:
+    """The three learners at CEGIL's expert cost; one row each."""
+    cegil_dir, cegil_time = train(flags, output)
+    budget = expert_solves(cegil_dir)
+    config = Config(**json.loads((cegil_dir / "report.json").read_text())["config"])
+    bc_dir, bc_time = train([*flags, "--k-max", "1", "--eps", f"{bc_eps(budget, config):.4f}"],
+                            output)  # fmt: skip
+    first = len(get_init_samples(PROBLEMS[config.env_id].x0, config.eps)) * STEPS
+    rollouts = config.neigh_budget
+    k_max = 1 + max(1, math.ceil((budget - first) / (rollouts * STEPS)))
+    dagger_dir, dagger_time = train(
+        [*flags, "--algorithm", "dagger", "--dagger-rollouts", str(rollouts),
+         "--k-max", str(k_max)],
+        output,
+    )  # fmt: skip
+    rows = []
+    for name, directory, wall in (
+        ("CEGIL", cegil_dir, cegil_time),
+        ("behaviour cloning", bc_dir, bc_time),
+        ("DAgger", dagger_dir, dagger_time),
+    ):
+        rows.append((name, {**judge(directory, samples), "solves": expert_solves(directory),
+                            "wall": wall}))  # fmt: skip
+    return rows
+
+
+def table(rows: list[tuple[str, dict]]) -> str:
+    lines = [
+        "| learner | expert solves | iterations | final status | violations | min rho | sigma "
+        "| wall s |",
+        "|---|---:|---:|---|---:|---:|---:|---:|",
+    ]
+    for name, r in rows:
+        lines.append(
+            f"| {name} | {r['solves']:,} | {r['iterations']} | {r['status']} | "
+            f"{r['violations']} / {r['starts']:,} | {r['min_rho']:+.3f} | {r['sigma']:.3f} | "
+            f"{r['wall']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="tiny runs, no BENCHMARKS.md")
+    parser.add_argument("--output", type=Path, default=Path("runs/bench_learning"))
+    args = parser.parse_args(argv)
+    args.output.mkdir(parents=True, exist_ok=True)
+    flags = (
+        ["--eps", "1.2", "--budget", "24", "--epochs", "10", "--neigh-budget", "4", "--k-max", "2",
+         "--n-jobs", "1"]
+        if args.quick
+        else []
+    )  # fmt: skip
+    rows = run(flags, 200 if args.quick else 10_000, args.output)
+    print(table(rows))
+    if not args.quick:
+        write_section(
+            "Learning",
+            "CEGIL on its defaults; behaviour cloning and DAgger given the same number of "
+            "expert solves (within one iteration's worth). Violations of Phi(p_bar) out of "
+            "10,000 uniform starts in X0 plus its 16 corners; sigma against the expert on the "
+            "run's judging starts.\n\n" + table(rows),
+            "python -m benchmarks.bench_learning",
+        )
+
+
+if __name__ == "__main__":
+    main()
