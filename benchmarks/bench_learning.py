@@ -74,9 +74,20 @@ def judge(directory: Path, samples: int) -> dict[str, float]:
     }
 
 
-def run(flags: Sequence[str], samples: int, output: Path) -> list[tuple[str, dict]]:
-    """The three learners at CEGIL's expert cost; one row each."""
-    cegil_dir, cegil_time = train(flags, output)
+def run(
+    flags: Sequence[str], samples: int, output: Path, cegil_run: Path | None = None
+) -> list[tuple[str, dict]]:
+    """The three learners at CEGIL's expert cost; one row each.
+
+    :param cegil_run: a finished CEGIL run to compare with instead of training one (its wall
+        time is the sum of its iterations').
+    """
+    if cegil_run is None:
+        cegil_dir, cegil_time = train(flags, output)
+    else:
+        cegil_dir = cegil_run
+        rows = json.loads((cegil_run / "report.json").read_text())["iterations"]
+        cegil_time = sum(r["wall_time"] for r in rows)
     budget = expert_solves(cegil_dir)
     config = Config(**json.loads((cegil_dir / "report.json").read_text())["config"])
     bc_dir, bc_time = train([*flags, "--k-max", "1", "--eps", f"{bc_eps(budget, config):.4f}"],
@@ -119,6 +130,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="tiny runs, no BENCHMARKS.md")
     parser.add_argument("--output", type=Path, default=Path("runs/bench_learning"))
+    parser.add_argument("--cegil-run", type=Path, help="reuse this finished CEGIL run")
     args = parser.parse_args(argv)
     args.output.mkdir(parents=True, exist_ok=True)
     flags = (
@@ -127,7 +139,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         if args.quick
         else []
     )  # fmt: skip
-    rows = run(flags, 200 if args.quick else 10_000, args.output)
+    rows = run(flags, 200 if args.quick else 10_000, args.output, args.cegil_run)
     print(table(rows))
     if not args.quick:
         write_section(
@@ -136,7 +148,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             "expert solves (within one iteration's worth). Violations of Phi(p_bar) out of "
             "10,000 uniform starts in X0 plus its 16 corners; sigma against the expert on the "
             "run's judging starts.\n\n" + table(rows),
-            "python -m benchmarks.bench_learning",
+            "python -m benchmarks.bench_learning"
+            + ("" if args.cegil_run is None else f" --cegil-run {args.cegil_run}"),
         )
 
 

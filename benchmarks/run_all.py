@@ -21,6 +21,7 @@ BENCHMARKS = (
     "bench_falsify",
     "bench_controller",
     "bench_learning",
+    "bench_main_job",
 )
 """Every benchmark module, in the order they run; missing ones are skipped."""
 ROOT = Path(__file__).resolve().parent

@@ -65,9 +65,9 @@ class Config:
     algorithm: str = field(
         default="cegil", metadata={"help": "cegil (Algorithms 1-3) or dagger (baseline)"}
     )
-    eps: float = field(default=0.4, metadata={"help": "half side of the epsilon-net cells over X0"})
+    eps: float = field(default=0.3, metadata={"help": "half side of the epsilon-net cells over X0"})
     state_eps: float = field(
-        default=0.2, metadata={"help": "half side of the state-space grid cells (gridFilter)"}
+        default=0.1, metadata={"help": "half side of the state-space grid cells (gridFilter)"}
     )
     fine_eps: float = field(
         default=0.1, metadata={"help": "half side of the finer grid of the coverage measure"}
@@ -85,11 +85,11 @@ class Config:
         metadata={"help": "learner: imitation, ppo, td3 or package.module:Class"},
     )
     epochs: int = field(default=300, metadata={"help": "most training epochs per iteration"})
-    batch_size: int = field(default=512, metadata={"help": "training minibatch size"})
+    batch_size: int = field(default=256, metadata={"help": "training minibatch size"})
     lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
-    patience: int = field(default=30, metadata={"help": "early-stopping patience, epochs"})
+    patience: int = field(default=60, metadata={"help": "early-stopping patience, epochs"})
     warm_start: bool = field(
-        default=False, metadata={"help": "continue training the previous network each iteration"}
+        default=True, metadata={"help": "continue training the previous network each iteration"}
     )
     dagger_rollouts: int = field(
         default=32, metadata={"help": "dagger: learner rollouts labelled per iteration"}
@@ -272,8 +272,10 @@ class Run:
     def train(self, data: Dataset) -> BasePolicy:
         """``Train(D)``: fit the network to D by RMSE (validation split, early stopping).
 
-        A fresh network each iteration by default; with ``warm_start`` the previous network
-        goes on training on the aggregated data (as DAgger implementations usually do).
+        With ``warm_start`` (the default) the previous network goes on training on the
+        aggregated data, as DAgger implementations usually do; a fresh network each iteration
+        relearnt the whole map and often broke somewhere new (min rho -30 after -2.7 one
+        iteration before), a warm one keeps what it got right.
         """
         torch.manual_seed(self.config.seed + self.iteration)
         warm = self.config.warm_start and self.policy is not None

@@ -345,6 +345,7 @@ def report(
     plot_robustness(directory / PICTURES["robustness"], evaluation.robustness)
 
     last = run["iterations"][-1]
+    trained = next(r for r in reversed(run["iterations"]) if r["train_rmse"] is not None)
     numbers = {
         "status": f"{last['status']} (after {last['iteration']} iterations)",
         "sigma(C, N), whole box": f"{sigma:.4f}",
@@ -356,8 +357,8 @@ def report(
         "starts (uniform in X0 and its corners)",
         "min robustness": f"{evaluation.robustness.min():+.4f}",
         "dataset": f"{last['dataset_size']} samples",
-        "RMSE train / val": " / ".join(
-            "-" if last[k] is None else f"{last[k]:.4f}" for k in ("train_rmse", "val_rmse")
+        "RMSE train / val (last training)": " / ".join(
+            f"{trained[k]:.4f}" for k in ("train_rmse", "val_rmse")
         ),
     }
     write_page(directory / "report.md", f"Run {directory.name}", numbers)
