@@ -44,7 +44,7 @@ from cegil_gym.experts import ExpertFailure, FlyingRobotMPC
 from cegil_gym.rollout import Trajectory, rollout
 from cegil_gym.specs import PSTLSpec, flying_robot_requirement
 from cegil_gym.stl.mining import similarity_from_fronts
-from trainers.falsify import METHODS, falsify
+from trainers.falsify import METHODS, FalsificationResult, falsify
 from trainers.grid import Box, Dataset, StateGrid, atomic_write, coverage, get_init_samples
 from trainers.policies import fit_policy, load_policy, make_policy, save_policy
 from trainers.report import ExpertReference, expert_reference, learner_front, report
@@ -204,8 +204,7 @@ class Run:
         self.logger: Logger = configure(str(directory), ["csv", *_tensorboard()])
         self._expert_solves = 0
         self._expert_failures = 0
-        self._sims = 0
-        self._cex: list[Trajectory] = []
+        self._falsified: FalsificationResult | None = None
         self._reference: ExpertReference | None = None
 
     # -- the paper's helper functions -------------------------------------------------
@@ -263,9 +262,7 @@ class Run:
             env_kwargs={"dynamics": self.config.dynamics},
             progress=self.config.progress,
         )
-        self._sims += result.simulations
-        self._cex = result.counter_examples
-        self._min_rho = result.min_robustness
+        self._falsified = result
         self.starts = np.concatenate([self.starts, result.starts])
         return result.counter_examples
 
@@ -360,15 +357,16 @@ class Run:
     def record(self, status: str, started: float, trained: bool) -> IterationReport:
         """Append this iteration's figures to the report, the logger and stdout."""
         sigma, front = self.judge() if trained else (None, None)
+        falsified = self._falsified
         report = IterationReport(
             iteration=self.iteration,
             status=status,
             dataset_size=len(self.dataset),
             train_rmse=self._fit.train_rmse if trained else None,
             val_rmse=self._fit.val_rmse if trained else None,
-            simulations=self._sims,
-            counter_examples=len(self._cex),
-            min_robustness=getattr(self, "_min_rho", None) if self._sims else None,
+            simulations=falsified.simulations if falsified else 0,
+            counter_examples=len(falsified.counter_examples) if falsified else 0,
+            min_robustness=falsified.min_robustness if falsified else None,
             coverage_x0=coverage(self.problem.x0, self.config.fine_eps, self.starts),
             visited_cells=len(self.visited),
             expert_solves=self._expert_solves,
@@ -380,7 +378,7 @@ class Run:
         self.history.append(report)
         self._log(report)
         print(report.summary(), flush=True)
-        self._expert_solves, self._expert_failures, self._sims, self._cex = 0, 0, 0, []
+        self._expert_solves, self._expert_failures, self._falsified = 0, 0, None
         return report
 
 
