@@ -32,8 +32,7 @@ def distance_signals(states: np.ndarray) -> dict[str, np.ndarray]:
 
 
 # Violated exactly when the start lies within RADIUS of TARGET; rho = distance - RADIUS.
-BALL = PSTLSpec(parse("always(y >= r)"), (PSTLParameter("r", RADIUS, 0, 1, -1),),
-                distance_signals)
+BALL = PSTLSpec(parse("always(y >= r)"), (PSTLParameter("r", RADIUS, 0, 1, -1),), distance_signals)
 
 
 @pytest.mark.parametrize("method", ["global-nelder-mead", "cmaes"])
@@ -58,10 +57,12 @@ def test_results_are_consistent(method):
 
 
 def test_stops_at_the_requested_count():
-    everything = PSTLSpec(parse("always(y >= r)"), (PSTLParameter("r", 2.0, 0, 5, -1),),
-                          distance_signals)
-    result = falsify(Coast(), X0, everything, budget=300, method="random", batch_size=8,
-                     stop_after=5)
+    everything = PSTLSpec(
+        parse("always(y >= r)"), (PSTLParameter("r", 2.0, 0, 5, -1),), distance_signals
+    )
+    result = falsify(
+        Coast(), X0, everything, budget=300, method="random", batch_size=8, stop_after=5
+    )
     assert result.simulations == 8 and len(result.counter_examples) == 8
 
 
