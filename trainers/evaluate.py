@@ -17,7 +17,7 @@ import numpy as np
 
 from cegil_gym.rollout import Policy, rollout
 from trainers.cegil_dagger import PROBLEMS, Problem
-from trainers.falsify import corners
+from trainers.falsify import corners, from_unit
 from trainers.policies import load_policy
 
 
@@ -53,9 +53,7 @@ def evaluation_starts(problem: Problem, samples: int, seed: int) -> np.ndarray:
     x0 = problem.x0
     rng = np.random.default_rng(seed)
     uniform = rng.uniform(x0.low, x0.high, size=(samples, x0.dim))
-    free = ~x0.fixed
-    at_corners = np.tile(x0.low, (2 ** int(free.sum()), 1))
-    at_corners[:, free] += corners(int(free.sum())) * (x0.high - x0.low)[free]
+    at_corners = from_unit(x0, corners(int((~x0.fixed).sum())))
     return np.concatenate([uniform, at_corners])
 
 

@@ -54,6 +54,14 @@ class FalsificationResult:
         return float(self.robustness.min()) if self.robustness.size else float("inf")
 
 
+def from_unit(x0: Box, u: np.ndarray) -> np.ndarray:
+    """Points of [0, 1]^d over X0's d free dimensions (n, d) -> states (n, dim) in X0."""
+    free = ~x0.fixed
+    states = np.tile(x0.low, (len(u), 1))
+    states[:, free] += np.clip(u, 0.0, 1.0) * (x0.high - x0.low)[free]
+    return states
+
+
 class _Budget(Exception):
     """Raised inside an optimiser's callback when the budget or the requested count is hit."""
 
@@ -89,13 +97,6 @@ class _Objective:
         enough = self.stop_after is not None and len(self.counter_examples) >= self.stop_after
         return enough or self.used >= self.budget
 
-    def to_state(self, u: np.ndarray) -> np.ndarray:
-        """Points of [0, 1]^d (n, d) -> initial states (n, 6) in X0."""
-        states = np.tile(self.x0.low, (len(u), 1))
-        span = self.x0.high[self.free] - self.x0.low[self.free]
-        states[:, self.free] += np.clip(u, 0.0, 1.0) * span
-        return states
-
     def __call__(self, u: np.ndarray) -> np.ndarray:
         """rho of each point (n, d); only the points within the budget are simulated."""
         u = np.atleast_2d(u)[: self.budget - self.used]
@@ -103,7 +104,7 @@ class _Objective:
             raise _Budget
         trajectories = rollout(
             self.policy,
-            self.to_state(u),
+            from_unit(self.x0, u),
             spec=self.spec,
             params=self.params,
             env_kwargs=self.env_kwargs,
