@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from tempfile import mkdtemp
 
-from benchmarks.common import write_section
+from benchmarks.common import QUICK_TRAINER_FLAGS, write_section
 from trainers import cegil_dagger
 from trainers.cegil_dagger import PROBLEMS, Config
 from trainers.evaluate import evaluate, evaluation_starts
@@ -133,12 +133,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--cegil-run", type=Path, help="reuse this finished CEGIL run")
     args = parser.parse_args(argv)
     args.output.mkdir(parents=True, exist_ok=True)
-    flags = (
-        ["--eps", "1.2", "--budget", "24", "--epochs", "10", "--neigh-budget", "4", "--k-max", "2",
-         "--n-jobs", "1"]
-        if args.quick
-        else []
-    )  # fmt: skip
+    flags = QUICK_TRAINER_FLAGS if args.quick else []
     rows = run(flags, 200 if args.quick else 10_000, args.output, args.cegil_run)
     print(table(rows))
     if not args.quick:

@@ -16,11 +16,9 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from benchmarks.common import write_section
+from benchmarks.common import QUICK_TRAINER_FLAGS, write_section
 
 PAPER_MINUTES = 120.0
-QUICK = ["--eps", "1.2", "--budget", "24", "--epochs", "10", "--neigh-budget", "4",
-         "--k-max", "2", "--n-jobs", "1"]  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -29,18 +27,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as output:
         command = [sys.executable, "-m", "trainers.cegil_dagger", "--output-dir", output,
-                   "--no-progress", *(QUICK if args.quick else [])]  # fmt: skip
+                   "--no-progress", *(QUICK_TRAINER_FLAGS if args.quick else [])]  # fmt: skip
         started = time.perf_counter()
         code = subprocess.run(command, check=False).returncode
         wall = time.perf_counter() - started
         (run_dir,) = Path(output).iterdir()
         rows = json.loads((run_dir / "report.json").read_text())["iterations"]
     last = rows[-1]
+    settings = "quick flags" if args.quick else "defaults"
     solves = sum(r["expert_solves"] for r in rows)
     table = "\n".join([
         "| run | iterations | final status | exit code | expert solves | wall |",
         "|---|---:|---|---:|---:|---:|",
-        f"| this machine, defaults | {last['iteration']} | {last['status']} | {code} | "
+        f"| this machine, {settings} | {last['iteration']} | {last['status']} | {code} | "
         f"{solves:,} | {wall / 60:.1f} min |",
         f"| paper (8-core i7-10700) | 6 | - | - | - | ~{PAPER_MINUTES:.0f} min |",
     ])  # fmt: skip

@@ -6,8 +6,9 @@ from pathlib import Path
 
 import pytest
 
-TINY_RUN = ["--eps", "1.2", "--budget", "24", "--epochs", "15", "--neigh-budget", "4",
-            "--n-jobs", "1", "--no-progress"]  # fmt: skip
+from benchmarks.common import QUICK_TRAINER_FLAGS
+
+TINY_RUN = [*QUICK_TRAINER_FLAGS, "--no-progress"]
 """Trainer flags of a run that takes seconds: 12 expert traces, a short falsification."""
 
 
@@ -17,6 +18,6 @@ def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
     from trainers.cegil_dagger import main
 
     output = tmp_path_factory.mktemp("runs")
-    code = main([*TINY_RUN, "--k-max", "2", "--output-dir", str(output)])
+    code = main([*TINY_RUN, "--output-dir", str(output)])
     (directory,) = output.iterdir()
     return directory, code
