@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from benchmarks.common import write_section
 from cegil_gym.envs import X0_HIGH, X0_LOW
@@ -179,6 +180,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--policy", type=Path, nargs="+", help="saved learners to test (default: the early one)"
     )
     args = parser.parse_args(argv)
+    # As the trainer: more OpenMP threads than free cores made batched rollouts ~20x slower.
+    torch.set_num_threads(1)
     trials, budget, share_n = (2, 20, 64) if args.quick else (10, 300, 10_000)
     sections = []
     for path in args.policy or [EARLY_LEARNER]:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from cegil_gym.rollout import Policy, rollout
 from trainers.cegil_dagger import PROBLEMS, Problem
@@ -86,6 +87,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         policy = load_policy(args.run_dir / "policy.pt")
     except (OSError, KeyError, ValueError) as e:
         parser.error(f"{args.run_dir} is not a finished run directory: {e}")
+    # As the run did: more OpenMP threads than free cores made batched rollouts ~20x slower.
+    torch.set_num_threads(config["torch_threads"])
     problem = PROBLEMS[config["env_id"]]
     result = evaluate(
         policy, problem, evaluation_starts(problem, args.samples, args.seed), config["dynamics"]

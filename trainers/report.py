@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import torch
 
 from cegil_gym.rollout import DT, Policy, rollout
 from cegil_gym.specs import PSTLSpec
@@ -379,6 +380,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not (args.run_dir / "report.json").exists() or not (args.run_dir / "policy.pt").exists():
         parser.error(f"{args.run_dir} is not a finished run directory (report.json, policy.pt)")
+    # As the run did: more OpenMP threads than free cores made batched rollouts ~20x slower.
+    torch.set_num_threads(
+        json.loads((args.run_dir / "report.json").read_text())["config"]["torch_threads"]
+    )
     numbers = report(
         args.run_dir,
         max_starts=args.max_starts,
