@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
+from scipy.optimize import minimize
 
 from cegil_gym.envs import X0_HIGH, X0_LOW
 from cegil_gym.rollout import trace_robustness
 from cegil_gym.specs import PSTLParameter, PSTLSpec
 from cegil_gym.stl import parse
-from trainers.falsify import METHODS, falsify
+from trainers.falsify import METHODS, falsify, nelder_mead
 from trainers.grid import Box
 
 X0 = Box(X0_LOW, X0_HIGH)
@@ -79,3 +82,45 @@ def test_bad_arguments():
         falsify(Coast(), X0, BALL, budget=0)
     with pytest.raises(ValueError, match="no free dimension"):
         falsify(Coast(), Box(X0_LOW, X0_LOW), BALL)
+
+
+def drive(run, fun):
+    """Every point a Nelder-Mead coroutine asks for, evaluated by ``fun`` until it converges."""
+    points = [next(run)]
+    with contextlib.suppress(StopIteration):
+        while True:
+            points.append(run.send(fun(points[-1])))
+    return np.array(points)
+
+
+@pytest.mark.parametrize(
+    ("minimum", "x0"),
+    [
+        ([0.3, 0.6, 0.45, 0.8], [0.9, 0.1, 0.5, 0.5]),  # inside the box
+        ([1.2, -0.1, 0.5, 1.0], [0.2, 0.4, 0.6, 0.3]),  # outside: clipped steps
+    ],
+)
+def test_nelder_mead_takes_scipys_steps(minimum, x0):
+    weights = np.array([1.0, 2.0, 3.0, 4.0])
+
+    def fun(x):
+        return float((x - minimum) ** 2 @ weights)
+
+    x0 = np.array(x0)
+    points = drive(nelder_mead(x0, size=0.1), fun)
+    steps = np.where(x0 + 0.1 <= 1.0, 0.1, -0.1)
+    reference = minimize(
+        fun,
+        x0,
+        method="Nelder-Mead",
+        bounds=[(0.0, 1.0)] * 4,
+        options={
+            "xatol": 1e-3,
+            "fatol": 1e-4,
+            "initial_simplex": np.vstack([x0, x0 + np.diag(steps)]),
+        },
+    )
+    assert len(points) == reference.nfev
+    best = points[np.argmin([fun(p) for p in points])]
+    np.testing.assert_allclose(best, reference.x, atol=1e-12)
+    np.testing.assert_allclose(best, np.clip(minimum, 0, 1), atol=2e-3)

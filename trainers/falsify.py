@@ -6,8 +6,8 @@ minimised; a trace with rho < 0 is a counter-example. The budget is counted in s
 evaluated in batches through the vector env. Methods:
 
 * ``global-nelder-mead`` (Breach's default): the corners of X0 and quasi-random Sobol points
-  first, then Nelder-Mead from the best point found, restarted from the next best when it
-  converges;
+  first, then Nelder-Mead from the best points found, each run restarted from the next best
+  when it converges, several runs advanced together in batches;
 * ``cmaes``: CMA-ES (the ``cma`` package) with one generation per batch;
 * ``random``: uniform sampling, the baseline.
 
@@ -17,12 +17,11 @@ The search runs on the free dimensions of X0 scaled to [0, 1]^d.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Generator, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize
 from scipy.stats import qmc
 from tqdm.auto import tqdm
 
@@ -145,35 +144,104 @@ def _global_nelder_mead(f: _Objective, rng: np.random.Generator, batch_size: int
         if f.done:
             return
         f(phase1[start : start + batch_size])
-    # Nelder-Mead from the best points in turn; each run stops at convergence or the budget.
+    # Nelder-Mead from the best points in turn, LOCAL_RUNS at a time.
     tried = np.array(f.starts)[:, f.free]
     lows, span = f.x0.low[f.free], f.x0.high[f.free] - f.x0.low[f.free]
     seeds = (tried[np.argsort(f.rho)] - lows) / span
+    _lockstep(f, iter(seeds), LOCAL_RUNS)
 
-    def scalar(u: np.ndarray) -> float:
-        if f.done:
-            raise _Budget
-        return float(f(u[None])[0])
 
-    for seed in seeds:
-        if f.done:
-            return
-        try:
-            minimize(
-                scalar,
-                seed,
-                method="Nelder-Mead",
-                bounds=[(0.0, 1.0)] * d,
-                options={"xatol": 1e-3, "fatol": 1e-4, "initial_simplex": _simplex(seed, 0.1)},
-            )
-        except _Budget:
-            return
+LOCAL_RUNS = 8
+"""Nelder-Mead runs advanced together, one batched simulation per step. One run at a time
+simulates a single closed loop per call: on a frozen learner with 1% of X0 violating, the
+trainer's 2,000 simulations took 40-45 s that way against 7 s in lockstep, which found as
+many counter-examples (1,000-1,400) in as many or more cells of side 0.1 (49-105 vs 82-118)."""
+
+# A Nelder-Mead run as a coroutine: it yields the next point to simulate and is sent its rho.
+_Run = Generator[np.ndarray, float, None]
 
 
 def _simplex(centre: np.ndarray, size: float) -> np.ndarray:
     """A simplex of side ``size`` at ``centre``, pointing into [0, 1]^d."""
     steps = np.where(centre + size <= 1.0, size, -size)
     return np.vstack([centre, centre + np.diag(steps)])
+
+
+def nelder_mead(
+    x0: np.ndarray, size: float = 0.1, xatol: float = 1e-3, fatol: float = 1e-4
+) -> _Run:
+    """Nelder-Mead (standard coefficients 1, 2, 1/2, 1/2) in [0, 1]^d, as a coroutine.
+
+    Yields each point to evaluate and receives its value through ``send``, so that many runs
+    can share batched simulations. Points are clipped to the box, as SciPy's bounded
+    Nelder-Mead does. Returns when the simplex is within ``xatol`` of its best vertex and
+    the values within ``fatol`` of its best value (SciPy's test).
+
+    :param x0: the start, a vertex of the first simplex of side ``size`` (pointing inwards).
+    """
+    simplex = _simplex(x0, size)
+    values = np.empty(len(simplex))
+    for i, vertex in enumerate(simplex):
+        values[i] = yield vertex
+    while True:
+        order = np.argsort(values, kind="stable")
+        simplex, values = simplex[order], values[order]
+        if np.abs(simplex[1:] - simplex[0]).max() <= xatol and values[-1] - values[0] <= fatol:
+            return
+        centroid = simplex[:-1].mean(axis=0)
+        worst = simplex[-1]
+        reflected = np.clip(2 * centroid - worst, 0.0, 1.0)
+        f_reflected = yield reflected
+        if f_reflected < values[0]:
+            expanded = np.clip(3 * centroid - 2 * worst, 0.0, 1.0)
+            f_expanded = yield expanded
+            if f_expanded < f_reflected:
+                simplex[-1], values[-1] = expanded, f_expanded
+            else:
+                simplex[-1], values[-1] = reflected, f_reflected
+        elif f_reflected < values[-2]:
+            simplex[-1], values[-1] = reflected, f_reflected
+        else:
+            outside = f_reflected < values[-1]
+            # Halfway to the unclipped reflection (outside) or to the worst vertex (inside).
+            contracted = np.clip(
+                centroid + (centroid - worst if outside else worst - centroid) / 2, 0.0, 1.0
+            )
+            f_contracted = yield contracted
+            if f_contracted <= f_reflected if outside else f_contracted < values[-1]:
+                simplex[-1], values[-1] = contracted, f_contracted
+            else:  # shrink towards the best vertex
+                for i in range(1, len(simplex)):
+                    simplex[i] = (simplex[0] + simplex[i]) / 2
+                    values[i] = yield simplex[i]
+
+
+def _lockstep(f: _Objective, seeds: Iterator[np.ndarray], width: int) -> None:
+    """Nelder-Mead from each seed in turn, ``width`` runs at a time; each step simulates the
+    pending point of every run in one batch. A run gives way to the next seed when it
+    converges or has spent 200 d simulations (SciPy's default cap)."""
+    cap = 200 * int(f.free.sum())
+
+    def start() -> list[tuple[_Run, np.ndarray, int]]:
+        seed = next(seeds, None)
+        if seed is None:
+            return []
+        run = nelder_mead(seed)
+        return [(run, next(run), 1)]
+
+    runs = [r for _ in range(width) for r in start()]
+    while runs and not f.done:
+        rho = f(np.array([point for _, point, _ in runs]))
+        following = []
+        for (run, _, spent), value in zip(runs, rho, strict=False):
+            if spent < cap:
+                try:
+                    following.append((run, run.send(float(value)), spent + 1))
+                    continue
+                except StopIteration:
+                    pass
+            following.extend(start())
+        runs = following
 
 
 def _cmaes(f: _Objective, rng: np.random.Generator, batch_size: int) -> None:
