@@ -26,13 +26,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from benchmarks.common import write_section
 from cegil_gym.envs import X0_HIGH, X0_LOW
 from cegil_gym.rollout import Policy, rollout
 from cegil_gym.specs import flying_robot_requirement
 from trainers import load_policy
-from trainers.falsify import falsify
+from trainers.falsify import falsify, from_unit
 from trainers.grid import Box
 
 CACHE = Path(__file__).resolve().parent / ".cache"
@@ -43,6 +44,8 @@ FREE = np.flatnonzero(~X0.fixed)
 FREE_NAMES = ("theta", "x1dot", "x2dot", "thetadot")
 SPEC = flying_robot_requirement()
 BASELINE = "ours, random (uniform)"
+GOAL_TOOL = "ours, global-nelder-mead"
+"""The tool the goal (<= 0.3x the mean simulations of uniform random) is set for."""
 """The tool every ratio is taken to."""
 # A tool maps (policy, budget, seed) to the rho of each simulation, in the order it ran them.
 Tool = Callable[[Policy, int, int], np.ndarray]
@@ -144,10 +147,44 @@ def run_trials(tool: Tool, policy: Policy, budget: int, trials: int) -> Trials:
     return Trials(np.array(first), np.array(wall))
 
 
-def violating_share(policy: Policy, n: int) -> float:
-    """Share of ``n`` uniform starts in X0 whose closed loop violates the requirement."""
-    starts = np.random.default_rng(12345).uniform(X0.low, X0.high, (n, X0.dim))
-    return float(np.mean([t.robustness < 0 for t in rollout(policy, starts, spec=SPEC)]))
+@dataclass(frozen=True)
+class Landscape:
+    """How the closed loop's robustness over X0 looks to a falsifier, from uniform starts.
+
+    :param share: share of the starts that violate (uniform sampling needs 1 / share
+        simulations on average).
+    :param lift: share of violating starts within :data:`NEAR` (in X0 scaled to [0, 1]^d) of
+        the lowest-rho 1% of the non-violating starts, over ``share``: how much more often
+        the neighbourhood of a near miss violates than X0 at large. A search guided by rho
+        can beat uniform sampling by about this factor at most, once it has found a near miss.
+    """
+
+    share: float
+    lift: float
+
+
+NEAR = 0.1
+
+
+def landscape(policy: Policy, n: int) -> Landscape:
+    """The :class:`Landscape` of ``policy``'s closed loop from ``n`` seeded uniform starts."""
+    u = np.random.default_rng(12345).uniform(size=(n, len(FREE)))
+    rho = np.array([t.robustness for t in rollout(policy, from_unit(X0, u), spec=SPEC)])
+    violates = rho < 0
+    share = float(violates.mean())
+    safe = np.flatnonzero(~violates)
+    near_misses = safe[np.argsort(rho[safe])[: max(1, len(safe) // 100)]]
+    neighbours = cKDTree(u).query_ball_point(u[near_misses], NEAR)
+    around = np.unique(np.concatenate([np.asarray(n, dtype=int) for n in neighbours]))
+    around = np.setdiff1d(around, near_misses)
+    lift = float(violates[around].mean()) / share if share and around.size else float("nan")
+    return Landscape(share, lift)
+
+
+def _mean_ratio(results: dict[str, Trials], name: str) -> float:
+    """Mean simulations to the first counter-example of ``name`` over the baseline's."""
+    ours, base = results[name].falsified, results[BASELINE].falsified
+    return ours.mean() / base.mean() if ours.size and base.size else float("inf")
 
 
 def table(results: dict[str, Trials], trials: int) -> str:
@@ -162,7 +199,7 @@ def table(results: dict[str, Trials], trials: int) -> str:
         sims = r.falsified
         if sims.size:
             mean, median = f"{sims.mean():.1f}", f"{np.median(sims):.1f}"
-            ratio_mean = f"{sims.mean() / base.mean():.2f}x" if base.size else "-"
+            ratio_mean = f"{_mean_ratio(results, name):.2f}x" if base.size else "-"
             ratio_median = f"{np.median(sims) / np.median(base):.2f}x" if base.size else "-"
         else:
             mean = median = ratio_mean = ratio_median = "-"
@@ -183,19 +220,22 @@ def main(argv: Sequence[str] | None = None) -> None:
     # As the trainer: more OpenMP threads than free cores made batched rollouts ~20x slower.
     torch.set_num_threads(1)
     trials, budget, share_n = (2, 20, 64) if args.quick else (10, 300, 10_000)
-    sections = []
+    sections, met = [], 0
     for path in args.policy or [EARLY_LEARNER]:
         if path.resolve() == EARLY_LEARNER and not path.exists():
             build_early_learner()
         policy = load_policy(path)
-        share = violating_share(policy, share_n)
+        view = landscape(policy, share_n)
         results = {name: run_trials(tool, policy, budget, trials) for name, tool in tools().items()}
         body = table(results, trials)
-        print(f"{path}: {100 * share:.1f}% of {share_n} uniform starts violate\n{body}")
+        print(f"{path}: {100 * view.share:.1f}% of {share_n} uniform starts violate, "
+              f"lift {view.lift:.1f}\n{body}")  # fmt: skip
+        met += _mean_ratio(results, GOAL_TOOL) <= 0.3
         sections.append(
-            f"Closed loop: `{path.name}`; {100 * share:.1f}% of {share_n:,} uniform starts in "
-            f"X0 violate Phi(p_bar) (uniform sampling then needs 1/p = "
-            f"{1 / share if share else float('inf'):.1f} simulations on average).\n\n{body}"
+            f"Closed loop: `{path.name}`; {100 * view.share:.1f}% of {share_n:,} uniform starts "
+            f"in X0 violate Phi(p_bar) (uniform sampling then needs 1/p = "
+            f"{1 / view.share if view.share else float('inf'):.1f} simulations on average); "
+            f"near misses lift the violating share {view.lift:.1f}x around them.\n\n{body}"
         )
     if args.quick:
         return
@@ -207,7 +247,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         "that falsified; ratios to our uniform random in the same run (goal: <= 0.3x). "
         "psy-taliro 3.x optimizers drive our simulator (cost = our rho at t = 0, one "
         "simulation per call, searching theta, x1dot, x2dot, thetadot over X0); ours simulate "
-        "batches of 64 in the vector env, so wall times do not compare like with like.\n\n"
+        "batches of 64 in the vector env, so wall times do not compare like with like. "
+        f"Lift: the share of violating starts within {NEAR} (X0 scaled to [0, 1]^4) of the "
+        "lowest-rho 1% of the non-violating uniform starts, over the share in all of X0; about "
+        "the most a search that descends rho can gain over uniform sampling once it has found "
+        f"a near miss. The goal is met on {met} of {len(sections)} closed loops.\n\n"
         + "\n\n".join(sections),
         "python -m benchmarks.bench_falsify"
         + (" --policy " + " ".join(map(str, args.policy)) if args.policy else ""),
