@@ -22,6 +22,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from itertools import chain
 from pathlib import Path
 
 import numpy as np
@@ -175,8 +176,7 @@ def landscape(policy: Policy, n: int) -> Landscape:
     safe = np.flatnonzero(~violates)
     near_misses = safe[np.argsort(rho[safe])[: max(1, len(safe) // 100)]]
     neighbours = cKDTree(u).query_ball_point(u[near_misses], NEAR)
-    around = np.unique(np.concatenate([np.asarray(n, dtype=int) for n in neighbours]))
-    around = np.setdiff1d(around, near_misses)
+    around = np.setdiff1d(np.fromiter(chain.from_iterable(neighbours), int), near_misses)
     lift = float(violates[around].mean()) / share if share and around.size else float("nan")
     return Landscape(share, lift)
 
