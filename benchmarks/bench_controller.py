@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from benchmarks.bench_expert import run_trace, starts
-from benchmarks.common import median_time, write_section
+from benchmarks.common import load_note, median_time, write_section
 from cegil_gym.experts import FlyingRobotMPC
 from trainers import load_policy
 from trainers.policies import ImitationPolicy, act, make_policy
@@ -134,9 +134,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"(steps 2-38, {len(observations)} steps; wall time of the whole `predict` call, horizon "
         f"30, JIT library from the disk cache). Learner: {learner}, one observation per call on "
         f"the same observations, median of 7 passes. NumPy and `act` agree to {mismatch:.1e}. "
-        "Goal: expert / learner >= 100x. Load average (1 min): "
-        f"{load_before:.1f} at the start, {os.getloadavg()[0]:.1f} at the end.\n\n"
-        + "\n".join(lines)
+        f"Goal: expert / learner >= 100x. {load_note(load_before)}.\n\n" + "\n".join(lines)
     )
     print(body)
     if not args.quick:

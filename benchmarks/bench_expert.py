@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 from joblib import Parallel, delayed
 
-from benchmarks.common import write_section
+from benchmarks.common import load_note, write_section
 from cegil_gym import EPISODE_STEPS
 from cegil_gym.experts import FlyingRobotMPC
 
@@ -168,8 +168,7 @@ def main() -> None:
         + "\n".join(rates)
         + f"\n\nWarm median <= 3 ms (wall): {', '.join(meets_solve) or 'none'}. "
         f"Trace <= 0.2 s: {', '.join(meets_trace) or 'none'}. "
-        f"Load average (1 min): {load_before:.1f} at the start, "
-        f"{os.getloadavg()[0]:.1f} at the end (wall times grow with it, CPU times less).\n\n"
+        f"{load_note(load_before)} (wall times grow with it, CPU times less).\n\n"
         "Tried while tuning (warm solves, same loops): IPOPT's gradient scaling and MUMPS' "
         "scaling off saves ~0.3-0.5 ms per solve (kept); `mu_strategy adaptive` takes 2.5 "
         "instead of 3.4 iterations but each costs more, no gain (dropped); without dual warm "

@@ -26,7 +26,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import rtamt
 
-from benchmarks.common import median_time, write_section
+from benchmarks.common import load_note, median_time, write_section
 from cegil_gym.specs import FLYING_ROBOT_FORMULA
 from cegil_gym.stl import (
     Abs,
@@ -222,7 +222,7 @@ def case_long_window(n_samples: int, dt: float, repeats: int) -> dict[str, float
     }
 
 
-def report(a: dict, b: dict, sizes: dict, load: tuple[float, float]) -> str:
+def report(a: dict, b: dict, sizes: dict, load: str) -> str:
     """The section body: one table of times and ratios, then agreement and conditions."""
 
     def us(seconds: float) -> str:
@@ -259,8 +259,8 @@ def report(a: dict, b: dict, sizes: dict, load: tuple[float, float]) -> str:
         f"formula (the docstring of `benchmarks/bench_stl.py` says where stlrom differs). "
         f"(a) has {a['violations']} violating traces out of {sizes['a']:,}. stlrom's formula "
         f"for (a), by `to_breach`: `{a['breach']}`.\n\n"
-        f"Targets: (a) <= 10 us per trace, (b) <= 5 ms. Load average (1 min): {load[0]:.1f} at "
-        f"the start, {load[1]:.1f} at the end (the machine is shared with other jobs)."
+        f"Targets: (a) <= 10 us per trace, (b) <= 5 ms. {load} (the machine is shared with "
+        "other jobs)."
     )
 
 
@@ -277,7 +277,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         repeats = 30
     a = case_batch(sizes["a"], sizes["peer"], repeats)
     b = case_long_window(sizes["b"], sizes["dt"], repeats)
-    body = report(a, b, sizes, (load_before, os.getloadavg()[0]))
+    body = report(a, b, sizes, load_note(load_before))
     print(body)
     if not args.quick:
         write_section("STL", body, COMMAND)

@@ -46,6 +46,12 @@ def median_time(fn: Callable[[], object], repeats: int = 5, number: int = 1) -> 
     return float(np.median(times))
 
 
+def load_note(before: float) -> str:
+    """ "Load average (1 min): ... at the start, ... at the end", ``before`` from
+    ``os.getloadavg()[0]`` at the start: wall times on a shared machine grow with the load."""
+    return f"Load average (1 min): {before:.1f} at the start, {os.getloadavg()[0]:.1f} at the end"
+
+
 def write_section(title: str, body: str, command: str) -> None:
     """Replace (or append) the ``## title`` section of BENCHMARKS.md with a dated body.
 

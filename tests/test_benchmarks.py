@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import cegil_gym  # noqa: F401  (registers the env)
-from benchmarks import bench_controller, bench_falsify
+from benchmarks import bench_controller, bench_falsify, bench_main_job
 from benchmarks.common import BENCHMARKS_MD
 from trainers.policies import act, make_policy, save_policy
 
@@ -51,6 +51,20 @@ def test_numpy_forward_matches_act() -> None:
     forward = bench_controller.numpy_forward(policy)
     np.testing.assert_allclose(forward(obs), act(policy, obs), atol=1e-5)
     np.testing.assert_allclose(forward(obs[0]), act(policy, obs[0]), atol=1e-5)
+
+
+def test_main_job_quick_mode_keeps_and_judges_the_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The trainer as a user runs it, tiny flags (~15 s), then trainers.evaluate on its policy."""
+    before = BENCHMARKS_MD.read_text()
+    bench_main_job.main(["--quick", "--output-dir", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert "| this machine, quick flags | 2 |" in out
+    assert "out of 80 starts; min robustness" in out  # 64 uniform starts and 16 corners
+    (run_dir,) = tmp_path.iterdir()
+    assert (run_dir / "policy.pt").exists() and (run_dir / "report.json").exists()
+    assert BENCHMARKS_MD.read_text() == before
 
 
 @pytest.mark.slow
