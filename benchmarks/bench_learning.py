@@ -24,6 +24,7 @@ from pathlib import Path
 from tempfile import mkdtemp
 
 from benchmarks.common import QUICK_TRAINER_FLAGS, write_section
+from cegil_gym.rollout import Policy
 from trainers import cegil_dagger
 from trainers.cegil_dagger import PROBLEMS, Config
 from trainers.evaluate import evaluate, evaluation_starts
@@ -56,18 +57,30 @@ def bc_eps(solves: int, config: Config) -> float:
     return eps
 
 
-def judge(directory: Path, samples: int) -> dict[str, float]:
-    """Violations, min robustness and sigma of the run's final policy."""
+def wall_time(directory: Path) -> float:
+    """A finished run's wall time: the sum of its iterations' (start-up and report excluded)."""
     rows = json.loads((directory / "report.json").read_text())["iterations"]
+    return sum(r["wall_time"] for r in rows)
+
+
+def judge_policy(policy: Policy, samples: int) -> dict[str, float]:
+    """Violations and min robustness of ``policy`` from ``samples`` seeded uniform starts in X0
+    plus its corners: the same starts for every learner."""
     problem = PROBLEMS["FlyingRobot-v0"]
-    result = evaluate(
-        load_policy(directory / "policy.pt"), problem, evaluation_starts(problem, samples, 7)
-    )
-    sigma = next((r["sigma"] for r in reversed(rows) if r.get("sigma") is not None), math.nan)
+    result = evaluate(policy, problem, evaluation_starts(problem, samples, 7))
     return {
         "violations": result.violations,
         "starts": len(result.starts),
         "min_rho": float(result.robustness.min()),
+    }
+
+
+def judge(directory: Path, samples: int) -> dict[str, float]:
+    """Violations, min robustness and sigma of the run's final policy."""
+    rows = json.loads((directory / "report.json").read_text())["iterations"]
+    sigma = next((r["sigma"] for r in reversed(rows) if r.get("sigma") is not None), math.nan)
+    return {
+        **judge_policy(load_policy(directory / "policy.pt"), samples),
         "sigma": sigma,
         "status": rows[-1]["status"],
         "iterations": len(rows),
@@ -85,9 +98,7 @@ def run(
     if cegil_run is None:
         cegil_dir, cegil_time = train(flags, output)
     else:
-        cegil_dir = cegil_run
-        rows = json.loads((cegil_run / "report.json").read_text())["iterations"]
-        cegil_time = sum(r["wall_time"] for r in rows)
+        cegil_dir, cegil_time = cegil_run, wall_time(cegil_run)
     budget = expert_solves(cegil_dir)
     config = Config(**json.loads((cegil_dir / "report.json").read_text())["config"])
     bc_dir, bc_time = train([*flags, "--k-max", "1", "--eps", f"{bc_eps(budget, config):.4f}"],

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from types import ModuleType
 
@@ -9,10 +10,18 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 import cegil_gym  # noqa: F401  (registers the env)
-from benchmarks import bench_controller, bench_falsify, bench_main_job
+from benchmarks import (
+    bench_controller,
+    bench_falsify,
+    bench_imitation,
+    bench_learning,
+    bench_main_job,
+)
 from benchmarks.common import BENCHMARKS_MD
+from trainers.cegil_dagger import Config
 from trainers.policies import act, make_policy, save_policy
 
 
@@ -76,3 +85,48 @@ def test_learning_benchmark_quick_mode(tmp_path: Path, capsys: pytest.CaptureFix
     out = capsys.readouterr().out
     for learner in ("| CEGIL |", "| behaviour cloning |", "| DAgger |"):
         assert learner in out
+
+
+def test_imitation_export_is_loaded_and_judged(tmp_path: Path) -> None:
+    """The judging half of bench_imitation on a policy exported in-process (no imitation)."""
+    env = gym.make("FlyingRobot-v0")
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        policy = make_policy("ppo", env.observation_space, env.action_space,
+                             net_arch={"pi": [16], "vf": []}, activation_fn=nn.ReLU)  # fmt: skip
+    with torch.no_grad():
+        policy.action_net.bias.copy_(torch.tensor([1.5, 0.0]))  # a1's mean leaves the box
+    bench_imitation.export(policy, tmp_path / "export", {"rounds": 2, "expert_solves": 152,
+                                                         "wall_time": 1.5})  # fmt: skip
+    loaded, info = bench_imitation.load(tmp_path / "export")
+    obs = np.random.default_rng(0).uniform(-3, 3, (64, 8))
+    expected, _ = policy.predict(obs, deterministic=True)
+    actions, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(actions, expected)
+    assert (actions[:, 0] == 1.0).all() and (np.abs(actions[:, 1]) < 1.0).all()
+    assert info["net_arch"] == {"pi": [16], "vf": []} and info["rounds"] == 2
+
+    row = bench_imitation.judge_export(loaded, info, 20, tmp_path, Config(eps=1.2, n_jobs=1))
+    assert row["starts"] == 20 + 16 and 0 <= row["violations"] <= row["starts"]
+    assert np.isfinite(row["min_rho"]) and np.isfinite(row["sigma"])
+    assert (tmp_path / "expert_traces.npz").exists()  # sigma's reference, cached for reuse
+    assert "| imitation DAgger | 152 | 2 | - |" in bench_learning.table([("imitation DAgger", row)])
+
+
+IMITATION_PYTHON = os.environ.get("IMITATION_PYTHON")
+"""The interpreter of a venv with imitation and cegil-gym (see benchmarks/bench_imitation.py)."""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    IMITATION_PYTHON is None or not Path(IMITATION_PYTHON).exists(),
+    reason="set IMITATION_PYTHON to the interpreter of an imitation venv",
+)
+def test_imitation_benchmark_quick_mode(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Both halves (~30 s): imitation's DAgger trains in its venv, the export is judged here."""
+    before = BENCHMARKS_MD.read_text()
+    bench_imitation.main(
+        ["--quick", "--imitation-python", str(IMITATION_PYTHON), "--output", str(tmp_path)]
+    )
+    assert " DAgger | 152 | 2 | - |" in capsys.readouterr().out
+    assert BENCHMARKS_MD.read_text() == before
