@@ -238,6 +238,7 @@ def judge_export(
         "iterations": info["rounds"],
         "solves": info["expert_solves"],
         "wall": info["wall_time"],
+        "setting": "imitation's defaults",
     }
 
 
@@ -260,9 +261,8 @@ def run(
     else:
         reference = cegil_run
         config = Config(**json.loads((cegil_run / "report.json").read_text())["config"])
-        rows.append(("CEGIL", {**bench_learning.judge(cegil_run, samples),
-                               "solves": bench_learning.expert_solves(cegil_run),
-                               "wall": bench_learning.wall_time(cegil_run)}))  # fmt: skip
+        wall = bench_learning.wall_time(cegil_run)
+        rows.append(("CEGIL", bench_learning.row(cegil_run, samples, wall, "defaults")))
     policy, info = load(folder)
     row = judge_export(policy, info, samples, reference, config)
     rows.append((f"imitation {info['imitation']} DAgger", row))

@@ -18,12 +18,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from tempfile import mkdtemp
 
-from benchmarks.common import QUICK_TRAINER_FLAGS, write_section
+from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, write_section
 from cegil_gym.rollout import Policy
 from trainers import cegil_dagger
 from trainers.cegil_dagger import PROBLEMS, Config
@@ -101,8 +102,8 @@ def run(
         cegil_dir, cegil_time = cegil_run, wall_time(cegil_run)
     budget = expert_solves(cegil_dir)
     config = Config(**json.loads((cegil_dir / "report.json").read_text())["config"])
-    bc_dir, bc_time = train([*flags, "--k-max", "1", "--eps", f"{bc_eps(budget, config):.4f}"],
-                            output)  # fmt: skip
+    bc = bc_eps(budget, config)
+    bc_dir, bc_time = train([*flags, "--k-max", "1", "--eps", f"{bc:.4f}"], output)
     first = len(get_init_samples(PROBLEMS[config.env_id].x0, config.eps)) * STEPS
     rollouts = config.neigh_budget
     k_max = 1 + max(1, math.ceil((budget - first) / (rollouts * STEPS)))
@@ -112,25 +113,32 @@ def run(
         output,
     )  # fmt: skip
     rows = []
-    for name, directory, wall in (
-        ("CEGIL", cegil_dir, cegil_time),
-        ("behaviour cloning", bc_dir, bc_time),
-        ("DAgger", dagger_dir, dagger_time),
-    ):
-        rows.append((name, {**judge(directory, samples), "solves": expert_solves(directory),
-                            "wall": wall}))  # fmt: skip
+    for name, setting, directory, wall in (
+        ("CEGIL", "defaults", cegil_dir, cegil_time),
+        ("behaviour cloning", f"eps {bc:.3f}, one iteration", bc_dir, bc_time),
+        ("DAgger", f"{rollouts} learner rollouts / iteration, beta = "
+                   f"{config.dagger_beta}^(k-1)", dagger_dir, dagger_time),
+    ):  # fmt: skip
+        rows.append((name, row(directory, samples, wall, setting)))
     return rows
+
+
+def row(directory: Path, samples: int, wall: float, setting: str) -> dict:
+    """A finished run's row of :func:`table`: its judgement, expert solves, wall time and
+    how the learner was set up."""
+    return {**judge(directory, samples), "solves": expert_solves(directory), "wall": wall,
+            "setting": setting}  # fmt: skip
 
 
 def table(rows: list[tuple[str, dict]]) -> str:
     lines = [
-        "| learner | expert solves | iterations | final status | violations | min rho | sigma "
-        "| wall s |",
-        "|---|---:|---:|---|---:|---:|---:|---:|",
+        "| learner | setting | expert solves | iterations | final status | violations | min rho "
+        "| sigma | wall s |",
+        "|---|---|---:|---:|---|---:|---:|---:|---:|",
     ]
     for name, r in rows:
         lines.append(
-            f"| {name} | {r['solves']:,} | {r['iterations']} | {r['status']} | "
+            f"| {name} | {r['setting']} | {r['solves']:,} | {r['iterations']} | {r['status']} | "
             f"{r['violations']} / {r['starts']:,} | {r['min_rho']:+.3f} | {r['sigma']:.3f} | "
             f"{r['wall']:.0f} |"
         )
@@ -145,15 +153,20 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     args.output.mkdir(parents=True, exist_ok=True)
     flags = QUICK_TRAINER_FLAGS if args.quick else []
+    load_before = os.getloadavg()[0]
     rows = run(flags, 200 if args.quick else 10_000, args.output, args.cegil_run)
     print(table(rows))
     if not args.quick:
         write_section(
             "Learning",
-            "CEGIL on its defaults; behaviour cloning and DAgger given the same number of "
-            "expert solves (within one iteration's worth). Violations of Phi(p_bar) out of "
-            "10,000 uniform starts in X0 plus its 16 corners; sigma against the expert on the "
-            "run's judging starts.\n\n" + table(rows),
+            "CEGIL on its defaults; behaviour cloning and DAgger given at least the same "
+            "number of expert solves (behaviour cloning's epsilon-net shrinks in 5% steps "
+            "until it costs CEGIL's solves; DAgger labels learner rollouts, without the grid "
+            "filter, with the same warm-started network, and stops at CEGIL's solves). "
+            "Violations of Phi(p_bar) out of 10,000 uniform starts in X0 plus its 16 corners; "
+            "sigma against the expert on the run's judging starts; wall: the runs' iterations. "
+            f"{load_note(load_before)}. The imitation library's DAgger: the next section."
+            "\n\n" + table(rows),
             "python -m benchmarks.bench_learning"
             + ("" if args.cegil_run is None else f" --cegil-run {args.cegil_run}"),
         )

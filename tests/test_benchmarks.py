@@ -110,7 +110,8 @@ def test_imitation_export_is_loaded_and_judged(tmp_path: Path) -> None:
     assert row["starts"] == 20 + 16 and 0 <= row["violations"] <= row["starts"]
     assert np.isfinite(row["min_rho"]) and np.isfinite(row["sigma"])
     assert (tmp_path / "expert_traces.npz").exists()  # sigma's reference, cached for reuse
-    assert "| imitation DAgger | 152 | 2 | - |" in bench_learning.table([("imitation DAgger", row)])
+    text = bench_learning.table([("imitation DAgger", row)])
+    assert "| imitation DAgger | imitation's defaults | 152 | 2 | - |" in text
 
 
 IMITATION_PYTHON = os.environ.get("IMITATION_PYTHON")
