@@ -210,6 +210,24 @@ def table(results: dict[str, Trials], trials: int) -> str:
     return "\n".join(lines)
 
 
+def many_trials(policy: Policy, budget: int, trials: int) -> str:
+    """Our tools' mean simulations to the first counter-example over ``trials`` trials, a
+    failed trial counted as ``budget``: ten trials leave the mean ~30% uncertain on a 1% loop,
+    and ours are cheap enough to run many more (psy-taliro's are not)."""
+    means = []
+    for name, tool in tools().items():
+        if name.startswith("ours"):
+            first = run_trials(tool, policy, budget, trials).first
+            means.append(
+                f"{name.removeprefix('ours, ')} {np.where(first > 0, first, budget).mean():.1f}"
+            )
+    return (
+        f"Over {trials} trials (seeds 0-{trials - 1}), ours, failures counted as {budget}: "
+        + ", ".join(means)
+        + "."
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="tiny sizes, no BENCHMARKS.md")
@@ -227,7 +245,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         policy = load_policy(path)
         view = landscape(policy, share_n)
         results = {name: run_trials(tool, policy, budget, trials) for name, tool in tools().items()}
-        body = table(results, trials)
+        body = table(results, trials) + "\n\n" + many_trials(policy, budget, 10 * trials)
         print(f"{path}: {100 * view.share:.1f}% of {share_n} uniform starts violate, "
               f"lift {view.lift:.1f}\n{body}")  # fmt: skip
         met += _mean_ratio(results, GOAL_TOOL) <= 0.3
