@@ -11,6 +11,8 @@ the trials that falsified. psy-taliro's ``DualAnnealing`` and ``UniformRandom`` 
 simulator through a cost function whose value is our robustness, searching the 4 free
 dimensions of X0; they simulate one start per call, ours in batches, so only the simulation
 counts compare like with like. Goal: ours needs <= 0.3x the simulations of uniform random.
+Beside each table: the loop's violating share and *lift* (:class:`Landscape`), which says how
+far robustness can lead a search there, and our tools' means over 100 trials.
 """
 
 from __future__ import annotations
