@@ -47,9 +47,9 @@ FREE = np.flatnonzero(~X0.fixed)
 FREE_NAMES = ("theta", "x1dot", "x2dot", "thetadot")
 SPEC = flying_robot_requirement()
 BASELINE = "ours, random (uniform)"
+"""The tool every ratio is taken to."""
 GOAL_TOOL = "ours, global-nelder-mead"
 """The tool the goal (<= 0.3x the mean simulations of uniform random) is set for."""
-"""The tool every ratio is taken to."""
 # A tool maps (policy, budget, seed) to the rho of each simulation, in the order it ran them.
 Tool = Callable[[Policy, int, int], np.ndarray]
 
@@ -69,6 +69,10 @@ class Trials:
     @property
     def falsified(self) -> np.ndarray:
         return self.first[self.first > 0]
+
+    def head(self, n: int) -> Trials:
+        """The first ``n`` trials (seeds 0 to n - 1)."""
+        return Trials(self.first[:n], self.wall_s[:n])
 
 
 def build_early_learner() -> None:
@@ -212,21 +216,17 @@ def table(results: dict[str, Trials], trials: int) -> str:
     return "\n".join(lines)
 
 
-def many_trials(policy: Policy, budget: int, trials: int) -> str:
-    """Our tools' mean simulations to the first counter-example over ``trials`` trials, a
-    failed trial counted as ``budget``: ten trials leave the mean ~30% uncertain on a 1% loop,
-    and ours are cheap enough to run many more (psy-taliro's are not)."""
-    means = []
-    for name, tool in tools().items():
-        if name.startswith("ours"):
-            first = run_trials(tool, policy, budget, trials).first
-            means.append(
-                f"{name.removeprefix('ours, ')} {np.where(first > 0, first, budget).mean():.1f}"
-            )
+def many_trials(results: dict[str, Trials], budget: int) -> str:
+    """Mean simulations to the first counter-example over each tool's trials, a failed trial
+    counted as ``budget``: ten trials leave the mean ~30% uncertain on a 1% loop, and ours are
+    cheap enough to run many more (psy-taliro's are not)."""
+    trials = len(next(iter(results.values())).first)
+    means = ", ".join(
+        f"{name.removeprefix('ours, ')} {np.where(r.first > 0, r.first, budget).mean():.1f}"
+        for name, r in results.items()
+    )
     return (
-        f"Over {trials} trials (seeds 0-{trials - 1}), ours, failures counted as {budget}: "
-        + ", ".join(means)
-        + "."
+        f"Over {trials} trials (seeds 0-{trials - 1}), ours, failures counted as {budget}: {means}."
     )
 
 
@@ -246,8 +246,14 @@ def main(argv: Sequence[str] | None = None) -> None:
             build_early_learner()
         policy = load_policy(path)
         view = landscape(policy, share_n)
-        results = {name: run_trials(tool, policy, budget, trials) for name, tool in tools().items()}
-        body = table(results, trials) + "\n\n" + many_trials(policy, budget, 10 * trials)
+        # Ours are cheap: 10x the trials, seeds 0-9 among them, so the table takes those.
+        many = {
+            name: run_trials(tool, policy, budget, (10 if name.startswith("ours") else 1) * trials)
+            for name, tool in tools().items()
+        }
+        results = {name: r.head(trials) for name, r in many.items()}
+        wide = {name: r for name, r in many.items() if len(r.first) > trials}
+        body = table(results, trials) + "\n\n" + many_trials(wide, budget)
         print(f"{path}: {100 * view.share:.1f}% of {share_n} uniform starts violate, "
               f"lift {view.lift:.1f}\n{body}")  # fmt: skip
         met += _mean_ratio(results, GOAL_TOOL) <= 0.3
