@@ -40,7 +40,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         started = time.perf_counter()
         code = subprocess.run(command, check=False).returncode
         wall = time.perf_counter() - started
-        (run_dir,) = set(output.glob("*")) - before
+        new = set(output.glob("*")) - before
+        if len(new) != 1:
+            raise RuntimeError(
+                f"the trainer exited {code} and left {len(new)} new run directories in "
+                f"{output}, not one: {' '.join(command)}"
+            )
+        (run_dir,) = new
         rows = json.loads((run_dir / "report.json").read_text())["iterations"]
         check = subprocess.run(
             [sys.executable, "-m", "trainers.evaluate", str(run_dir),
