@@ -154,8 +154,9 @@ def _global_nelder_mead(f: _Objective, rng: np.random.Generator, batch_size: int
 LOCAL_RUNS = 8
 """Nelder-Mead runs advanced together, one batched simulation per step. One run at a time
 simulates a single closed loop per call: on a frozen learner with 1% of X0 violating, the
-trainer's 2,000 simulations took 40-45 s that way against 7-9 s in lockstep, which found as
-many counter-examples (1,000-1,400) in as many or more cells of side 0.1 (49-105 vs 76-118)."""
+trainer's 2,000 simulations took 40-45 s that way against 8-9 s in lockstep, which found as
+many counter-examples (1,090-1,393 vs 1,006-1,196) in as many or more cells of side 0.1
+(49-105 vs 76-117), two seeds each."""
 
 # A Nelder-Mead run as a coroutine: it yields the next point to simulate and is sent its rho.
 _Run = Generator[np.ndarray, float, None]
