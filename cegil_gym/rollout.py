@@ -13,6 +13,7 @@ Two paths produce the same :class:`Trajectory` objects:
 from __future__ import annotations
 
 import dataclasses
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -28,6 +29,8 @@ from cegil_gym.stl.mining import trace_signals
 
 DT = TS / N_SUBSTEPS
 """Sample period of the substep trace that the STL requirement is evaluated on."""
+WORKER_RETRIES = 2
+"""How often the chunks of a dead worker process are run again before the rollout fails."""
 
 
 class Policy(Protocol):
@@ -235,20 +238,45 @@ def _parallel(
     progress: bool,
     catch: tuple[type[Exception], ...],
 ) -> list[Trajectory]:
+    """The unbatched path on joblib's worker processes, chunk by chunk, in order.
+
+    A worker process that dies (killed, out of memory) breaks joblib's pool; the chunks not
+    yet returned are run again on a fresh pool, up to ``WORKER_RETRIES`` times. Each trace
+    depends only on its start and previous action, so a re-run chunk gives the same traces.
+    """
     from joblib import Parallel, delayed
+    from joblib.externals.loky.process_executor import BrokenProcessPool
 
     chunks = np.array_split(np.arange(len(states)), min(len(states), 4 * max(n_jobs, 1)))
-    jobs = (
-        delayed(_episodes_single)(policy, states[c], prevs[c], steps, env_kwargs, False, catch)
-        for c in chunks
-    )
-    runner = Parallel(n_jobs=n_jobs, return_as="generator")
-    results = runner(jobs)
+    bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        results = tqdm(results, total=len(chunks), desc="nominal traces", unit="chunk")
-    return [t for chunk in results for t in chunk]
+        bar = tqdm(total=len(chunks), desc="nominal traces", unit="chunk")
+    done: list[list[Trajectory]] = []
+    for attempt in range(WORKER_RETRIES + 1):
+        jobs = (
+            delayed(_episodes_single)(policy, states[c], prevs[c], steps, env_kwargs, False, catch)
+            for c in chunks[len(done) :]
+        )
+        try:
+            for result in Parallel(n_jobs=n_jobs, return_as="generator")(jobs):
+                done.append(result)
+                if bar is not None:
+                    bar.update()
+            break
+        except BrokenProcessPool as e:
+            if attempt == WORKER_RETRIES:
+                raise
+            print(
+                f"a worker process died ({type(e).__name__}); running the "
+                f"{len(chunks) - len(done)} unfinished chunks again",
+                file=sys.stderr,
+                flush=True,
+            )
+    if bar is not None:
+        bar.close()
+    return [t for chunk in done for t in chunk]
 
 
 def with_robustness(

@@ -140,8 +140,10 @@ def test_summary_lines_and_evaluation(tiny_run, capsys):
     rows = json.loads((directory / "report.json").read_text())["iterations"]
     code = evaluate_main([str(directory), "--samples", "40"])
     out = capsys.readouterr().out
-    assert "violations of Phi(p_bar) out of 56 starts" in out  # 40 uniform + 16 corners
-    assert code == (0 if out.startswith("0 violations") else 1)
+    assert "of 40 uniform starts of X0 violate Phi(p_bar)" in out
+    assert "corners of X0: " in out and " of 16 violate" in out
+    clean = out.startswith("certificate: 0 of") and "corners of X0: 0 of" in out
+    assert code == (0 if clean else 1)
     assert rows[-1]["coverage_x0"] > 0 and rows[-1]["visited_cells"] > 0
 
 

@@ -4,9 +4,15 @@ Read it beside the paper (Section IV):
 
 * Algorithm 1 is :func:`cegil`: ``getNewData`` then ``Train`` until no new data or k > k_max;
 * Algorithm 2 is :func:`get_new_data`: epsilon-net traces of the expert first (``simNominal``
-  then ``gridFilter``), afterwards ``falsify`` the current network;
+  then ``gridFilter``), afterwards ``falsify`` the current network, and when that finds
+  nothing, ``validation`` i.i.d. uniform starts of X0 (beyond the paper: their violations are
+  counter-examples too; ``trainers.certificate``);
 * Algorithm 3 is :func:`fix_and_merge`: ``gridFilter`` the counter-example traces minus
   ``Cover(D)``, ``selectNeigh``, ``simNominal`` from those states, ``gridFilter(D ∪ Fixed)``.
+
+At k_max the last network is falsified and validated too (:func:`check_last_network`). The
+final network gets a certificate: the Clopper-Pearson bound on its violation probability from
+fresh held-out uniform starts, in ``report.json`` and the last line.
 
 ``--algorithm dagger`` runs classic DAgger on the same machinery for comparison
 (:func:`dagger`). Each iteration is checkpointed atomically in the run directory and a run
@@ -44,16 +50,25 @@ from cegil_gym.experts import ExpertFailure, FlyingRobotMPC
 from cegil_gym.rollout import Trajectory, rollout
 from cegil_gym.specs import PSTLSpec, flying_robot_requirement
 from cegil_gym.stl.mining import similarity_from_fronts
+from trainers.certificate import Certificate, Judgement, certify, validate
 from trainers.falsify import METHODS, FalsificationResult, falsify
 from trainers.grid import Box, Dataset, StateGrid, atomic_write, coverage, get_init_samples
 from trainers.policies import fit_policy, load_policy, make_policy, save_policy
-from trainers.report import ExpertReference, expert_reference, learner_front, report
+from trainers.report import (
+    CERTIFICATE_RHO,
+    ExpertReference,
+    expert_reference,
+    learner_front,
+    report,
+)
 
 NEW_DATA = "New data available for training."
 NO_COUNTER_EXAMPLE = "No counter-example found."
 NO_NEW_DATA = "Counter-examples do not add new data."
 EXIT_CODES = {NO_COUNTER_EXAMPLE: 0, NO_NEW_DATA: 3, NEW_DATA: 4}
 EXIT_INTERRUPTED = 130
+VALIDATION_STREAM = 1
+"""Third word of the validation starts' seed, (seed, k, VALIDATION_STREAM)."""
 
 
 @dataclass
@@ -76,6 +91,20 @@ class Config:
     budget: int = field(default=2000, metadata={"help": "falsification budget, simulations"})
     method: str = field(
         default="global-nelder-mead", metadata={"help": f"falsifier: {', '.join(METHODS)}"}
+    )
+    validation: int = field(
+        default=100_000,
+        metadata={
+            "help": "i.i.d. uniform starts of X0 that must be clean too before 'No "
+            "counter-example found.'; violating ones are counter-examples (0: the paper's loop)"
+        },
+    )
+    certificate: int = field(
+        default=100_000,
+        metadata={"help": "held-out uniform starts of the final certificate (0: none)"},
+    )
+    confidence: float = field(
+        default=0.95, metadata={"help": "confidence 1 - delta of the certificate's bound"}
     )
     neigh_budget: int = field(
         default=128, metadata={"help": "selectNeigh: most new nominal traces per iteration"}
@@ -116,6 +145,11 @@ class Config:
         for name in ("eps", "state_eps", "fine_eps", "lr"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("validation", "certificate"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.confidence < 1:
+            raise ValueError(f"confidence must lie in (0, 1), got {self.confidence}")
         for name in (
             "k_max",
             "budget",
@@ -169,14 +203,22 @@ class IterationReport:
     wall_time: float
     sigma: float | None = None
     front: dict[str, Any] | None = None
+    validation_samples: int = 0
+    validation_violations: int | None = None
 
     def summary(self) -> str:
         rmse = "-" if self.train_rmse is None else f"{self.train_rmse:.4f}/{self.val_rmse:.4f}"
         rho = "-" if self.min_robustness is None else f"{self.min_robustness:+.3f}"
         sigma = "-" if self.sigma is None else f"{self.sigma:.3f}"
+        validated = (
+            "-"
+            if self.validation_violations is None
+            else f"{self.validation_violations} of {self.validation_samples:,} violate"
+        )
         return (
             f"iter {self.iteration} | data {self.dataset_size} | rmse train/val {rmse} | "
             f"sims {self.simulations} | cex {self.counter_examples} | min rho {rho} | "
+            f"validation {validated} | "
             f"coverage {100 * self.coverage_x0:.1f}% of X0, {self.visited_cells} cells | "
             f"sigma {sigma} | {self.status}"
         )
@@ -205,7 +247,9 @@ class Run:
         self._expert_solves = 0
         self._expert_failures = 0
         self._falsified: FalsificationResult | None = None
+        self._validated: Judgement | None = None
         self._reference: ExpertReference | None = None
+        self.certificate: Certificate | None = None
 
     # -- the paper's helper functions -------------------------------------------------
 
@@ -229,6 +273,10 @@ class Run:
         )
         self._expert_solves += sum(t.steps for t in traces)
         self._expert_failures += sum(t.failure is not None for t in traces)
+        for start, trace in zip(states, traces, strict=True):
+            if trace.failure is not None and trace.steps == 0:
+                x0 = np.array2string(np.asarray(start), precision=4)
+                print(f"the expert gave no action from x0 = {x0}: {trace.failure}", file=sys.stderr)
         self._visit(traces)
         return traces
 
@@ -265,6 +313,46 @@ class Run:
         self._falsified = result
         self.starts = np.concatenate([self.starts, result.starts])
         return result.counter_examples
+
+    def validate(self) -> list[Trajectory]:
+        """Counter-examples among ``validation`` i.i.d. uniform starts of X0, worst first.
+
+        Drawn from a stream of their own, (seed, k, VALIDATION_STREAM), so that they are
+        neither the falsifier's nor the certificate's starts.
+        """
+        rng = np.random.default_rng((self.config.seed, self.iteration, VALIDATION_STREAM))
+        self._validated = validate(
+            self.policy,
+            self.problem.x0,
+            self.problem.spec,
+            self.config.validation,
+            rng,
+            env_kwargs={"dynamics": self.config.dynamics},
+        )
+        return self._validated.counter_examples
+
+    def counter_examples(self) -> list[Trajectory]:
+        """``falsify(N)``, then, if it finds nothing, the validation's uniform starts."""
+        cex = self.falsify()
+        if not cex and self.config.validation:
+            cex = self.validate()
+        return cex
+
+    def certify(self) -> Certificate:
+        """The final policy's certificate on the held-out starts; its rho kept for the report."""
+        certificate, judgement = certify(
+            self.policy,
+            self.problem.x0,
+            self.problem.spec,
+            self.config.certificate,
+            confidence=self.config.confidence,
+            env_kwargs={"dynamics": self.config.dynamics},
+        )
+        with atomic_write(self.dir / CERTIFICATE_RHO) as fh:
+            np.savez(fh, robustness=judgement.robustness)
+        self.certificate = certificate
+        self.save()
+        return certificate
 
     def train(self, data: Dataset) -> BasePolicy:
         """``Train(D)``: fit the network to D by RMSE (validation split, early stopping).
@@ -304,6 +392,7 @@ class Run:
             {
                 "config": dataclasses.asdict(self.config),
                 "iterations": [dataclasses.asdict(r) for r in self.history],
+                "certificate": self.certificate.to_dict() if self.certificate else None,
             },
         )
         with atomic_write(self.dir / "state.npz") as fh:
@@ -331,6 +420,8 @@ class Run:
             run.policy = load_policy(directory / "policy.pt")
         with np.load(directory / "state.npz") as state:
             run.starts, run.visited = state["starts"], state["visited"]
+        if report.get("certificate"):
+            run.certificate = Certificate(**report["certificate"])
         return run
 
     def judge(self) -> tuple[float, dict[str, Any]]:
@@ -357,7 +448,7 @@ class Run:
     def record(self, status: str, started: float, trained: bool) -> IterationReport:
         """Append this iteration's figures to the report, the logger and stdout."""
         sigma, front = self.judge() if trained else (None, None)
-        falsified = self._falsified
+        falsified, validated = self._falsified, self._validated
         report = IterationReport(
             iteration=self.iteration,
             status=status,
@@ -374,11 +465,15 @@ class Run:
             wall_time=time.perf_counter() - started,
             sigma=sigma,
             front=front,
+            validation_samples=len(validated.starts) if validated else 0,
+            validation_violations=validated.violations if validated else None,
         )
         self.history.append(report)
+        self.certificate = None  # it was for the previous network
         self._log(report)
         print(report.summary(), flush=True)
-        self._expert_solves, self._expert_failures, self._falsified = 0, 0, None
+        self._expert_solves, self._expert_failures = 0, 0
+        self._falsified, self._validated = None, None
         return report
 
 
@@ -392,7 +487,7 @@ def get_new_data(run: Run) -> tuple[Dataset, str]:
         run.starts = np.concatenate([run.starts, init_samples])
         init_traces = run.sim_nominal(init_samples)
         return run.grid_filter(run.to_dataset(init_traces)), NEW_DATA
-    cex_traces = run.falsify()  # search for counter-examples
+    cex_traces = run.counter_examples()  # search for counter-examples (then validate)
     if cex_traces:
         return fix_and_merge(run, run.dataset, cex_traces)
     return run.dataset, NO_COUNTER_EXAMPLE  # success
@@ -455,7 +550,32 @@ def cegil(run: Run) -> str:
             run.policy = run.train(run.dataset)  # N_k <- Train(D_k)
         run.record(status, started, trained=changed)
         run.save()
+    if status == NEW_DATA and run.config.validation:
+        status = check_last_network(run)
     return status  # the loop ends when D_k = D_{k-1}, i.e. the status is no longer NEW_DATA
+
+
+def check_last_network(run: Run) -> str:
+    """At k_max, falsify and validate N_{k_max}, which the loop trained but never checked.
+
+    If both find nothing, iteration k_max + 1 is recorded as the loop would have recorded it,
+    "No counter-example found."; otherwise nothing is recorded (no expert time is spent on
+    data that no network would be trained on) and the status stays "New data available",
+    so that ``--resume DIR --k-max K`` goes on from iteration k_max + 1 as usual.
+    """
+    run.iteration += 1
+    started = time.perf_counter()
+    cex = run.counter_examples()
+    if not cex:
+        run.record(NO_COUNTER_EXAMPLE, started, trained=False)
+        run.save()
+        return NO_COUNTER_EXAMPLE
+    found = run._validated.violations if run._validated else len(cex)
+    source = "validation starts" if run._validated else "falsification"
+    print(f"k_max reached; the last network still fails: {found} counter-examples ({source})")
+    run.iteration -= 1
+    run._falsified, run._validated = None, None
+    return NEW_DATA
 
 
 class _Mixture:
@@ -522,7 +642,7 @@ def dagger(run: Run) -> str:
             run._visit(traces)
             run.dataset = Dataset.concat(run.dataset, label_with_expert(run, traces))
         run.policy = run.train(run.dataset)
-        status = NEW_DATA if run.falsify() else NO_COUNTER_EXAMPLE
+        status = NEW_DATA if run.counter_examples() else NO_COUNTER_EXAMPLE
         run.record(status, started, trained=True)
         run.save()
     return status
@@ -606,6 +726,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     started = time.perf_counter()
     try:
         status = (cegil if run.config.algorithm == "cegil" else dagger)(run)
+        certificate = run.certificate
+        if certificate is None and run.config.certificate and run.policy is not None:
+            certificate = run.certify()
     except KeyboardInterrupt:
         print(
             f"\ninterrupted; the last finished iteration is saved: --resume {run.dir}",
@@ -619,6 +742,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{run.dir / 'policy.pt'}; report: {run.dir / 'report.md'})",
         flush=True,
     )
+    if certificate is not None:
+        print(f"certificate: {certificate.summary()}", flush=True)
     return EXIT_CODES[status]
 
 

@@ -8,7 +8,8 @@ Writes into RUN_DIR, headless (matplotlib's Agg canvas, no pyplot):
 * ``trajectories.png``: expert and final learner from the same starts, x1-x2 paths and y(t)
   with the thresholds s_st and s_ov of p_bar;
 * ``rmse.png``: training and validation RMSE per iteration;
-* ``robustness.png``: the learner's rho(Phi(p_bar)) over uniform random starts in X0;
+* ``robustness.png``: the learner's rho(Phi(p_bar)) over the certificate's held-out uniform
+  starts of X0 (``trainers.certificate``);
 * ``report.md``: one page linking them, with sigma and the other key numbers.
 
 The judging starts are the run's epsilon-net of X0 (its first nominal starts), a seeded subset
@@ -35,6 +36,7 @@ import torch
 from cegil_gym.rollout import DT, Policy, rollout
 from cegil_gym.specs import PSTLSpec
 from cegil_gym.stl.mining import ParetoFront, check_monotone, mine_front, similarity_from_fronts
+from trainers.certificate import Certificate, certify
 from trainers.grid import Box, atomic_write, get_init_samples
 from trainers.policies import load_policy
 
@@ -44,6 +46,8 @@ if TYPE_CHECKING:
     from trainers.cegil_dagger import Config, Problem
 
 EXPERT_TRACES = "expert_traces.npz"
+CERTIFICATE_RHO = "certificate.npz"
+"""The final policy's rho from each held-out start, beside report.json's certificate."""
 SLICE_PARAMETER = "s_ov"
 """Fig. 2 holds this parameter at its p_bar value ..."""
 SLICE_AXES = ("tau_tr", "s_st")
@@ -297,21 +301,18 @@ def report(
     directory: Path,
     *,
     max_starts: int = 32,
-    samples: int = 1000,
-    seed: int = 12345,
+    samples: int = 10_000,
     n_jobs: int = 2,
 ) -> dict[str, str]:
     """Judge the run in ``directory``, write its pictures and ``report.md``; the key numbers.
 
     :param directory: a finished run directory (``report.json``, ``policy.pt``).
     :param max_starts: most judging starts (expert traces, cached).
-    :param samples: uniform random starts in X0 for the robustness histogram.
-    :param seed: seed of those starts.
+    :param samples: held-out uniform starts of the certificate, when the run has none.
     :param n_jobs: worker processes for the expert.
     """
     # Imported here: trainers.cegil_dagger may import this module for per-iteration judging.
     from trainers.cegil_dagger import PROBLEMS, Config
-    from trainers.evaluate import evaluate, evaluation_starts
 
     run = json.loads((directory / "report.json").read_text())
     config = Config(**run["config"])
@@ -327,9 +328,7 @@ def report(
         for r in run["iterations"]
         if r.get("front") is not None
     ]
-    evaluation = evaluate(
-        policy, problem, evaluation_starts(problem, samples, seed), config.dynamics
-    )
+    certificate, robustness = run_certificate(directory, run, policy, problem, config, samples)
 
     sigma_slice = plot_fronts(
         directory / PICTURES["fronts"],
@@ -343,7 +342,7 @@ def report(
         directory / PICTURES["trajectories"], problem.spec, reference.traces, learner_traces
     )
     plot_rmse(directory / PICTURES["rmse"], run["iterations"])
-    plot_robustness(directory / PICTURES["robustness"], evaluation.robustness)
+    plot_robustness(directory / PICTURES["robustness"], robustness)
 
     last = run["iterations"][-1]
     trained = next(r for r in reversed(run["iterations"]) if r["train_rmse"] is not None)
@@ -354,9 +353,14 @@ def report(
         "vol False(C) / vol False(N)": f"{reference.front.false_volume:.2f} / "
         f"{front.false_volume:.2f}",
         "judging starts (epsilon-net)": f"{len(reference.starts)} (eps = {config.eps})",
-        "violations of Phi(p_bar)": f"{evaluation.violations} of {len(evaluation.starts)} "
-        "starts (uniform in X0 and its corners)",
-        "min robustness": f"{evaluation.robustness.min():+.4f}",
+        "violations of Phi(p_bar)": f"{certificate.violations} of {certificate.samples:,} "
+        f"held-out i.i.d. uniform starts of X0 (seed {certificate.seed}, the starts of "
+        "`python -m trainers.evaluate`)",
+        "certificate": f"P(violation) <= {certificate.upper_bound:.2e} at "
+        f"{100 * certificate.confidence:g}% confidence (Clopper-Pearson): the probability that "
+        "a start drawn uniformly from X0 violates Phi(p_bar), not a guarantee for every start",
+        "robustness min / 1% / median": f"{certificate.rho_min:+.4f} / "
+        f"{certificate.rho_q01:+.4f} / {certificate.rho_median:+.4f}",
         "dataset": f"{last['dataset_size']} samples",
         "RMSE train / val (last training)": " / ".join(
             f"{trained[k]:.4f}" for k in ("train_rmse", "val_rmse")
@@ -364,6 +368,30 @@ def report(
     }
     write_page(directory / "report.md", f"Run {directory.name}", numbers)
     return numbers
+
+
+def run_certificate(
+    directory: Path,
+    run: dict[str, Any],
+    policy: Policy,
+    problem: Problem,
+    config: Config,
+    samples: int,
+) -> tuple[Certificate, np.ndarray]:
+    """The run's certificate and rho per held-out start; computed here if the run has none."""
+    path = Path(directory) / CERTIFICATE_RHO
+    if run.get("certificate") and path.exists():
+        with np.load(path) as saved:
+            return Certificate(**run["certificate"]), saved["robustness"]
+    certificate, judgement = certify(
+        policy,
+        problem.x0,
+        problem.spec,
+        samples,
+        confidence=config.confidence,
+        env_kwargs={"dynamics": config.dynamics},
+    )
+    return certificate, judgement.robustness
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -374,8 +402,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("run_dir", type=Path, help="a finished run of trainers.cegil_dagger")
     parser.add_argument("--max-starts", type=int, default=32, help="most judging starts")
-    parser.add_argument("--samples", type=int, default=1000, help="uniform starts in X0")
-    parser.add_argument("--seed", type=int, default=12345, help="seed of those starts")
+    parser.add_argument(
+        "--samples", type=int, default=10_000, help="certificate starts, if the run has none"
+    )
     parser.add_argument("--n-jobs", type=int, default=2, help="worker processes, expert")
     args = parser.parse_args(argv)
     if not (args.run_dir / "report.json").exists() or not (args.run_dir / "policy.pt").exists():
@@ -388,7 +417,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.run_dir,
         max_starts=args.max_starts,
         samples=args.samples,
-        seed=args.seed,
         n_jobs=args.n_jobs,
     )
     for key, value in numbers.items():

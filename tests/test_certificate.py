@@ -1,0 +1,211 @@
+"""Validation after an unsuccessful falsification, the final check at k_max, the certificate,
+and the faults of the expert's worker processes."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import beta
+
+from cegil_gym.experts import ExpertFailure, FlyingRobotMPC
+from cegil_gym.rollout import rollout
+from cegil_gym.specs import PSTLParameter, PSTLSpec, state_norm_signals
+from cegil_gym.stl import parse
+from trainers.cegil_dagger import (
+    NEW_DATA,
+    NO_COUNTER_EXAMPLE,
+    PROBLEMS,
+    Config,
+    Run,
+    cegil,
+    get_new_data,
+)
+from trainers.certificate import HELD_OUT_SEED, Certificate, uniform_starts, upper_bound
+from trainers.evaluate import main as evaluate_main
+
+
+@pytest.mark.parametrize(("k", "n"), [(0, 10_000), (0, 37), (3, 1000), (12, 100_000)])
+@pytest.mark.parametrize("confidence", [0.9, 0.95, 0.99])
+def test_upper_bound_is_clopper_pearson(k: int, n: int, confidence: float) -> None:
+    # The exact bound is the (1 - delta) quantile of Beta(k + 1, n - k); for k = 0 it has the
+    # closed form 1 - delta^(1/n).
+    expected = beta.ppf(confidence, k + 1, n - k)
+    assert upper_bound(k, n, confidence) == pytest.approx(expected, rel=1e-9)
+    if k == 0:
+        assert upper_bound(k, n, confidence) == pytest.approx(1 - (1 - confidence) ** (1 / n))
+
+
+def test_upper_bound_of_the_issue_and_bad_input() -> None:
+    assert upper_bound(0, 10_000, 0.95) == pytest.approx(3.0e-4, rel=0.01)
+    with pytest.raises(ValueError, match="at least one sample"):
+        upper_bound(0, 0, 0.95)
+    with pytest.raises(ValueError, match="confidence must lie in"):
+        upper_bound(0, 10, 1.0)
+
+
+def test_certificate_from_robustness() -> None:
+    rho = np.linspace(-1.0, 9.0, 1001)  # 100 values below 0
+    cert = Certificate.from_robustness(rho, 0.95, seed=3)
+    assert (cert.samples, cert.violations, cert.seed) == (1001, 100, 3)
+    assert cert.rho_min == -1.0 and cert.rho_median == pytest.approx(4.0)
+    assert cert.rho_q01 == pytest.approx(np.quantile(rho, 0.01))
+    assert cert.upper_bound == pytest.approx(beta.ppf(0.95, 101, 901))
+    assert "not a guarantee for every start" in cert.summary()
+
+
+def _norm_spec(threshold: float) -> PSTLSpec:
+    """rho = threshold - ||x(0)||: the violating starts of X0 are known, whatever the policy."""
+    return PSTLSpec(
+        formula=parse("y <= s_ov"),
+        parameters=(PSTLParameter("s_ov", threshold, 0.0, 40.0, 1),),
+        signals=state_norm_signals,
+    )
+
+
+def _trained_run(tmp_path: Path, threshold: float, **settings: object) -> Run:
+    """A run after iteration 1 (the epsilon-net traces, one network), judged by ``_norm_spec``."""
+    tiny = dict(eps=1.2, n_jobs=1, progress=False, epochs=5, budget=1, method="random",
+                neigh_budget=4, validation=512, certificate=256)  # fmt: skip
+    config = Config(**{**tiny, **settings, "output_dir": str(tmp_path)})
+    run = Run(config, tmp_path)
+    run.problem = dataclasses.replace(run.problem, spec=_norm_spec(threshold))
+    run.iteration = 1
+    run.dataset, _ = get_new_data(run)
+    run.policy = run.train(run.dataset)
+    return run
+
+
+def _violating_share(run: Run, threshold: float) -> float:
+    starts = uniform_starts(run.problem.x0, 20_000, np.random.default_rng(0))
+    return float((np.linalg.norm(starts, axis=1) > threshold).mean())
+
+
+def test_validation_turns_a_missed_violation_into_new_data(tmp_path: Path) -> None:
+    threshold = 6.1
+    run = _trained_run(tmp_path, threshold)
+    assert 0.01 < _violating_share(run, threshold) < 0.1  # the planted region: a few %
+    run.iteration = 2
+    data, status = get_new_data(run)
+    # the falsifier's one simulation missed the region, the 512 uniform starts did not
+    assert run._falsified.counter_examples == []
+    violations = run._validated.violations
+    assert violations > 0
+    assert all(np.linalg.norm(t.initial_state) > threshold for t in run._validated.counter_examples)
+    assert status == NEW_DATA and len(data) > len(run.dataset)  # fixAndMerge used them
+    row = run.record(status, 0.0, trained=False)
+    assert (row.validation_samples, row.validation_violations) == (512, violations)
+    assert f"validation {violations} of 512 violate" in row.summary()
+
+
+def test_validation_zero_is_the_papers_loop(tmp_path: Path) -> None:
+    run = _trained_run(tmp_path, 6.1, validation=0)
+    run.iteration = 2
+    data, status = get_new_data(run)
+    assert status == NO_COUNTER_EXAMPLE and data is run.dataset and run._validated is None
+
+
+def test_validation_starts_are_a_stream_of_their_own(tmp_path: Path) -> None:
+    run = _trained_run(tmp_path, 6.1)
+    run.iteration = 2
+    run.validate()
+    first = run._validated.starts
+    run.iteration = 3
+    run.validate()
+    held_out = uniform_starts(run.problem.x0, 512, np.random.default_rng(HELD_OUT_SEED))
+    free = ~run.problem.x0.fixed
+    assert not np.isin(first[:, free], run._validated.starts[:, free]).any()
+    assert not np.isin(first[:, free], held_out[:, free]).any()
+
+
+def test_k_max_checks_the_last_network(tmp_path: Path) -> None:
+    """At k_max the last network is falsified and validated; clean, the run succeeds."""
+    clean = _trained_run(tmp_path / "clean", 30.0, k_max=1)  # nothing in X0 violates
+    assert cegil(clean) == NO_COUNTER_EXAMPLE
+    assert [r.iteration for r in clean.history] == [2]  # iteration 1 was run by the helper
+    assert clean.history[-1].validation_violations == 0
+
+    dirty = _trained_run(tmp_path / "dirty", 6.1, k_max=1)
+    assert cegil(dirty) == NEW_DATA  # the check found violations: k_max, nothing recorded
+    assert dirty.history == [] and dirty.iteration == 1
+
+
+def test_certificate_in_the_report_and_evaluate_prints_the_same(tiny_run, capsys) -> None:
+    directory, _ = tiny_run
+    report = json.loads((directory / "report.json").read_text())
+    cert = report["certificate"]
+    config = report["config"]
+    assert set(cert) == {
+        "samples", "violations", "confidence", "upper_bound", "seed",
+        "rho_min", "rho_q01", "rho_median",
+    }  # fmt: skip
+    assert (cert["samples"], cert["seed"]) == (config["certificate"], HELD_OUT_SEED)
+    assert cert["upper_bound"] == upper_bound(cert["violations"], cert["samples"], 0.95)
+    with np.load(directory / "certificate.npz") as saved:
+        assert int((saved["robustness"] < 0).sum()) == cert["violations"]
+    page = (directory / "report.md").read_text()
+    assert f"{cert['upper_bound']:.2e}" in page and "not a guarantee for every start" in page
+
+    code = evaluate_main([str(directory)])
+    out = capsys.readouterr().out
+    assert f"certificate: {Certificate(**cert).summary()}" in out
+    assert "corners of X0:" in out
+    assert code == (0 if cert["violations"] == 0 and "corners of X0: 0 of" in out else 1)
+    evaluate_main([str(directory), "--samples", "50", "--confidence", "0.99"])
+    assert "of 50 uniform starts" in capsys.readouterr().out
+
+
+class _DiesOnce:
+    """The NMPC, except that its first solve in a worker process kills that process (kill -9)
+    unless ``marker`` exists; the marker makes it happen once per test."""
+
+    def __init__(self, marker: Path) -> None:
+        self.expert, self.marker, self.parent = FlyingRobotMPC(), marker, os.getpid()
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        if os.getpid() != self.parent and not self.marker.exists():
+            self.marker.touch()
+            os.kill(os.getpid(), signal.SIGKILL)
+        return self.expert.predict(obs, state, episode_start, deterministic)
+
+
+def test_a_killed_worker_loses_no_trace(tmp_path: Path, capfd) -> None:
+    starts = uniform_starts(PROBLEMS["FlyingRobot-v0"].x0, 6, np.random.default_rng(1))
+    killer = _DiesOnce(tmp_path / "killed")
+    traces = rollout(killer, starts, batched=False, n_jobs=2, steps=5)
+    assert (tmp_path / "killed").exists() and "a worker process died" in capfd.readouterr().err
+    serial = rollout(FlyingRobotMPC(), starts, batched=False, n_jobs=1, steps=5)
+    assert len(traces) == len(serial)
+    for got, want in zip(traces, serial, strict=True):
+        np.testing.assert_array_equal(got.actions, want.actions)
+        np.testing.assert_array_equal(got.states, want.states)
+
+
+class _FailsFrom:
+    """The NMPC, except that every solve near ``bad`` (in x) raises ExpertFailure."""
+
+    def __init__(self, bad: np.ndarray) -> None:
+        self.expert, self.bad = FlyingRobotMPC(), bad
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        if np.linalg.norm(np.asarray(obs)[:6] - self.bad) < 0.5:
+            raise ExpertFailure(np.asarray(obs), "Infeasible_Problem_Detected")
+        return self.expert.predict(obs, state, episode_start, deterministic)
+
+
+def test_an_expert_that_fails_from_a_start_names_it(tmp_path: Path, capsys) -> None:
+    run = Run(Config(n_jobs=1, progress=False, output_dir=str(tmp_path)), tmp_path)
+    bad = np.array([3.8, 3.8, 2.0, 1.0, -1.0, 0.5])
+    good = np.array([3.8, 3.8, -1.0, 0.0, 0.0, 0.0])
+    run.expert = _FailsFrom(bad)
+    traces = run.sim_nominal(np.array([good, bad]))
+    err = capsys.readouterr().err
+    assert traces[1].steps == 0 and traces[0].steps > 0
+    assert f"the expert gave no action from x0 = {np.array2string(bad, precision=4)}" in err
+    assert "Infeasible_Problem_Detected" in err and run._expert_failures == 1
+    assert len(run.to_dataset(traces)) == traces[0].steps  # the run goes on with the rest

@@ -1,0 +1,184 @@
+"""Validation and the statistical certificate: i.i.d. uniform starts of X0, judged in batches.
+
+The falsifier's samples are chosen adversarially, so "No counter-example found." after its
+budget says nothing about how often a start violates the requirement. Uniform i.i.d. starts
+do: with k violations in N starts, the exact (Clopper-Pearson) one-sided upper bound on
+
+    p = P(x0 ~ Uniform(X0) gives a closed loop that violates Phi(p_bar))
+
+at confidence 1 - delta is the p for which P(Binomial(N, p) <= k) = delta. It bounds a
+probability over starts drawn uniformly from X0; it is not a guarantee for every start.
+
+Two uses, each on its own seed stream so that neither reuses the other's starts:
+
+* :func:`validate` after the falsifier finds nothing (the trainer's loop): violating traces
+  are counter-examples that go through fixAndMerge like the falsifier's;
+* :func:`certify` once at the end of a run, on fresh starts that no decision of the loop
+  has seen (a bound computed on the sample that ended the loop would be biased by that stop).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from scipy.stats import binomtest
+
+from cegil_gym.rollout import Policy, Trajectory, rollout
+from cegil_gym.specs import PSTLSpec
+from trainers.grid import Box
+
+HELD_OUT_SEED = 12345
+"""Seed of the held-out certificate starts: the same documented set for every learner."""
+BATCH_SIZE = 4096
+"""Closed loops simulated together (the vector env): ~0.3 ms per loop, memory ~40 MB."""
+
+
+def uniform_starts(x0: Box, samples: int, rng: np.random.Generator) -> np.ndarray:
+    """``samples`` i.i.d. uniform starts in X0, (samples, dim); fixed dimensions stay fixed."""
+    return rng.uniform(x0.low, x0.high, size=(samples, x0.dim))
+
+
+def upper_bound(violations: int, samples: int, confidence: float) -> float:
+    """Clopper-Pearson one-sided upper bound on the violation probability.
+
+    >>> round(upper_bound(0, 10_000, 0.95), 7)
+    0.0002995
+    """
+    if samples < 1:
+        raise ValueError(f"a bound needs at least one sample, got {samples}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    test = binomtest(violations, samples, alternative="less")
+    return float(test.proportion_ci(confidence_level=confidence, method="exact").high)
+
+
+@dataclass(frozen=True)
+class Judgement:
+    """rho(Phi(p_bar)) of a policy's closed loop from each of a set of starts.
+
+    :param starts: the initial states, (N, dim).
+    :param robustness: rho at t = 0 from each, (N,).
+    :param counter_examples: the traces with rho < 0, worst first (when kept).
+    """
+
+    starts: np.ndarray
+    robustness: np.ndarray
+    counter_examples: list[Trajectory]
+
+    @property
+    def violations(self) -> int:
+        return int((self.robustness < 0).sum())
+
+    @property
+    def worst_start(self) -> np.ndarray:
+        return self.starts[int(np.argmin(self.robustness))]
+
+
+def judge(
+    policy: Policy,
+    starts: np.ndarray,
+    spec: PSTLSpec,
+    *,
+    env_kwargs: Mapping[str, Any] | None = None,
+    keep_counter_examples: bool = False,
+    batch_size: int = BATCH_SIZE,
+) -> Judgement:
+    """Simulate ``policy`` from every start in batches; keep only rho (and violating traces).
+
+    Memory stays at one batch of traces: 100,000 full traces would take ~1.5 GB.
+    """
+    rho, cex = [], []
+    for b in range(0, len(starts), batch_size):
+        traces = rollout(policy, starts[b : b + batch_size], spec=spec, env_kwargs=env_kwargs)
+        rho.extend(t.robustness for t in traces)
+        if keep_counter_examples:
+            cex.extend(t for t in traces if t.robustness < 0)
+    return Judgement(starts, np.array(rho, dtype=np.float64), sorted(cex, key=_rho))
+
+
+def _rho(trace: Trajectory) -> float:
+    return float(trace.robustness)
+
+
+def validate(
+    policy: Policy,
+    x0: Box,
+    spec: PSTLSpec,
+    samples: int,
+    rng: np.random.Generator,
+    env_kwargs: Mapping[str, Any] | None = None,
+) -> Judgement:
+    """The loop's check after an unsuccessful falsification: violating traces, worst first."""
+    starts = uniform_starts(x0, samples, rng)
+    return judge(policy, starts, spec, env_kwargs=env_kwargs, keep_counter_examples=True)
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """The bound on the violation probability from N i.i.d. uniform starts of X0.
+
+    :param samples: N.
+    :param violations: k, the starts whose closed loop violates Phi(p_bar).
+    :param confidence: 1 - delta.
+    :param upper_bound: the Clopper-Pearson one-sided upper bound at that confidence.
+    :param seed: seed of ``numpy.random.default_rng`` that drew the starts.
+    :param rho_min: the lowest robustness over the starts.
+    :param rho_q01: its 1% quantile.
+    :param rho_median: its median.
+    """
+
+    samples: int
+    violations: int
+    confidence: float
+    upper_bound: float
+    seed: int
+    rho_min: float
+    rho_q01: float
+    rho_median: float
+
+    @classmethod
+    def from_robustness(cls, robustness: np.ndarray, confidence: float, seed: int) -> Certificate:
+        k, n = int((robustness < 0).sum()), len(robustness)
+        q01, median = np.quantile(robustness, [0.01, 0.5])
+        return cls(
+            samples=n,
+            violations=k,
+            confidence=confidence,
+            upper_bound=upper_bound(k, n, confidence),
+            seed=seed,
+            rho_min=float(robustness.min()),
+            rho_q01=float(q01),
+            rho_median=float(median),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def summary(self) -> str:
+        """One sentence that says what the bound is and what it is not."""
+        return (
+            f"{self.violations} of {self.samples:,} uniform starts of X0 violate Phi(p_bar) "
+            f"(seed {self.seed}): P(violation) <= {self.upper_bound:.2e} at "
+            f"{100 * self.confidence:g}% confidence, for a start drawn uniformly from X0 "
+            f"(not a guarantee for every start); rho min {self.rho_min:+.3f}, "
+            f"1% {self.rho_q01:+.3f}, median {self.rho_median:+.3f}"
+        )
+
+
+def certify(
+    policy: Policy,
+    x0: Box,
+    spec: PSTLSpec,
+    samples: int,
+    *,
+    confidence: float = 0.95,
+    seed: int = HELD_OUT_SEED,
+    env_kwargs: Mapping[str, Any] | None = None,
+) -> tuple[Certificate, Judgement]:
+    """The certificate of ``policy`` on ``samples`` held-out uniform starts, and their rho."""
+    starts = uniform_starts(x0, samples, np.random.default_rng(seed))
+    judgement = judge(policy, starts, spec, env_kwargs=env_kwargs)
+    return Certificate.from_robustness(judgement.robustness, confidence, seed), judgement
