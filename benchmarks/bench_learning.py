@@ -10,7 +10,8 @@ of the others:
   iteration and as many iterations as S allows.
 
 Each final policy is judged the same way: violations of Phi(p_bar) out of 10,000 uniform
-starts in X0 plus its corners, minimum robustness, sigma against the expert, wall time.
+starts of X0 (the trainer's held-out certificate set), minimum robustness, sigma against the
+expert, wall time.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, write_section
 from cegil_gym.rollout import Policy
 from trainers import cegil_dagger
 from trainers.cegil_dagger import PROBLEMS, Config
-from trainers.evaluate import evaluate, evaluation_starts
+from trainers.certificate import certify
 from trainers.grid import get_init_samples
 from trainers.policies import load_policy
 
@@ -65,14 +66,15 @@ def wall_time(directory: Path) -> float:
 
 
 def judge_policy(policy: Policy, samples: int) -> dict[str, float]:
-    """Violations and min robustness of ``policy`` from ``samples`` seeded uniform starts in X0
-    plus its corners: the same starts for every learner."""
+    """Violations and min robustness of ``policy`` from ``samples`` held-out uniform starts of
+    X0 (the trainer's certificate set, seed ``HELD_OUT_SEED``): the same starts for every
+    learner."""
     problem = PROBLEMS["FlyingRobot-v0"]
-    result = evaluate(policy, problem, evaluation_starts(problem, samples, 7))
+    certificate, _ = certify(policy, problem.x0, problem.spec, samples)
     return {
-        "violations": result.violations,
-        "starts": len(result.starts),
-        "min_rho": float(result.robustness.min()),
+        "violations": certificate.violations,
+        "starts": certificate.samples,
+        "min_rho": certificate.rho_min,
     }
 
 
@@ -163,7 +165,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             "number of expert solves (behaviour cloning's epsilon-net shrinks in 5% steps "
             "until it costs CEGIL's solves; DAgger labels learner rollouts, without the grid "
             "filter, with the same warm-started network, and stops at CEGIL's solves). "
-            "Violations of Phi(p_bar) out of 10,000 uniform starts in X0 plus its 16 corners; "
+            "Violations of Phi(p_bar) out of 10,000 held-out uniform starts of X0 (seed 12345); "
             "sigma against the expert on the run's judging starts; wall: the runs' iterations. "
             f"{load_note(load_before)}. The imitation library's DAgger: the next section."
             "\n\n" + table(rows),

@@ -4,8 +4,8 @@ Run: ``python -m benchmarks.bench_main_job [--quick]``; writes the "Main job" se
 BENCHMARKS.md, beside the paper's figure (about 120 minutes for 6 iterations on an 8-core
 Intel i7-10700). The job runs as a user runs it, in a subprocess, into ``--output-dir`` (a
 temporary folder by default; keep it to pass to ``bench_learning --cegil-run``). The final
-policy is then checked by ``python -m trainers.evaluate`` (10,000 uniform starts plus the
-corners of X0).
+policy is then checked by ``python -m trainers.evaluate`` (the run's held-out certificate
+starts plus the corners of X0).
 """
 
 from __future__ import annotations
@@ -17,11 +17,10 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, write_section
+from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, run_trainer, write_section
 
 PAPER_MINUTES = 120.0
 
@@ -33,20 +32,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     with contextlib.ExitStack() as stack:
         output = args.output_dir or Path(stack.enter_context(tempfile.TemporaryDirectory()))
-        command = [sys.executable, "-m", "trainers.cegil_dagger", "--output-dir", str(output),
-                   "--no-progress", *(QUICK_TRAINER_FLAGS if args.quick else [])]  # fmt: skip
-        before = set(output.glob("*")) if output.exists() else set()
         load_before = os.getloadavg()[0]
-        started = time.perf_counter()
-        code = subprocess.run(command, check=False).returncode
-        wall = time.perf_counter() - started
-        new = set(output.glob("*")) - before
-        if len(new) != 1:
-            raise RuntimeError(
-                f"the trainer exited {code} and left {len(new)} new run directories in "
-                f"{output}, not one: {' '.join(command)}"
-            )
-        (run_dir,) = new
+        run_dir, code, wall = run_trainer(QUICK_TRAINER_FLAGS if args.quick else [], output)
         rows = json.loads((run_dir / "report.json").read_text())["iterations"]
         check = subprocess.run(
             [sys.executable, "-m", "trainers.evaluate", str(run_dir),

@@ -6,15 +6,18 @@ import datetime
 import os
 import platform
 import re
+import subprocess
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 BENCHMARKS_MD = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
 QUICK_TRAINER_FLAGS = ["--eps", "1.2", "--budget", "24", "--epochs", "10", "--neigh-budget", "4",
-                       "--k-max", "2", "--n-jobs", "1"]  # fmt: skip
+                       "--k-max", "2", "--n-jobs", "1", "--validation", "256",
+                       "--certificate", "1000"]  # fmt: skip
 """Flags of a real trainer run that takes seconds (12 expert traces, two iterations): the
 benchmarks' quick modes and the tests' shared run."""
 
@@ -77,3 +80,24 @@ def write_section(title: str, body: str, command: str) -> None:
     else:
         text = text.rstrip("\n") + "\n\n" + section
     BENCHMARKS_MD.write_text(text.rstrip("\n") + "\n")
+
+
+def run_trainer(flags: Sequence[str], output: Path) -> tuple[Path, int, float]:
+    """Run ``python -m trainers.cegil_dagger`` as a user does, in a subprocess, into ``output``.
+
+    :return: the new run directory, the trainer's exit code and the wall time (s).
+    """
+    command = [sys.executable, "-m", "trainers.cegil_dagger", "--output-dir", str(output),
+               "--no-progress", *flags]  # fmt: skip
+    before = set(output.glob("*")) if output.exists() else set()
+    started = time.perf_counter()
+    code = subprocess.run(command, check=False).returncode
+    wall = time.perf_counter() - started
+    new = set(output.glob("*")) - before
+    if len(new) != 1:
+        raise RuntimeError(
+            f"the trainer exited {code} and left {len(new)} new run directories in "
+            f"{output}, not one: {' '.join(command)}"
+        )
+    (run_dir,) = new
+    return run_dir, code, wall

@@ -19,6 +19,7 @@ from benchmarks import (
     bench_imitation,
     bench_learning,
     bench_main_job,
+    bench_seeds,
 )
 from benchmarks.common import BENCHMARKS_MD
 from trainers.cegil_dagger import Config
@@ -70,9 +71,22 @@ def test_main_job_quick_mode_keeps_and_judges_the_run(
     bench_main_job.main(["--quick", "--output-dir", str(tmp_path)])
     out = capsys.readouterr().out
     assert "| this machine, quick flags | 2 |" in out
-    assert "out of 80 starts; min robustness" in out  # 64 uniform starts and 16 corners
+    assert "of 64 uniform starts of X0 violate" in out and "corners of X0: " in out
     (run_dir,) = tmp_path.iterdir()
     assert (run_dir / "policy.pt").exists() and (run_dir / "report.json").exists()
+    assert BENCHMARKS_MD.read_text() == before
+
+
+def test_seeds_quick_mode_judges_each_run_afresh(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    before = BENCHMARKS_MD.read_text()
+    bench_seeds.main(["--quick", "--seeds", "0", "1", "--output-dir", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert len(list(tmp_path.iterdir())) == 2
+    for seed in (0, 1):
+        assert any(line.startswith(f"| {seed} | ") for line in out.splitlines())
+    assert "64 fresh starts (min rho)" in out and "seeds ended" in out
     assert BENCHMARKS_MD.read_text() == before
 
 
@@ -107,7 +121,8 @@ def test_imitation_export_is_loaded_and_judged(tmp_path: Path) -> None:
     assert info["net_arch"] == {"pi": [16], "vf": []} and info["rounds"] == 2
 
     row = bench_imitation.judge_export(loaded, info, 20, tmp_path, Config(eps=1.2, n_jobs=1))
-    assert row["starts"] == 20 + 16 and 0 <= row["violations"] <= row["starts"]
+    # full thrust on one side spins the robot away from the origin from every start
+    assert row["starts"] == 20 and row["violations"] == 20
     assert np.isfinite(row["min_rho"]) and np.isfinite(row["sigma"])
     assert (tmp_path / "expert_traces.npz").exists()  # sigma's reference, cached for reuse
     text = bench_learning.table([("imitation DAgger", row)])

@@ -1,0 +1,125 @@
+"""How reliably the main job succeeds: the default run on several seeds, each judged afresh.
+
+Run: ``python -m benchmarks.bench_seeds [--seeds 0 1 2 3 4] [--quick] [--output-dir DIR]``;
+writes the "Reliability across seeds" section of BENCHMARKS.md. Each seed runs
+``python -m trainers.cegil_dagger --seed S`` as a user runs it (a subprocess, defaults
+otherwise); its final policy is then judged on ``FRESH_SAMPLES`` uniform starts of X0 drawn
+with ``FRESH_SEED``, a set that neither the run's falsifier, its validation nor its
+certificate used, beside the run's own certificate from ``report.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, run_trainer, write_section
+from trainers.cegil_dagger import EXIT_CODES, NO_COUNTER_EXAMPLE, PROBLEMS
+from trainers.certificate import certify
+from trainers.policies import load_policy
+
+FRESH_SEED = 20261215
+"""Seed of the judging starts: not the held-out certificate's (12345), nor a run's streams."""
+FRESH_SAMPLES = 10_000
+
+
+def judge_run(run_dir: Path, code: int, wall: float, samples: int) -> dict[str, Any]:
+    """One row: the run's status and cost, its certificate, and the fresh starts' verdict."""
+    report = json.loads((run_dir / "report.json").read_text())
+    rows, config = report["iterations"], report["config"]
+    torch.set_num_threads(config["torch_threads"])
+    problem = PROBLEMS[config["env_id"]]
+    fresh, _ = certify(
+        load_policy(run_dir / "policy.pt"),
+        problem.x0,
+        problem.spec,
+        samples,
+        seed=FRESH_SEED,
+        env_kwargs={"dynamics": config["dynamics"]},
+    )
+    return {
+        "seed": config["seed"],
+        "status": rows[-1]["status"],
+        "code": code,
+        "iterations": rows[-1]["iteration"],
+        "solves": sum(r["expert_solves"] for r in rows),
+        "wall": wall,
+        "fresh": fresh,
+        "certificate": report.get("certificate"),
+    }
+
+
+def table(rows: Sequence[dict[str, Any]]) -> str:
+    samples = rows[0]["fresh"].samples
+    lines = [
+        "| seed | final status | exit | iterations | expert solves | wall | violations, "
+        f"{samples:,} fresh starts (min rho) | certificate: violations, bound (95%) |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        cert = r["certificate"]
+        certified = (
+            "-"
+            if cert is None
+            else f"{cert['violations']} of {cert['samples']:,}, {cert['upper_bound']:.1e}"
+        )
+        lines.append(
+            f"| {r['seed']} | {r['status']} | {r['code']} | {r['iterations']} | "
+            f"{r['solves']:,} | {r['wall'] / 60:.1f} min | {r['fresh'].violations} "
+            f"({r['fresh'].rho_min:+.3f}) | {certified} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--quick", action="store_true", help="tiny runs, no BENCHMARKS.md")
+    parser.add_argument("--output-dir", type=Path, help="keep the runs here (default: discard)")
+    args = parser.parse_args(argv)
+    samples = 64 if args.quick else FRESH_SAMPLES
+    load_before = os.getloadavg()[0]
+    rows = []
+    with contextlib.ExitStack() as stack:
+        output = args.output_dir or Path(stack.enter_context(tempfile.TemporaryDirectory()))
+        for seed in args.seeds:
+            flags = [*(QUICK_TRAINER_FLAGS if args.quick else []), "--seed", str(seed)]
+            run_dir, code, wall = run_trainer(flags, output)
+            rows.append(judge_run(run_dir, code, wall, samples))
+            print(table(rows[-1:]).splitlines()[-1], flush=True)
+    body = table(rows)
+    print(body)
+    succeeded = sum(
+        r["code"] == EXIT_CODES[NO_COUNTER_EXAMPLE] and r["fresh"].violations == 0 for r in rows
+    )
+    summary = (
+        f'{succeeded} of {len(rows)} seeds ended "{NO_COUNTER_EXAMPLE}" with no violation on '
+        f"the {samples:,} fresh starts (seed {FRESH_SEED}, uniform in X0, used by no run)."
+    )
+    print(summary)
+    if not args.quick:
+        write_section(
+            "Reliability across seeds",
+            f"The default main job on each seed. {summary} The certificate is the run's own, "
+            "on its held-out starts (seed 12345), written by the trainer to report.json. "
+            f"{load_note(load_before)}.\n\n{body}",
+            "python -m benchmarks.bench_seeds"
+            + (
+                f" --seeds {' '.join(map(str, args.seeds))}"
+                if args.seeds != [0, 1, 2, 3, 4]
+                else ""
+            )
+            + (f" --output-dir {args.output_dir}" if args.output_dir else ""),
+        )
+
+
+if __name__ == "__main__":
+    main()
