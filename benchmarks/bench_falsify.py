@@ -31,21 +31,20 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+import cegil_gym  # noqa: F401  (registers the problems)
 from benchmarks.common import write_section
-from cegil_gym.envs import X0_HIGH, X0_LOW
+from cegil_gym.problems import make_problem
 from cegil_gym.rollout import Policy, rollout
-from cegil_gym.specs import flying_robot_requirement
 from trainers import load_policy
 from trainers.falsify import falsify, from_unit
-from trainers.grid import Box
 
 CACHE = Path(__file__).resolve().parent / ".cache"
 EARLY_LEARNER = CACHE / "early_learner.pt"
 TRAIN_COMMAND = ["-m", "trainers.cegil_dagger", "--eps", "0.4", "--k-max", "1", "--no-progress"]
-X0 = Box(X0_LOW, X0_HIGH)
+PROBLEM = make_problem("FlyingRobot-v0")
+X0 = PROBLEM.x0
 FREE = np.flatnonzero(~X0.fixed)
-FREE_NAMES = ("theta", "x1dot", "x2dot", "thetadot")
-SPEC = flying_robot_requirement()
+FREE_NAMES = tuple(PROBLEM.state_names[i] for i in FREE)
 BASELINE = "ours, random (uniform)"
 """The tool every ratio is taken to."""
 GOAL_TOOL = "ours, global-nelder-mead"
@@ -90,7 +89,7 @@ def ours(method: str) -> Tool:
     """``trainers.falsify.falsify`` with ``method``, stopping at the first counter-example."""
 
     def run(policy: Policy, budget: int, seed: int) -> np.ndarray:
-        result = falsify(policy, X0, SPEC, budget=budget, method=method, stop_after=1, seed=seed)
+        result = falsify(policy, PROBLEM, budget=budget, method=method, stop_after=1, seed=seed)
         return result.robustness
 
     return run
@@ -107,7 +106,7 @@ def psy_taliro(optimizer_name: str) -> Tool:
         def cost(inputs: staliro.Inputs) -> float:
             state = X0.low.copy()
             state[FREE] = [inputs.static[name] for name in FREE_NAMES]
-            return rollout(policy, state[None], spec=SPEC)[0].robustness
+            return rollout(policy, PROBLEM, state[None], robustness=True)[0].robustness
 
         options = staliro.TestOptions(
             runs=1,
@@ -176,7 +175,8 @@ NEAR = 0.1
 def landscape(policy: Policy, n: int) -> Landscape:
     """The :class:`Landscape` of ``policy``'s closed loop from ``n`` seeded uniform starts."""
     u = np.random.default_rng(12345).uniform(size=(n, len(FREE)))
-    rho = np.array([t.robustness for t in rollout(policy, from_unit(X0, u), spec=SPEC)])
+    traces = rollout(policy, PROBLEM, from_unit(X0, u), robustness=True)
+    rho = np.array([t.robustness for t in traces])
     violates = rho < 0
     share = float(violates.mean())
     safe = np.flatnonzero(~violates)

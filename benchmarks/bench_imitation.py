@@ -47,7 +47,7 @@ from benchmarks.common import load_note, write_section
 from cegil_gym.experts import FlyingRobotMPC
 
 if TYPE_CHECKING:
-    from trainers.cegil_dagger import Config
+    from trainers.config import Config
 
 ROOT = Path(__file__).resolve().parent.parent
 TITLE = "Learning: the imitation library's DAgger"
@@ -221,16 +221,16 @@ def judge_export(
     :param reference: a run directory whose cached expert traces give sigma's reference (the
         CEGIL run's, so both learners are compared with the same expert traces); written
         there if missing.
-    :param config: that run's settings (judging starts, dynamics).
+    :param config: that run's settings (judging starts, problem).
     """
     from benchmarks.bench_learning import judge_policy
+    from cegil_gym.problems import make_problem
     from cegil_gym.stl.mining import similarity_from_fronts
-    from trainers.cegil_dagger import PROBLEMS
     from trainers.report import expert_reference, learner_front
 
-    problem = PROBLEMS[config.env_id]
+    problem = make_problem(config.problem, **config.problem_kwargs)
     expert = expert_reference(reference, problem, config, n_jobs=config.n_jobs)
-    front = learner_front(policy, expert.starts, problem.spec, config.dynamics)
+    front = learner_front(policy, expert.starts, problem)
     return {
         **judge_policy(policy, samples),
         "sigma": similarity_from_fronts(expert.front, front),
@@ -248,7 +248,7 @@ def run(
     """Train in the imitation venv, then judge; the table's rows (CEGIL's first, if given)
     and the export's ``imitation.json``."""
     from benchmarks import bench_learning
-    from trainers.cegil_dagger import Config
+    from trainers.config import Config
     from trainers.policies import DEFAULT_NET_ARCH
 
     folder = Path(mkdtemp(dir=output))

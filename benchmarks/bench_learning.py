@@ -26,10 +26,11 @@ from pathlib import Path
 from tempfile import mkdtemp
 
 from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, write_section
+from cegil_gym.problems import make_problem
 from cegil_gym.rollout import Policy
 from trainers import cegil_dagger
-from trainers.cegil_dagger import PROBLEMS, Config
 from trainers.certificate import certify
+from trainers.config import Config
 from trainers.grid import get_init_samples
 from trainers.policies import load_policy
 
@@ -52,7 +53,7 @@ def expert_solves(directory: Path) -> int:
 
 def bc_eps(solves: int, config: Config) -> float:
     """The largest epsilon (to 5%) whose epsilon-net of X0 costs at least ``solves`` solves."""
-    x0 = PROBLEMS[config.env_id].x0
+    x0 = make_problem(config.problem, **config.problem_kwargs).x0
     eps = float((x0.high - x0.low).max())
     while len(get_init_samples(x0, eps)) * STEPS < solves:
         eps *= 0.95
@@ -69,8 +70,7 @@ def judge_policy(policy: Policy, samples: int) -> dict[str, float]:
     """Violations and min robustness of ``policy`` from ``samples`` held-out uniform starts of
     X0 (the trainer's certificate set, seed ``HELD_OUT_SEED``): the same starts for every
     learner."""
-    problem = PROBLEMS["FlyingRobot-v0"]
-    certificate, _ = certify(policy, problem.x0, problem.spec, samples)
+    certificate, _ = certify(policy, make_problem("FlyingRobot-v0"), samples)
     return {
         "violations": certificate.violations,
         "starts": certificate.samples,
@@ -106,7 +106,8 @@ def run(
     config = Config(**json.loads((cegil_dir / "report.json").read_text())["config"])
     bc = bc_eps(budget, config)
     bc_dir, bc_time = train([*flags, "--k-max", "1", "--eps", f"{bc:.4f}"], output)
-    first = len(get_init_samples(PROBLEMS[config.env_id].x0, config.eps)) * STEPS
+    x0 = make_problem(config.problem, **config.problem_kwargs).x0
+    first = len(get_init_samples(x0, config.eps)) * STEPS
     rollouts = config.neigh_budget
     k_max = 1 + max(1, math.ceil((budget - first) / (rollouts * STEPS)))
     dagger_dir, dagger_time = train(

@@ -22,9 +22,11 @@ from typing import Any
 import torch
 
 from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, run_trainer, write_section
-from trainers.cegil_dagger import EXIT_CODES, NO_COUNTER_EXAMPLE, PROBLEMS
+from cegil_gym.problems import make_problem
+from trainers.cegil_dagger import EXIT_CODES
 from trainers.certificate import certify
 from trainers.policies import load_policy
+from trainers.run import NO_COUNTER_EXAMPLE
 
 FRESH_SEED = 20261215
 """Seed of the judging starts: not the held-out certificate's (12345), nor a run's streams."""
@@ -36,15 +38,8 @@ def judge_run(run_dir: Path, code: int, wall: float, samples: int) -> dict[str, 
     report = json.loads((run_dir / "report.json").read_text())
     rows, config = report["iterations"], report["config"]
     torch.set_num_threads(config["torch_threads"])
-    problem = PROBLEMS[config["env_id"]]
-    fresh, _ = certify(
-        load_policy(run_dir / "policy.pt"),
-        problem.x0,
-        problem.spec,
-        samples,
-        seed=FRESH_SEED,
-        env_kwargs={"dynamics": config["dynamics"]},
-    )
+    problem = make_problem(config["problem"], **config["problem_kwargs"])
+    fresh, _ = certify(load_policy(run_dir / "policy.pt"), problem, samples, seed=FRESH_SEED)
     return {
         "seed": config["seed"],
         "status": rows[-1]["status"],

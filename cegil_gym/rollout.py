@@ -1,9 +1,9 @@
-"""Closed-loop simulation of any policy with ``predict`` on FlyingRobot-v0.
+"""Closed-loop simulation of any policy with ``predict`` on a problem's plant.
 
 Two paths produce the same :class:`Trajectory` objects:
 
 * :func:`rollout` with ``batched=True``: one ``predict`` call per control step on the whole
-  batch (B, 8), the robots stepped together by the vector env; for policies that take
+  batch (B, n + m), the plants stepped together by the vector env; for policies that take
   batches cheaply (the network);
 * ``batched=False``: one episode at a time through the single env, so that a stateful solver
   keeps its warm start along the trajectory (the expert); ``n_jobs > 1`` spreads the episodes
@@ -22,13 +22,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-import cegil_gym
-from cegil_gym.envs.dynamics import N_SUBSTEPS, STATE_DIM, TS
-from cegil_gym.specs import PSTLSpec
+from cegil_gym.problems import Problem, check_points
 from cegil_gym.stl.mining import trace_signals
 
-DT = TS / N_SUBSTEPS
-"""Sample period of the substep trace that the STL requirement is evaluated on."""
 WORKER_RETRIES = 2
 """How often the chunks of a dead worker process are run again before the rollout fails."""
 
@@ -49,10 +45,12 @@ class Policy(Protocol):
 class Trajectory:
     """One closed-loop episode.
 
-    :param times: substep times (T,), T = 1 + 8 * steps, from 0.
-    :param states: plant states at those times (T, 6).
-    :param observations: the observation before each action, (steps, 8); the policy's input.
-    :param actions: the normalised actions taken, (steps, 2).
+    :param times: the trace's sample times (T,), every ``problem.dt`` from 0 (T = 1 +
+        substeps * steps).
+    :param states: plant states at those times (T, n).
+    :param observations: the observation before each action, (steps, n + m); the policy's
+        input.
+    :param actions: the actions taken, as applied (after clipping), (steps, m).
     :param terminated: True if the state left the state box (the episode ended early).
     :param robustness: rho of the requirement at t = 0 on the substep trace, if computed.
     :param failure: why the policy stopped the episode early (an exception caught by
@@ -74,12 +72,13 @@ class Trajectory:
 
     @property
     def initial_state(self) -> np.ndarray:
-        """x(0), shape (6,)."""
+        """x(0), shape (n,)."""
         return self.states[0]
 
 
 def _episode_single(
     policy: Policy,
+    problem: Problem,
     env: gym.Env,
     state: np.ndarray,
     prev: np.ndarray,
@@ -99,13 +98,14 @@ def _episode_single(
         episode_start = np.array([False])
         observations.append(obs)
         obs, _, terminated, truncated, info = env.step(action)
-        actions.append(obs[STATE_DIM:])  # the action as applied, after clipping
+        actions.append(problem.split(obs)[1])  # the action as applied, after clipping
         substates.append(info["substates"])
         if terminated or truncated:
             break
     return _trajectory(
+        problem,
         np.array(observations).reshape(-1, len(obs)),
-        np.array(actions).reshape(-1, 2),
+        np.array(actions).reshape(-1, len(prev)),
         np.concatenate(substates),
         terminated,
         failure,
@@ -113,57 +113,65 @@ def _episode_single(
 
 
 def _trajectory(
+    problem: Problem,
     observations: np.ndarray,
     actions: np.ndarray,
     states: np.ndarray,
     terminated: bool,
     failure: str | None = None,
 ) -> Trajectory:
-    times = np.arange(len(states)) * DT
+    times = np.arange(len(states)) * problem.dt
     return Trajectory(times, states, observations, actions, bool(terminated), failure=failure)
 
 
 def _episodes_single(
     policy: Policy,
+    problem: Problem,
     states: np.ndarray,
     prevs: np.ndarray,
     steps: int,
-    env_kwargs: Mapping[str, Any],
     progress: bool,
     catch: tuple[type[Exception], ...],
 ) -> list[Trajectory]:
-    env = gym.make("FlyingRobot-v0", max_episode_steps=steps, **env_kwargs)
+    env = gym.make(problem.env_id, max_episode_steps=steps, **problem.env_kwargs)
     rows = zip(states, prevs, strict=True)
     if progress:
         from tqdm.auto import tqdm
 
         rows = tqdm(rows, total=len(states), desc="nominal traces", unit="trace")
-    return [_episode_single(policy, env, s, p, steps, catch) for s, p in rows]
+    return [_episode_single(policy, problem, env, s, p, steps, catch) for s, p in rows]
+
+
+def has_vector_env(problem: Problem) -> bool:
+    """Whether the problem's env is registered with a vectorised twin (``vector_entry_point``)."""
+    return gym.spec(problem.env_id).vector_entry_point is not None
 
 
 def _episodes_batched(
-    policy: Policy, states: np.ndarray, prevs: np.ndarray, steps: int, env_kwargs: Mapping
+    policy: Policy, problem: Problem, states: np.ndarray, prevs: np.ndarray, steps: int
 ) -> list[Trajectory]:
-    n = len(states)
+    n, dim = len(states), problem.state_dim
     envs = gym.make_vec(
-        "FlyingRobot-v0",
+        problem.env_id,
         num_envs=n,
         vectorization_mode="vector_entry_point",
         max_episode_steps=steps,
         autoreset_mode=AutoresetMode.DISABLED,
-        **env_kwargs,
+        **problem.env_kwargs,
     )
     obs, info = envs.reset(options={"initial_state": states, "previous_action": prevs})
     observations = np.empty((steps, n, obs.shape[1]))
-    actions = np.empty((steps, n, 2))
-    substates = np.empty((steps, n, N_SUBSTEPS, STATE_DIM))
+    actions = np.empty((steps, *prevs.shape))
+    substates: np.ndarray | None = None
     # An env that terminates keeps being stepped (autoreset off); its data is cut there.
     ended_at = np.full(n, steps)
     for k in range(steps):
         action, _ = policy.predict(obs, deterministic=True)
         observations[k] = obs
         obs, _, terminated, _, info = envs.step(action)
-        actions[k] = obs[:, STATE_DIM:]  # the action as applied, after clipping
+        actions[k] = problem.split(obs)[1]  # the action as applied, after clipping
+        if substates is None:
+            substates = np.empty((steps, *info["substates"].shape))
         substates[k] = info["substates"]
         ended_at[(ended_at == steps) & terminated] = k + 1
         if (ended_at < steps).all():
@@ -172,68 +180,72 @@ def _episodes_batched(
     out = []
     for i in range(n):
         m = ended_at[i]
-        trace = np.concatenate([states[i][None], substates[:m, i].reshape(-1, STATE_DIM)])
-        out.append(_trajectory(observations[:m, i], actions[:m, i], trace, m < steps))
+        trace = np.concatenate([states[i][None], substates[:m, i].reshape(-1, dim)])
+        out.append(_trajectory(problem, observations[:m, i], actions[:m, i], trace, m < steps))
     return out
 
 
 def rollout(
     policy: Policy,
+    problem: Problem,
     initial_states: Sequence[np.ndarray] | np.ndarray,
     *,
     previous_actions: np.ndarray | None = None,
-    steps: int = cegil_gym.EPISODE_STEPS,
-    spec: PSTLSpec | None = None,
+    steps: int | None = None,
+    robustness: bool = False,
     params: Mapping[str, float] | None = None,
     batched: bool = True,
     n_jobs: int = 1,
     progress: bool = False,
-    env_kwargs: Mapping[str, Any] | None = None,
     catch: tuple[type[Exception], ...] = (),
 ) -> list[Trajectory]:
-    """Simulate ``policy`` in closed loop from each initial state.
+    """Simulate ``policy`` in closed loop on ``problem``'s plant from each initial state.
 
     :param policy: any object with SB3's ``predict``.
-    :param initial_states: (N, 6) states inside the env's state box.
-    :param previous_actions: (N, 2) u_{-1} in normalised units (default 0).
-    :param steps: control steps per episode (default: the registered 38).
-    :param spec: if given, each trajectory's ``robustness`` is rho(spec(params)) at t = 0.
+    :param problem: the plant (env id and kwargs, trace sample period, state dimension).
+    :param initial_states: (N, n) states inside the env's state box.
+    :param previous_actions: (N, m) u_{-1} in the env's action units (default 0).
+    :param steps: control steps per episode (default: the env's ``max_episode_steps``).
+    :param robustness: set each trajectory's ``robustness`` to rho(Phi(params)) at t = 0.
     :param params: the valuation (default: the spec's p_bar).
     :param batched: one ``predict`` on the whole batch per step (vector env), else one
-        episode at a time (single env, warm starts kept along each episode).
+        episode at a time (single env, warm starts kept along each episode). An env
+        registered without a ``vector_entry_point`` is always run one episode at a time.
     :param n_jobs: worker processes for the unbatched path (joblib).
     :param progress: show a progress bar (unbatched path).
-    :param env_kwargs: passed to ``gymnasium.make`` (e.g. ``dynamics``).
     :param catch: exceptions of ``predict`` that end an episode early instead of the whole
         rollout (unbatched path), e.g. the expert's ``ExpertFailure``; the trajectory keeps
         the steps before and says why in ``failure``.
     """
-    states = np.atleast_2d(np.asarray(initial_states, dtype=np.float64))
+    states = check_points(np.atleast_2d(initial_states), problem.state_dim, "initial_states")
+    steps = problem.episode_steps if steps is None else steps
     prevs = (
-        np.zeros((len(states), 2))
+        np.zeros((len(states), problem.action_dim))
         if previous_actions is None
         else np.atleast_2d(np.asarray(previous_actions, dtype=np.float64))
     )
-    if prevs.shape != (len(states), 2):
-        raise ValueError(f"previous_actions must have shape ({len(states)}, 2), got {prevs.shape}")
-    env_kwargs = dict(env_kwargs or {})
+    if prevs.shape != (len(states), problem.action_dim):
+        raise ValueError(
+            f"previous_actions must have shape ({len(states)}, {problem.action_dim}), "
+            f"got {prevs.shape}"
+        )
     if len(states) == 0:
         return []
-    if batched:
-        trajectories = _episodes_batched(policy, states, prevs, steps, env_kwargs)
+    if batched and has_vector_env(problem):
+        trajectories = _episodes_batched(policy, problem, states, prevs, steps)
     elif n_jobs == 1:
-        trajectories = _episodes_single(policy, states, prevs, steps, env_kwargs, progress, catch)
+        trajectories = _episodes_single(policy, problem, states, prevs, steps, progress, catch)
     else:
-        trajectories = _parallel(policy, states, prevs, steps, env_kwargs, n_jobs, progress, catch)
-    return with_robustness(trajectories, spec, params) if spec is not None else trajectories
+        trajectories = _parallel(policy, problem, states, prevs, steps, n_jobs, progress, catch)
+    return with_robustness(trajectories, problem, params) if robustness else trajectories
 
 
 def _parallel(
     policy: Policy,
+    problem: Problem,
     states: np.ndarray,
     prevs: np.ndarray,
     steps: int,
-    env_kwargs: Mapping[str, Any],
     n_jobs: int,
     progress: bool,
     catch: tuple[type[Exception], ...],
@@ -256,7 +268,7 @@ def _parallel(
     done: list[list[Trajectory]] = []
     for attempt in range(WORKER_RETRIES + 1):
         jobs = (
-            delayed(_episodes_single)(policy, states[c], prevs[c], steps, env_kwargs, False, catch)
+            delayed(_episodes_single)(policy, problem, states[c], prevs[c], steps, False, catch)
             for c in chunks[len(done) :]
         )
         try:
@@ -280,21 +292,26 @@ def _parallel(
 
 
 def with_robustness(
-    trajectories: Sequence[Trajectory], spec: PSTLSpec, params: Mapping[str, float] | None = None
+    trajectories: Sequence[Trajectory],
+    problem: Problem,
+    params: Mapping[str, float] | None = None,
 ) -> list[Trajectory]:
     """Copies of ``trajectories`` with ``robustness`` set, all traces in one batched call."""
-    rho = trace_robustness([t.states for t in trajectories], spec, params)
+    rho = trace_robustness([t.states for t in trajectories], problem, params)
     return [
         dataclasses.replace(t, robustness=float(r)) for t, r in zip(trajectories, rho, strict=True)
     ]
 
 
 def trace_robustness(
-    state_traces: Sequence[np.ndarray], spec: PSTLSpec, params: Mapping[str, Any] | None = None
+    state_traces: Sequence[np.ndarray], problem: Problem, params: Mapping[str, Any] | None = None
 ) -> np.ndarray:
-    """rho at t = 0 of each state trace (T_i, 6) at dt = 0.05 s; traces may differ in length.
+    """rho at t = 0 of each state trace (T_i, n), sampled every ``problem.dt``; traces may
+    differ in length.
 
     With ``params`` holding arrays of K valuations the result is (K, N), else (N,).
     """
+    spec = problem.spec
     signals = trace_signals(spec, state_traces)
-    return np.asarray(spec.formula.robustness(signals, DT, {**spec.default, **(params or {})}))
+    valuation = {**spec.default, **(params or {})}
+    return np.asarray(spec.formula.robustness(signals, problem.dt, valuation))

@@ -8,8 +8,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from cegil_gym.envs.dynamics import N_SUBSTEPS, TS
-from cegil_gym.specs import PSTLSpec, flying_robot_requirement
+from cegil_gym.problems import Problem, make_problem
+from cegil_gym.specs import PSTLSpec
 
 REWARDS = ("env", "robustness")
 
@@ -18,20 +18,22 @@ class STLMonitor(gym.Wrapper):
     """Records the monitored signals of an episode and puts its robustness in the last ``info``.
 
     The trace is built from the env's ``info["substates"]`` (the initial state at reset, the
-    RK4 substates at each step), so the requirement is judged at dt = 0.05 s, not only at the
-    control period. When the episode ends (terminated or truncated), that step's ``info``
-    gains ``info["stl"] = {"robustness": rho, "violated": rho < 0}`` with rho the discrete-time
-    robustness at t = 0 (:mod:`cegil_gym.stl`).
+    RK4 substates at each step), so the requirement is judged every ``problem.dt`` (0.05 s for
+    the flying robot), not only at the control period. When the episode ends (terminated or
+    truncated), that step's ``info`` gains ``info["stl"] = {"robustness": rho, "violated":
+    rho < 0}`` with rho the discrete-time robustness at t = 0 (:mod:`cegil_gym.stl`).
 
     Under Gymnasium's vector envs wrap each copy:
     ``gym.make_vec("FlyingRobot-v0", 8, vectorization_mode="sync", wrappers=[STLMonitor])``;
     ``info["stl"]`` then holds per-env arrays with the usual ``_stl`` mask.
 
-    :param env: an env whose ``info`` carries ``substates`` (FlyingRobot-v0 does).
-    :param spec: the requirement (default: the paper's Phi), kept as ``requirement``
-        (``spec`` is the env spec, as on every wrapper).
+    :param env: an env whose ``info`` carries ``substates`` (every registered problem's does).
+    :param problem: the requirement and trace period (default: the problem registered under
+        the env's id, e.g. ``FlyingRobot-v0``); kept as ``problem``.
+    :param spec: another requirement for the same plant, kept as ``requirement`` (``spec`` is
+        the env spec, as on every wrapper); default the problem's.
     :param params: its valuation (default: the spec's p_bar).
-    :param signals: states (T, 6) -> named signals (default: the spec's, y = ||x||).
+    :param signals: states (T, n) -> named signals (default: the spec's).
     :param reward: ``"env"`` keeps the env's reward; ``"robustness"`` gives 0 at every step
         and rho at the last one, a sparse terminal reward for fine-tuning against the spec.
     """
@@ -39,6 +41,7 @@ class STLMonitor(gym.Wrapper):
     def __init__(
         self,
         env: gym.Env,
+        problem: Problem | None = None,
         spec: PSTLSpec | None = None,
         params: Mapping[str, float] | None = None,
         signals: Callable[[np.ndarray], dict[str, np.ndarray]] | None = None,
@@ -47,17 +50,24 @@ class STLMonitor(gym.Wrapper):
         super().__init__(env)
         if reward not in REWARDS:
             raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
-        self.requirement = spec or flying_robot_requirement()
+        if problem is None:
+            if env.spec is None:
+                raise ValueError("STLMonitor needs a problem= for an env made without gym.make")
+            problem = make_problem(env.spec.id)
+        self.problem = problem
+        self.requirement = spec or self.problem.spec
         self.params = {**self.requirement.default, **(params or {})}
         self.signal_fn = signals or self.requirement.signals
         self.reward_mode = reward
-        self.dt = TS / N_SUBSTEPS
+        self.dt = self.problem.dt
         self._substates: list[np.ndarray] = []
 
     @property
     def trace(self) -> np.ndarray:
-        """The states recorded since the last reset, (T, 6), at dt = 0.05 s from t = 0."""
-        return np.concatenate(self._substates) if self._substates else np.zeros((0, 6))
+        """The states recorded since the last reset, (T, n), every ``dt`` from t = 0."""
+        if not self._substates:
+            return np.zeros((0, self.problem.state_dim))
+        return np.concatenate(self._substates)
 
     @property
     def signals(self) -> dict[str, np.ndarray]:

@@ -22,7 +22,7 @@ from benchmarks import (
     bench_seeds,
 )
 from benchmarks.common import BENCHMARKS_MD
-from trainers.cegil_dagger import Config
+from trainers.config import Config
 from trainers.policies import act, make_policy, save_policy
 
 

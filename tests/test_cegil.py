@@ -9,22 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import Trajectory
 from trainers import load_policy
-from trainers.cegil_dagger import (
-    EXIT_CODES,
-    NEW_DATA,
-    NO_COUNTER_EXAMPLE,
-    NO_NEW_DATA,
-    Config,
-    Run,
-    _departure_order,
-    fix_and_merge,
-    get_new_data,
-    main,
-)
+from trainers.cegil import _departure_order, fix_and_merge, get_new_data
+from trainers.cegil_dagger import EXIT_CODES, main
+from trainers.config import Config
+from trainers.dataset import Dataset
 from trainers.evaluate import main as evaluate_main
-from trainers.grid import Box, Dataset, StateGrid
+from trainers.grid import StateGrid
+from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Run
 
 from .conftest import TINY_RUN
 
@@ -89,7 +83,7 @@ def test_fix_and_merge_adds_cells_next_to_the_data(tmp_path):
     merged, status = fix_and_merge(run, run.dataset, traces)
     assert status == NEW_DATA and len(merged) > len(run.dataset)
     np.testing.assert_array_equal(merged.obs[: len(run.dataset)], run.dataset.obs)
-    assert len(run.grid.grid_filter(merged.states)) == len(merged)  # still one per cell
+    assert len(run.grid.grid_filter(run.states(merged.obs))) == len(merged)  # one per cell
 
 
 def test_dagger_baseline_runs(tmp_path):
@@ -117,7 +111,7 @@ def test_dagger_baseline_runs(tmp_path):
     [
         (["--method", "breach"], "method must be one of"),
         (["--eps", "0"], "eps must be > 0"),
-        (["--env-id", "CartPole-v1"], "unknown env_id 'CartPole-v1'"),
+        (["--problem", "CartPole-v1"], "unknown problem 'CartPole-v1'"),
     ],
 )
 def test_bad_arguments_exit_2_with_a_message(tmp_path, capsys, args, message):
@@ -163,7 +157,7 @@ def test_counter_example_samples_start_where_each_trace_leaves_the_data():
         return Trajectory(np.zeros(1), np.zeros((1, 6)), obs, np.zeros((len(x1), 2)))
 
     worst, other = trace([0, 0, 5, 6, 7]), trace([0, 3, 0, 9])
-    order = _departure_order(grid, [worst, other], covered)[:, 0]
+    order = _departure_order(grid, make_problem("FlyingRobot-v0"), [worst, other], covered)[:, 0]
     uncovered = order[order != 0]
     # first departures of both traces (worst first), then the second ones, then the third
     np.testing.assert_array_equal(uncovered, [5, 3, 6, 9, 7])

@@ -14,20 +14,15 @@ import pytest
 from scipy.stats import beta
 
 from cegil_gym.experts import ExpertFailure, FlyingRobotMPC
+from cegil_gym.problems import make_problem
 from cegil_gym.rollout import rollout
 from cegil_gym.specs import PSTLParameter, PSTLSpec, state_norm_signals
 from cegil_gym.stl import parse
-from trainers.cegil_dagger import (
-    NEW_DATA,
-    NO_COUNTER_EXAMPLE,
-    PROBLEMS,
-    Config,
-    Run,
-    cegil,
-    get_new_data,
-)
+from trainers.cegil import cegil, get_new_data
 from trainers.certificate import HELD_OUT_SEED, Certificate, uniform_starts, upper_bound
+from trainers.config import Config
 from trainers.evaluate import main as evaluate_main
+from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, Run
 
 
 @pytest.mark.parametrize(("k", "n"), [(0, 10_000), (0, 37), (3, 1000), (12, 100_000)])
@@ -175,11 +170,12 @@ class _DiesOnce:
 
 
 def test_a_killed_worker_loses_no_trace(tmp_path: Path, capfd) -> None:
-    starts = uniform_starts(PROBLEMS["FlyingRobot-v0"].x0, 6, np.random.default_rng(1))
+    robot = make_problem("FlyingRobot-v0")
+    starts = uniform_starts(robot.x0, 6, np.random.default_rng(1))
     killer = _DiesOnce(tmp_path / "killed")
-    traces = rollout(killer, starts, batched=False, n_jobs=2, steps=5)
+    traces = rollout(killer, robot, starts, batched=False, n_jobs=2, steps=5)
     assert (tmp_path / "killed").exists() and "a worker process died" in capfd.readouterr().err
-    serial = rollout(FlyingRobotMPC(), starts, batched=False, n_jobs=1, steps=5)
+    serial = rollout(FlyingRobotMPC(), robot, starts, batched=False, n_jobs=1, steps=5)
     assert len(traces) == len(serial)
     for got, want in zip(traces, serial, strict=True):
         np.testing.assert_array_equal(got.actions, want.actions)

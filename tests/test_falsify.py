@@ -3,19 +3,20 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 
 import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from cegil_gym.envs import X0_HIGH, X0_LOW
+from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import trace_robustness
 from cegil_gym.specs import PSTLParameter, PSTLSpec
 from cegil_gym.stl import parse
 from trainers.falsify import METHODS, falsify, nelder_mead
-from trainers.grid import Box
 
-X0 = Box(X0_LOW, X0_HIGH)
+FLYING_ROBOT = make_problem("FlyingRobot-v0")
+X0 = FLYING_ROBOT.x0
 FREE = ~X0.fixed
 SPAN = X0.high[FREE] - X0.low[FREE]
 TARGET = np.array([0.3, 0.7, 0.6, 0.4])  # in X0's free dimensions scaled to [0, 1]
@@ -35,12 +36,17 @@ def distance_signals(states: np.ndarray) -> dict[str, np.ndarray]:
 
 
 # Violated exactly when the start lies within RADIUS of TARGET; rho = distance - RADIUS.
-BALL = PSTLSpec(parse("always(y >= r)"), (PSTLParameter("r", RADIUS, 0, 1, -1),), distance_signals)
+BALL = dataclasses.replace(
+    FLYING_ROBOT,
+    spec=PSTLSpec(
+        parse("always(y >= r)"), (PSTLParameter("r", RADIUS, 0, 1, -1),), distance_signals
+    ),
+)
 
 
 @pytest.mark.parametrize("method", ["global-nelder-mead", "cmaes"])
 def test_finds_a_small_interior_region(method):
-    result = falsify(Coast(), X0, BALL, budget=300, method=method, batch_size=16, seed=1)
+    result = falsify(Coast(), BALL, budget=300, method=method, batch_size=16, seed=1)
     assert result.counter_examples, f"{method} missed; min rho {result.min_robustness}"
     rho = [t.robustness for t in result.counter_examples]
     assert all(r < 0 for r in rho) and rho == sorted(rho)
@@ -49,7 +55,7 @@ def test_finds_a_small_interior_region(method):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_results_are_consistent(method):
-    result = falsify(Coast(), X0, BALL, budget=40, method=method, batch_size=16, seed=0)
+    result = falsify(Coast(), BALL, budget=40, method=method, batch_size=16, seed=0)
     assert result.simulations == len(result.starts) == len(result.robustness) <= 40
     assert X0.contains(result.starts).all()
     again = trace_robustness([np.repeat(s[None], 2, 0) for s in result.starts], BALL)
@@ -60,28 +66,29 @@ def test_results_are_consistent(method):
 
 
 def test_stops_at_the_requested_count():
-    everything = PSTLSpec(
-        parse("always(y >= r)"), (PSTLParameter("r", 2.0, 0, 5, -1),), distance_signals
+    everything = dataclasses.replace(
+        FLYING_ROBOT,
+        spec=PSTLSpec(
+            parse("always(y >= r)"), (PSTLParameter("r", 2.0, 0, 5, -1),), distance_signals
+        ),
     )
-    result = falsify(
-        Coast(), X0, everything, budget=300, method="random", batch_size=8, stop_after=5
-    )
+    result = falsify(Coast(), everything, budget=300, method="random", batch_size=8, stop_after=5)
     assert result.simulations == 8 and len(result.counter_examples) == 8
 
 
 def test_corners_come_first_in_global_nelder_mead():
-    result = falsify(Coast(), X0, BALL, budget=16, method="global-nelder-mead", batch_size=16)
+    result = falsify(Coast(), BALL, budget=16, method="global-nelder-mead", batch_size=16)
     corners = (result.starts[:, FREE] - X0.low[FREE]) / SPAN
     assert {tuple(c) for c in corners} == {tuple(c) for c in np.ndindex(2, 2, 2, 2)}
 
 
 def test_bad_arguments():
     with pytest.raises(ValueError, match="unknown falsification method 'breach'"):
-        falsify(Coast(), X0, BALL, method="breach")
+        falsify(Coast(), BALL, method="breach")
     with pytest.raises(ValueError, match="budget and batch_size must be >= 1"):
-        falsify(Coast(), X0, BALL, budget=0)
+        falsify(Coast(), BALL, budget=0)
     with pytest.raises(ValueError, match="no free dimension"):
-        falsify(Coast(), Box(X0_LOW, X0_LOW), BALL)
+        falsify(Coast(), dataclasses.replace(BALL, x0=Box(X0.low, X0.low)))
 
 
 def drive(run, fun):

@@ -7,7 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from trainers.grid import Box, Dataset, StateGrid, coverage, get_init_samples, visited_cells
+from cegil_gym.problems import Box
+from trainers.dataset import Dataset
+from trainers.grid import StateGrid, coverage, get_init_samples, visited_cells
 
 # The paper's X0 (Section V).
 X0 = Box(
@@ -196,7 +198,6 @@ def test_dataset_concat_subset_and_ids() -> None:
     assert len(both) == 7
     assert both.next_traj_id == second.next_traj_id == 3
     np.testing.assert_array_equal(both.subset(np.array([4, 0])).obs, both.obs[[4, 0]])
-    assert both.states.shape == (7, 6)
     assert len(Dataset.empty(8, 2)) == 0
     assert Dataset.empty(8, 2).next_traj_id == 0
 

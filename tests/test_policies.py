@@ -11,7 +11,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.td3.policies import TD3Policy
 
 import trainers
-from trainers.grid import Dataset
+from trainers.dataset import Dataset
 from trainers.policies import (
     ImitationPolicy,
     act,

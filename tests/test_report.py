@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from cegil_gym.problems import make_problem
 from cegil_gym.stl.mining import ParetoFront, similarity_from_fronts
 from trainers import load_policy
-from trainers.cegil_dagger import PROBLEMS, Config
+from trainers.config import Config
 from trainers.grid import get_init_samples
 from trainers.report import (
     EXPERT_TRACES,
@@ -49,11 +50,11 @@ def test_per_iteration_fronts_from_the_cached_expert(run_dir: Path) -> None:
     report_path = run_dir / "report.json"
     run = json.loads(report_path.read_text())
     config = Config(**run["config"])
-    problem = PROBLEMS[config.env_id]
+    problem = make_problem(config.problem, **config.problem_kwargs)
     expert_reference(run_dir, problem, config, max_starts=8, n_jobs=1)  # fills the cache
-    no_expert = SimpleNamespace(x0=problem.x0, spec=problem.spec, expert=_no_expert)
+    no_expert = dataclasses.replace(problem, expert=_no_expert)
     reference = expert_reference(run_dir, no_expert, config, max_starts=8)  # from the cache
-    front = learner_front(load_policy(run_dir / "policy.pt"), reference.starts, problem.spec)
+    front = learner_front(load_policy(run_dir / "policy.pt"), reference.starts, problem)
     sigma = similarity_from_fronts(reference.front, front)
     assert sigma > 0
     assert similarity_from_fronts(reference.front, reference.front) == 1.0
@@ -65,12 +66,12 @@ def test_per_iteration_fronts_from_the_cached_expert(run_dir: Path) -> None:
     assert (run_dir / PICTURES["fronts"]).stat().st_size > 1000
 
 
-def _no_expert(config: Config) -> None:
+def _no_expert(**env_kwargs: object) -> None:
     raise AssertionError("the expert's traces should have come from the cache")
 
 
 def test_judging_starts_are_a_fixed_subset_of_the_epsilon_net() -> None:
-    x0 = PROBLEMS["FlyingRobot-v0"].x0
+    x0 = make_problem("FlyingRobot-v0").x0
     net = get_init_samples(x0, 0.8)
     starts = judging_starts(x0, 0.8, 5)
     assert len(starts) == 5

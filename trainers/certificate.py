@@ -19,16 +19,14 @@ Two uses, each on its own seed stream so that neither reuses the other's starts:
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 from scipy.stats import binomtest
 
+from cegil_gym.problems import Box, Problem
 from cegil_gym.rollout import Policy, Trajectory, rollout
-from cegil_gym.specs import PSTLSpec
-from trainers.grid import Box
 
 HELD_OUT_SEED = 12345
 """Seed of the held-out certificate starts: the same documented set for every learner."""
@@ -79,10 +77,9 @@ class Judgement:
 
 def judge(
     policy: Policy,
+    problem: Problem,
     starts: np.ndarray,
-    spec: PSTLSpec,
     *,
-    env_kwargs: Mapping[str, Any] | None = None,
     keep_counter_examples: bool = False,
     batch_size: int = BATCH_SIZE,
 ) -> Judgement:
@@ -92,7 +89,7 @@ def judge(
     """
     rho, cex = [], []
     for b in range(0, len(starts), batch_size):
-        traces = rollout(policy, starts[b : b + batch_size], spec=spec, env_kwargs=env_kwargs)
+        traces = rollout(policy, problem, starts[b : b + batch_size], robustness=True)
         rho.extend(t.robustness for t in traces)
         if keep_counter_examples:
             cex.extend(t for t in traces if t.robustness < 0)
@@ -103,17 +100,10 @@ def _rho(trace: Trajectory) -> float:
     return float(trace.robustness)
 
 
-def validate(
-    policy: Policy,
-    x0: Box,
-    spec: PSTLSpec,
-    samples: int,
-    rng: np.random.Generator,
-    env_kwargs: Mapping[str, Any] | None = None,
-) -> Judgement:
+def validate(policy: Policy, problem: Problem, samples: int, rng: np.random.Generator) -> Judgement:
     """The loop's check after an unsuccessful falsification: violating traces, worst first."""
-    starts = uniform_starts(x0, samples, rng)
-    return judge(policy, starts, spec, env_kwargs=env_kwargs, keep_counter_examples=True)
+    starts = uniform_starts(problem.x0, samples, rng)
+    return judge(policy, problem, starts, keep_counter_examples=True)
 
 
 @dataclass(frozen=True)
@@ -170,15 +160,13 @@ class Certificate:
 
 def certify(
     policy: Policy,
-    x0: Box,
-    spec: PSTLSpec,
+    problem: Problem,
     samples: int,
     *,
     confidence: float = 0.95,
     seed: int = HELD_OUT_SEED,
-    env_kwargs: Mapping[str, Any] | None = None,
 ) -> tuple[Certificate, Judgement]:
     """The certificate of ``policy`` on ``samples`` held-out uniform starts, and their rho."""
-    starts = uniform_starts(x0, samples, np.random.default_rng(seed))
-    judgement = judge(policy, starts, spec, env_kwargs=env_kwargs)
+    starts = uniform_starts(problem.x0, samples, np.random.default_rng(seed))
+    judgement = judge(policy, problem, starts)
     return Certificate.from_robustness(judgement.robustness, confidence, seed), judgement

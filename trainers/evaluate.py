@@ -18,10 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from trainers.cegil_dagger import PROBLEMS
+from cegil_gym.problems import Box, make_problem
 from trainers.certificate import HELD_OUT_SEED, Judgement, certify, judge
 from trainers.falsify import corners, from_unit
-from trainers.grid import Box
 from trainers.policies import load_policy
 
 DEFAULT_SAMPLES = 100_000
@@ -64,18 +63,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"need --samples >= 1 and 0 < --confidence < 1, got {samples}, {confidence}")
     # As the run did: more OpenMP threads than free cores made batched rollouts ~20x slower.
     torch.set_num_threads(config["torch_threads"])
-    problem = PROBLEMS[config["env_id"]]
-    env_kwargs = {"dynamics": config["dynamics"]}
-    certificate, uniform = certify(
-        policy,
-        problem.x0,
-        problem.spec,
-        samples,
-        confidence=confidence,
-        seed=args.seed,
-        env_kwargs=env_kwargs,
-    )
-    at_corners = judge(policy, corner_starts(problem.x0), problem.spec, env_kwargs=env_kwargs)
+    problem = make_problem(config["problem"], **config["problem_kwargs"])
+    certificate, uniform = certify(policy, problem, samples, confidence=confidence, seed=args.seed)
+    at_corners = judge(policy, problem, corner_starts(problem.x0))
     print(f"certificate: {certificate.summary()}")
     print(f"uniform starts: {worst(uniform)}")
     print(f"corners of X0: {at_corners.violations} of {len(at_corners.starts)} violate; "

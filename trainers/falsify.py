@@ -25,9 +25,8 @@ import numpy as np
 from scipy.stats import qmc
 from tqdm.auto import tqdm
 
+from cegil_gym.problems import Box, Problem
 from cegil_gym.rollout import Policy, Trajectory, rollout
-from cegil_gym.specs import PSTLSpec
-from trainers.grid import Box
 
 METHODS = ("global-nelder-mead", "cmaes", "random")
 
@@ -71,18 +70,16 @@ class _Objective:
     def __init__(
         self,
         policy: Policy,
-        x0: Box,
-        spec: PSTLSpec,
+        problem: Problem,
         params: Mapping[str, float] | None,
         budget: int,
         stop_after: int | None,
-        env_kwargs: Mapping[str, Any] | None,
         bar: Any,
     ):
-        self.policy, self.x0, self.spec, self.params = policy, x0, spec, params
-        self.budget, self.stop_after, self.env_kwargs = budget, stop_after, env_kwargs
+        self.policy, self.problem, self.x0, self.params = policy, problem, problem.x0, params
+        self.budget, self.stop_after = budget, stop_after
         self.bar = bar
-        self.free = ~x0.fixed
+        self.free = ~self.x0.fixed
         self.starts: list[np.ndarray] = []
         self.rho: list[float] = []
         self.counter_examples: list[Trajectory] = []
@@ -102,11 +99,7 @@ class _Objective:
         if len(u) == 0:
             raise _Budget
         trajectories = rollout(
-            self.policy,
-            from_unit(self.x0, u),
-            spec=self.spec,
-            params=self.params,
-            env_kwargs=self.env_kwargs,
+            self.policy, self.problem, from_unit(self.x0, u), robustness=True, params=self.params
         )
         rho = np.array([t.robustness for t in trajectories])
         self.starts.extend(t.initial_state for t in trajectories)
@@ -277,8 +270,7 @@ _SEARCH: dict[str, Callable[[_Objective, np.random.Generator, int], None]] = {
 
 def falsify(
     policy: Policy,
-    x0: Box,
-    spec: PSTLSpec,
+    problem: Problem,
     *,
     params: Mapping[str, float] | None = None,
     budget: int = 300,
@@ -286,14 +278,13 @@ def falsify(
     batch_size: int = 64,
     stop_after: int | None = None,
     seed: int = 0,
-    env_kwargs: Mapping[str, Any] | None = None,
     progress: bool = False,
 ) -> FalsificationResult:
-    """Minimise rho(spec(params)) of ``policy``'s closed loop over ``x0``.
+    """Minimise rho(Phi(params)) of ``policy``'s closed loop over the problem's X0.
 
     :param policy: the controller under test (any object with SB3's ``predict``).
-    :param x0: the initial set; its fixed dimensions stay fixed.
-    :param spec: the requirement; ``params`` its valuation (default p_bar).
+    :param problem: the plant, X0 (its fixed dimensions stay fixed) and the requirement.
+    :param params: the valuation (default p_bar).
     :param budget: the most closed-loop simulations to spend.
     :param method: one of ``global-nelder-mead``, ``cmaes``, ``random``.
     :param batch_size: candidates simulated together (vector env).
@@ -307,10 +298,10 @@ def falsify(
         raise ValueError(f"unknown falsification method {method!r}; expected one of {METHODS}")
     if budget < 1 or batch_size < 1:
         raise ValueError(f"budget and batch_size must be >= 1, got {budget} and {batch_size}")
-    if x0.fixed.all():
+    if problem.x0.fixed.all():
         raise ValueError("X0 has no free dimension to search")
     with tqdm(total=budget, desc=f"falsify ({method})", unit="sim", disable=not progress) as bar:
-        objective = _Objective(policy, x0, spec, params, budget, stop_after, env_kwargs, bar)
+        objective = _Objective(policy, problem, params, budget, stop_after, bar)
         with contextlib.suppress(_Budget):
             _SEARCH[method](objective, np.random.default_rng(seed), batch_size)
     return objective.result()

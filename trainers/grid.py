@@ -1,11 +1,10 @@
 """Grids over boxes and the dataset type of the CEGIL loop (paper, Sections III-B and IV).
 
-* :class:`Box` is an axis-aligned box: the initial set X0 or the state box B_r.
+* Boxes (:class:`cegil_gym.problems.Box`): the initial set X0 or the state box B_r.
 * :func:`get_init_samples` is ``getInitSamples`` (Algorithm 2): an epsilon-net of X0.
 * :class:`StateGrid` partitions a box into cells and implements ``gridFilter``, ``Cover`` and
   ``selectNeigh`` (Algorithms 2 and 3).
 * :func:`coverage` and :func:`visited_cells` are the two coverage numbers the trainer reports.
-* :class:`Dataset` holds the (observation, expert action) pairs that the learner imitates.
 
 The partition. Along a free dimension of side ``s`` a grid has ``n = ceil(s / (2 eps))`` equal
 cells of side ``h = s / n <= 2 eps``, anchored at the box's lower corner. When ``s`` is a multiple
@@ -21,72 +20,17 @@ unique keys: sparse, so a 6-D grid never allocates its cells.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass
 from itertools import product
-from pathlib import Path
-from typing import IO
 
 import numpy as np
 
-from cegil_gym.envs.dynamics import STATE_DIM
+from cegil_gym.problems import Box, check_points
 
 # Relative slack when counting cells, so that a side meant to be a multiple of 2 eps
 # (e.g. 5.0 / 0.8 = 6.250000000000001) does not gain a sliver cell from rounding.
 _CELL_COUNT_RTOL = 1e-9
 # Number of (candidate, neighbour) key pairs held in memory at once by select_neigh.
 _NEIGHBOUR_CHUNK = 1 << 20
-
-
-@dataclass(frozen=True, eq=False)
-class Box:
-    """An axis-aligned box ``{x : low <= x <= high}``; dimensions with ``low == high`` are fixed.
-
-    :param low: lower corner, shape (d,).
-    :param high: upper corner, shape (d,), ``high >= low``.
-    """
-
-    low: np.ndarray
-    high: np.ndarray
-
-    def __post_init__(self) -> None:
-        low = np.array(self.low, dtype=np.float64)
-        high = np.array(self.high, dtype=np.float64)
-        if low.ndim != 1 or low.shape != high.shape or low.size == 0:
-            raise ValueError(
-                f"Box needs low and high of the same shape (d,), got {low.shape} and {high.shape}"
-            )
-        if not (np.isfinite(low).all() and np.isfinite(high).all()):
-            raise ValueError(f"Box bounds must be finite, got low={low}, high={high}")
-        bad = np.flatnonzero(low > high)
-        if bad.size:
-            raise ValueError(f"Box needs low <= high; violated in dimensions {bad.tolist()}")
-        low.flags.writeable = False
-        high.flags.writeable = False
-        object.__setattr__(self, "low", low)
-        object.__setattr__(self, "high", high)
-
-    @property
-    def dim(self) -> int:
-        """Number of dimensions d."""
-        return self.low.size
-
-    @property
-    def fixed(self) -> np.ndarray:
-        """Boolean mask (d,) of the fixed dimensions (``low == high``)."""
-        return self.low == self.high
-
-    def contains(self, points: np.ndarray) -> np.ndarray:
-        """Which points lie in the (closed) box.
-
-        :param points: shape (..., d).
-        :return: boolean mask of shape (...).
-        """
-        points = _check_points(points, self.dim, "points")
-        return np.all((points >= self.low) & (points <= self.high), axis=-1)
 
 
 class StateGrid:
@@ -128,7 +72,7 @@ class StateGrid:
         :param states: shape (N, d).
         :return: int64 indices, shape (N, d), each in ``[0, shape)`` for states in the box.
         """
-        states = _check_points(states, self.box.dim, "states")
+        states = check_points(states, self.box.dim, "states")
         # Fixed dimensions have zero side; dividing by 1 there maps their single value to 0.
         side = np.where(self.box.fixed, 1.0, self.cell_side)
         index = np.floor((states - self.box.low) / side).astype(np.int64)
@@ -197,7 +141,7 @@ class StateGrid:
         """
         if budget < 0:
             raise ValueError(f"budget must be >= 0, got {budget}")
-        states = _check_points(states, self.box.dim, "states")
+        states = check_points(states, self.box.dim, "states")
         candidates = self.grid_filter(states, covered)
         if rng is not None:
             candidates = rng.permutation(candidates)
@@ -265,115 +209,6 @@ def visited_cells(grid: StateGrid, states: np.ndarray) -> int:
     return len(grid.cover(states))
 
 
-@contextmanager
-def atomic_write(path: str | os.PathLike[str]) -> Iterator[IO[bytes]]:
-    """Open a temporary file next to ``path`` for binary writing; move it onto ``path`` on success.
-
-    A crash mid-write leaves the previous file intact, so checkpoints are never half written.
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            yield fh
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
-@dataclass(frozen=True, eq=False)
-class Dataset:
-    """Samples of nominal (expert) traces: what the learner imitates.
-
-    :param obs: observations (x, u_{k-1}), shape (N, obs_dim).
-    :param actions: expert actions in the env's normalised units, shape (N, act_dim).
-    :param traj_id: id of the trace each sample comes from, shape (N,); ids are global, so
-        producers allocate new ones from :attr:`next_traj_id`.
-    :param time: time in seconds of each sample on its trace, shape (N,).
-    """
-
-    obs: np.ndarray
-    actions: np.ndarray
-    traj_id: np.ndarray
-    time: np.ndarray
-
-    def __post_init__(self) -> None:
-        fields = {
-            "obs": np.asarray(self.obs, dtype=np.float64),
-            "actions": np.asarray(self.actions, dtype=np.float64),
-            "traj_id": np.asarray(self.traj_id),
-            "time": np.asarray(self.time, dtype=np.float64),
-        }
-        for name, ndim in (("obs", 2), ("actions", 2), ("traj_id", 1), ("time", 1)):
-            if fields[name].ndim != ndim:
-                raise ValueError(f"Dataset.{name} must be {ndim}-D, got {fields[name].shape}")
-        n = len(fields["obs"])
-        lengths = {name: len(value) for name, value in fields.items()}
-        if set(lengths.values()) != {n}:
-            raise ValueError(f"Dataset fields differ in length: {lengths}")
-        if not np.issubdtype(fields["traj_id"].dtype, np.integer) and n:
-            raise ValueError(f"Dataset.traj_id must be integers, got {fields['traj_id'].dtype}")
-        fields["traj_id"] = fields["traj_id"].astype(np.int64)
-        for name in ("obs", "actions", "time"):
-            if not np.isfinite(fields[name]).all():
-                raise ValueError(f"Dataset.{name} has non-finite values")
-        for name, value in fields.items():
-            object.__setattr__(self, name, value)
-
-    @classmethod
-    def empty(cls, obs_dim: int, act_dim: int) -> Dataset:
-        """The empty dataset D_0."""
-        return cls(
-            obs=np.zeros((0, obs_dim)),
-            actions=np.zeros((0, act_dim)),
-            traj_id=np.zeros(0, dtype=np.int64),
-            time=np.zeros(0),
-        )
-
-    def __len__(self) -> int:
-        return len(self.obs)
-
-    @property
-    def states(self) -> np.ndarray:
-        """The plant states x, the first STATE_DIM observation components, shape (N, 6)."""
-        return self.obs[:, :STATE_DIM]
-
-    @property
-    def next_traj_id(self) -> int:
-        """A trace id not used in the dataset yet."""
-        return int(self.traj_id.max()) + 1 if len(self) else 0
-
-    def subset(self, index: np.ndarray) -> Dataset:
-        """The samples at ``index`` (integer indices or a boolean mask), in that order."""
-        return Dataset(self.obs[index], self.actions[index], self.traj_id[index], self.time[index])
-
-    @staticmethod
-    def concat(*datasets: Dataset) -> Dataset:
-        """All samples of the datasets, in order (trace ids are kept, not renumbered)."""
-        if not datasets:
-            raise ValueError("Dataset.concat needs at least one dataset")
-        return Dataset(
-            obs=np.concatenate([d.obs for d in datasets]),
-            actions=np.concatenate([d.actions for d in datasets]),
-            traj_id=np.concatenate([d.traj_id for d in datasets]),
-            time=np.concatenate([d.time for d in datasets]),
-        )
-
-    def save(self, path: str | os.PathLike[str]) -> None:
-        """Write the dataset to an ``.npz`` file atomically."""
-        with atomic_write(path) as fh:
-            np.savez(fh, obs=self.obs, actions=self.actions, traj_id=self.traj_id, time=self.time)
-
-    @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> Dataset:
-        """Read a dataset written by :meth:`save`."""
-        with np.load(path, allow_pickle=False) as data:
-            return cls(
-                obs=data["obs"], actions=data["actions"], traj_id=data["traj_id"], time=data["time"]
-            )
-
-
 def _in_cover(keys: np.ndarray, covered: np.ndarray) -> np.ndarray:
     """Elementwise membership of ``keys`` in a cover.
 
@@ -397,11 +232,3 @@ def _check_eps(eps: float | np.ndarray, dim: int) -> np.ndarray:
     if not (np.isfinite(eps_array).all() and (eps_array > 0).all()):
         raise ValueError(f"eps must be finite and > 0, got {eps}")
     return np.broadcast_to(eps_array, (dim,)).copy()
-
-
-def _check_points(points: np.ndarray, dim: int, name: str) -> np.ndarray:
-    """Return ``points`` as a float array whose last axis has length ``dim``."""
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim == 0 or points.shape[-1] != dim:
-        raise ValueError(f"{name} must have shape (..., {dim}), got {points.shape}")
-    return points

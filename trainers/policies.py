@@ -53,7 +53,8 @@ from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
 from tqdm.auto import tqdm
 
-from trainers.grid import Dataset, atomic_write
+from trainers.dataset import Dataset
+from trainers.storage import atomic_write
 
 DEFAULT_NET_ARCH: tuple[int, ...] = (256,) * 6
 """Hidden layers of the paper's network (Section V)."""

@@ -2,11 +2,13 @@
 
 Writes into RUN_DIR, headless (matplotlib's Agg canvas, no pyplot):
 
-* ``fronts.png``: the paper's Fig. 2 view, the slice s_ov = p_bar of the Pareto fronts over
-  (tau_tr, s_st): the expert's False domain shaded, the final learner's front, one front per
-  iteration when ``report.json`` holds them (``"front"``, ``"sigma"`` in each iteration);
-* ``trajectories.png``: expert and final learner from the same starts, x1-x2 paths and y(t)
-  with the thresholds s_st and s_ov of p_bar;
+* ``fronts.png``: the paper's Fig. 2 view, the Pareto fronts over the spec's last two
+  parameters, the others held at p_bar (for the flying robot: over (tau_tr, s_st) at s_ov =
+  15): the expert's False domain shaded, the final learner's front, one front per iteration
+  when ``report.json`` holds them (``"front"``, ``"sigma"`` in each iteration);
+* ``trajectories.png``: expert and final learner from the same starts: the problem's phase
+  plane (x1-x2 for the flying robot) and each signal of the spec over time, with the p_bar
+  levels the formula compares it with;
 * ``rmse.png``: training and validation RMSE per iteration;
 * ``robustness.png``: the learner's rho(Phi(p_bar)) over the certificate's held-out uniform
   starts of X0 (``trainers.certificate``);
@@ -17,13 +19,14 @@ of at most ``max_starts`` of them: the expert is slow, so its traces are simulat
 and cached in ``expert_traces.npz``. The trainer judges each iteration with the same pieces::
 
     reference = expert_reference(run.dir, run.problem, run.config)  # once, cached
-    front = learner_front(run.policy, reference.starts, run.problem.spec, run.config.dynamics)
+    front = learner_front(run.policy, reference.starts, run.problem)
     row["front"], row["sigma"] = front.to_dict(), similarity_from_fronts(reference.front, front)
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -33,28 +36,23 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from cegil_gym.rollout import DT, Policy, rollout
+from cegil_gym.problems import Box, Problem, make_problem
+from cegil_gym.rollout import Policy, rollout
 from cegil_gym.specs import PSTLSpec
 from cegil_gym.stl.mining import ParetoFront, check_monotone, mine_front, similarity_from_fronts
+from cegil_gym.stl.syntax import Formula, Predicate, Var
 from trainers.certificate import Certificate, certify
-from trainers.grid import Box, atomic_write, get_init_samples
+from trainers.config import Config
+from trainers.grid import get_init_samples
 from trainers.policies import load_policy
+from trainers.storage import atomic_write
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from trainers.cegil_dagger import Config, Problem
-
 EXPERT_TRACES = "expert_traces.npz"
 CERTIFICATE_RHO = "certificate.npz"
 """The final policy's rho from each held-out start, beside report.json's certificate."""
-SLICE_PARAMETER = "s_ov"
-"""Fig. 2 holds this parameter at its p_bar value ..."""
-SLICE_AXES = ("tau_tr", "s_st")
-"""... and draws the fronts over these two (x, y)."""
-OUTPUT_SIGNAL = "y"
-THRESHOLDS = ("s_st", "s_ov")
-"""Parameters of p_bar drawn as levels of the output signal y(t)."""
 PICTURES = {
     "fronts": "fronts.png",
     "trajectories": "trajectories.png",
@@ -73,7 +71,7 @@ class ExpertReference:
     """What a learner is judged against: the expert's traces from the judging starts.
 
     :param starts: the judging starts, (N, 6).
-    :param traces: the expert's closed-loop states from each, (T_i, 6) at dt = ``DT``.
+    :param traces: the expert's closed-loop states from each, (T_i, n) every ``problem.dt``.
     :param front: their Pareto front (:func:`cegil_gym.stl.mining.mine_front` defaults).
     """
 
@@ -98,11 +96,11 @@ def judging_starts(x0: Box, eps: float, max_starts: int, seed: int = 0) -> np.nd
 
 
 def closed_loop_states(
-    policy: Policy, starts: np.ndarray, dynamics: str, batched: bool = True, n_jobs: int = 1
+    policy: Policy, problem: Problem, starts: np.ndarray, batched: bool = True, n_jobs: int = 1
 ) -> list[np.ndarray]:
-    """States (T_i, 6) of ``policy``'s closed loop from each start (batched: the network)."""
+    """States (T_i, n) of ``policy``'s closed loop from each start (batched: the network)."""
     trajectories = rollout(
-        policy, starts, batched=batched, n_jobs=n_jobs, env_kwargs={"dynamics": dynamics}
+        policy, problem, starts, batched=batched, n_jobs=n_jobs, catch=problem.expert_failures
     )
     return [t.states for t in trajectories]
 
@@ -115,42 +113,48 @@ def expert_reference(
     :param directory: the run directory; ``expert_traces.npz`` there is reused when it holds
         the same starts and plant, else (re)written.
     :param problem: the run's problem (X0, spec, expert).
-    :param config: the run's settings (eps, dynamics).
+    :param config: the run's settings (eps).
     :param max_starts: most judging starts.
     :param n_jobs: worker processes for the expert.
     """
     starts = judging_starts(problem.x0, config.eps, max_starts)
     path = Path(directory) / EXPERT_TRACES
-    traces = _load_traces(path, starts, config.dynamics)
+    plant = _plant(problem)
+    traces = _load_traces(path, starts, plant)
     if traces is None:
-        expert = problem.expert(config)
-        traces = closed_loop_states(expert, starts, config.dynamics, batched=False, n_jobs=n_jobs)
-        _save_traces(path, starts, config.dynamics, traces)
-    return ExpertReference(starts, traces, mine_front(problem.spec, traces, DT))
+        expert = problem.make_expert()
+        traces = closed_loop_states(expert, problem, starts, batched=False, n_jobs=n_jobs)
+        _save_traces(path, starts, plant, traces)
+    return ExpertReference(starts, traces, mine_front(problem.spec, traces, problem.dt))
 
 
-def learner_front(
-    policy: Policy, starts: np.ndarray, spec: PSTLSpec, dynamics: str = "differential"
-) -> ParetoFront:
+def learner_front(policy: Policy, starts: np.ndarray, problem: Problem) -> ParetoFront:
     """The Pareto front of ``policy``'s traces from ``starts`` (batched rollouts: cheap)."""
-    return mine_front(spec, closed_loop_states(policy, starts, dynamics), DT)
+    return mine_front(problem.spec, closed_loop_states(policy, problem, starts), problem.dt)
 
 
-def _save_traces(path: Path, starts: np.ndarray, dynamics: str, traces: list[np.ndarray]) -> None:
+def _plant(problem: Problem) -> str:
+    """What the cached expert traces depend on besides their starts: the problem and env."""
+    return json.dumps([problem.id, problem.env_id, dict(problem.env_kwargs)], sort_keys=True)
+
+
+def _save_traces(path: Path, starts: np.ndarray, plant: str, traces: list[np.ndarray]) -> None:
     lengths = np.array([len(s) for s in traces])
     padded = np.full((len(traces), lengths.max(), traces[0].shape[1]), np.nan)
     for row, states in zip(padded, traces, strict=True):
         row[: len(states)] = states
     with atomic_write(path) as fh:
-        np.savez(fh, starts=starts, dynamics=np.array(dynamics), states=padded, lengths=lengths)
+        np.savez(fh, starts=starts, plant=np.array(plant), states=padded, lengths=lengths)
 
 
-def _load_traces(path: Path, starts: np.ndarray, dynamics: str) -> list[np.ndarray] | None:
+def _load_traces(path: Path, starts: np.ndarray, plant: str) -> list[np.ndarray] | None:
     """The cached traces if ``path`` holds them for these starts and plant, else None."""
     if not path.exists():
         return None
     with np.load(path, allow_pickle=False) as data:
-        if str(data["dynamics"]) != dynamics or not np.array_equal(data["starts"], starts):
+        if "plant" not in data or str(data["plant"]) != plant:
+            return None
+        if not np.array_equal(data["starts"], starts):
             return None
         return [row[:n] for row, n in zip(data["states"], data["lengths"], strict=True)]
 
@@ -164,58 +168,75 @@ def _figure(ncols: int = 1, width: float = 6.0) -> Figure:
     return Figure(figsize=(width * ncols, 4.5), layout="constrained")
 
 
+def front_axes(spec: PSTLSpec) -> tuple[tuple[str, ...], tuple[str, str]]:
+    """Fig. 2's layout: the parameters held at p_bar and the two drawn (the last two)."""
+    if len(spec.names) < 2:
+        raise ValueError(f"drawing a front needs two parameters, the spec has {spec.names}")
+    return spec.names[:-2], (spec.names[-2], spec.names[-1])
+
+
 def plot_fronts(
     path: Path,
+    spec: PSTLSpec,
     expert: ParetoFront,
     learner: ParetoFront,
     sigma: float,
-    value: float,
     history: Sequence[tuple[int, ParetoFront, float | None]] = (),
 ) -> float:
-    """Fig. 2: the slices SLICE_PARAMETER = ``value`` of the expert's and learners' fronts.
+    """Fig. 2: the expert's and learners' fronts over the spec's last two parameters, the
+    others held at p_bar (the slice; none for a two-parameter spec).
 
     :param path: where the PNG goes.
+    :param spec: the requirement, whose parameters name the axes.
     :param expert: the expert's front (full box).
     :param learner: the final learner's front, on the same grid.
     :param sigma: sigma of the final learner over the full box.
-    :param value: where to slice, a grid value (p_bar's is one by default).
     :param history: (iteration, front, sigma or None) of earlier learners, drawn thinner.
     :return: sigma on the slice (the ratio of the drawn areas).
     """
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    cut = [f.slice(SLICE_PARAMETER, value) for f in (expert, learner)]
-    sigma_slice = similarity_from_fronts(*cut)
-    ix, iy = (expert.names.index(n) for n in SLICE_AXES)
+    held, axes = front_axes(spec)
+
+    def cut(front: ParetoFront) -> ParetoFront:
+        for name in held:
+            front = front.slice(name, spec.default[name])
+        return front
+
+    cuts = [cut(f) for f in (expert, learner)]
+    sigma_slice = similarity_from_fronts(*cuts)
+    ix, iy = (expert.names.index(n) for n in axes)
     xs = np.linspace(expert.low[ix], expert.high[ix], RASTER)
     ys = np.linspace(expert.low[iy], expert.high[iy], RASTER)
     grid = np.zeros((RASTER, RASTER, len(expert.names)))
-    grid[..., expert.names.index(SLICE_PARAMETER)] = value
+    for name in held:
+        grid[..., expert.names.index(name)] = spec.default[name]
     grid[..., ix], grid[..., iy] = np.meshgrid(xs, ys)
 
     fig = _figure()
     ax = fig.add_subplot()
-    ax.contourf(xs, ys, cut[0].is_false(grid), levels=[0.5, 1.5], colors=["tab:red"], alpha=0.3)
+    ax.contourf(xs, ys, cuts[0].is_false(grid), levels=[0.5, 1.5], colors=["tab:red"], alpha=0.3)
     handles = [Patch(color="tab:red", alpha=0.3, label="False(C), expert")]
     colours = _colours(len(history))
     for (iteration, front, s), colour in zip(history, colours, strict=True):
-        false = front.slice(SLICE_PARAMETER, value).is_false(grid)
+        false = cut(front).is_false(grid)
         ax.contour(xs, ys, false, levels=[0.5], colors=[colour], linewidths=1.0, alpha=0.7)
         label = f"N_{iteration}" + ("" if s is None else f" ($\\sigma$ = {s:.3f})")
         handles.append(Line2D([], [], color=colour, lw=1.0, alpha=0.7, label=label))
-    learner_false = cut[1].is_false(grid)
+    learner_false = cuts[1].is_false(grid)
     ax.contourf(xs, ys, learner_false, levels=[0.5, 1.5], colors="none", hatches=["//"])
     ax.contour(xs, ys, learner_false, levels=[0.5], colors=["k"], linewidths=2.0)
-    ax.plot(cut[1].points[:, ix], cut[1].points[:, iy], "k.", ms=4, clip_on=False)
+    ax.plot(cuts[1].points[:, ix], cuts[1].points[:, iy], "k.", ms=4, clip_on=False)
     label = f"False(N), final learner ($\\sigma$ = {sigma:.3f}; slice {sigma_slice:.3f})"
     handles.insert(1, Patch(facecolor="none", edgecolor="k", hatch="//", label=label))
+    where = ", ".join(f"{name} = {spec.default[name]:g}" for name in held)
     ax.set(
-        xlabel=SLICE_AXES[0],
-        ylabel=SLICE_AXES[1],
+        xlabel=axes[0],
+        ylabel=axes[1],
         xlim=(xs[0], xs[-1]),
         ylim=(ys[0], ys[-1]),
-        title=f"Pareto fronts at {SLICE_PARAMETER} = {value:g}",
+        title=f"Pareto fronts at {where}" if held else "Pareto fronts",
     )
     ax.legend(handles=handles, loc="upper right", fontsize="small")
     fig.savefig(path, dpi=120)
@@ -228,31 +249,57 @@ def _colours(n: int) -> list[tuple[float, ...]]:
     return [colormaps["viridis"](v) for v in np.linspace(0.0, 0.85, n)]
 
 
+def thresholds(formula: Formula, signal: str) -> set[str]:
+    """The parameters that ``formula`` compares ``signal`` with directly (``y <= s_ov``)."""
+    found: set[str] = set()
+    stack: list[Any] = [formula]
+    while stack:
+        node = stack.pop()
+        if isinstance(node, Predicate):
+            sides = {node.left, node.right}
+            if Var(signal) in sides:
+                found |= {v.name for v in sides if isinstance(v, Var) and v.name != signal}
+        elif dataclasses.is_dataclass(node):
+            stack += [getattr(node, f.name) for f in dataclasses.fields(node)]
+    return found
+
+
 def plot_trajectories(
-    path: Path, spec: PSTLSpec, expert: Sequence[np.ndarray], learner: Sequence[np.ndarray]
+    path: Path, problem: Problem, expert: Sequence[np.ndarray], learner: Sequence[np.ndarray]
 ) -> None:
-    """Expert (solid) and learner (dashed) from the same starts: x1-x2 paths and y(t)."""
-    fig = _figure(ncols=2)
-    paths, outputs = fig.subplots(1, 2)
+    """Expert (solid) and learner (dashed) from the same starts: the problem's phase plane,
+    then each of the spec's signals over time with the p_bar levels it is compared with."""
+    spec = problem.spec
+    names = list(spec.signals(expert[0]))
+    panels = ([problem.phase_plane] if problem.phase_plane else []) + names
+    fig = _figure(ncols=len(panels))
+    axes = np.atleast_1d(fig.subplots(1, len(panels)))
     colours = _colours(min(len(expert), SHOWN_TRAJECTORIES))
     for c, e, n in zip(colours, expert, learner, strict=False):
         for states, style in ((e, "-"), (n, "--")):
-            paths.plot(states[:, 0], states[:, 1], style, color=c, lw=1.2)
-            y = spec.signals(states)[OUTPUT_SIGNAL]
-            outputs.plot(np.arange(len(y)) * DT, y, style, color=c, lw=1.2)
-    paths.plot(0.0, 0.0, "k+", ms=12)
-    paths.set(xlabel="x1", ylabel="x2", title="paths: expert solid, learner dashed")
-    paths.set_aspect("equal", adjustable="datalim")
-    for name in THRESHOLDS:
-        outputs.axhline(spec.default[name], color="grey", ls=":", lw=1)
-        outputs.annotate(
-            f"{name} = {spec.default[name]:g}",
-            (0.0, spec.default[name]),
-            textcoords="offset points",
-            xytext=(2, 2),
-            fontsize="small",
-        )
-    outputs.set(xlabel="t [s]", ylabel=OUTPUT_SIGNAL, title=f"{OUTPUT_SIGNAL}(t) = ||x(t)||")
+            signals = spec.signals(states)
+            for ax, panel in zip(axes, panels, strict=True):
+                if isinstance(panel, tuple):
+                    i, j = (problem.state_names.index(name) for name in panel)
+                    ax.plot(states[:, i], states[:, j], style, color=c, lw=1.2)
+                else:
+                    y = signals[panel]
+                    ax.plot(np.arange(len(y)) * problem.dt, y, style, color=c, lw=1.2)
+    for ax, panel in zip(axes, panels, strict=True):
+        if isinstance(panel, tuple):
+            ax.set(xlabel=panel[0], ylabel=panel[1], title="paths: expert solid, learner dashed")
+            ax.set_aspect("equal", adjustable="datalim")
+            continue
+        for name in sorted(thresholds(spec.formula, panel)):
+            ax.axhline(spec.default[name], color="grey", ls=":", lw=1)
+            ax.annotate(
+                f"{name} = {spec.default[name]:g}",
+                (0.0, spec.default[name]),
+                textcoords="offset points",
+                xytext=(2, 2),
+                fontsize="small",
+            )
+        ax.set(xlabel="t [s]", ylabel=panel, title=f"{panel}(t): expert solid, learner dashed")
     fig.savefig(path, dpi=120)
 
 
@@ -311,17 +358,14 @@ def report(
     :param samples: held-out uniform starts of the certificate, when the run has none.
     :param n_jobs: worker processes for the expert.
     """
-    # Imported here: trainers.cegil_dagger may import this module for per-iteration judging.
-    from trainers.cegil_dagger import PROBLEMS, Config
-
     run = json.loads((directory / "report.json").read_text())
     config = Config(**run["config"])
-    problem = PROBLEMS[config.env_id]
+    problem = make_problem(config.problem, **config.problem_kwargs)
     policy = load_policy(directory / "policy.pt")
     reference = expert_reference(directory, problem, config, max_starts=max_starts, n_jobs=n_jobs)
-    check_monotone(problem.spec, reference.traces, DT)
-    learner_traces = closed_loop_states(policy, reference.starts, config.dynamics)
-    front = mine_front(problem.spec, learner_traces, DT)
+    check_monotone(problem.spec, reference.traces, problem.dt)
+    learner_traces = closed_loop_states(policy, problem, reference.starts)
+    front = mine_front(problem.spec, learner_traces, problem.dt)
     sigma = similarity_from_fronts(reference.front, front)
     history = [
         (r["iteration"], ParetoFront.from_dict(r["front"]), r.get("sigma"))
@@ -331,16 +375,12 @@ def report(
     certificate, robustness = run_certificate(directory, run, policy, problem, config, samples)
 
     sigma_slice = plot_fronts(
-        directory / PICTURES["fronts"],
-        reference.front,
-        front,
-        sigma,
-        problem.spec.default[SLICE_PARAMETER],
-        history,
+        directory / PICTURES["fronts"], problem.spec, reference.front, front, sigma, history
     )
     plot_trajectories(
-        directory / PICTURES["trajectories"], problem.spec, reference.traces, learner_traces
+        directory / PICTURES["trajectories"], problem, reference.traces, learner_traces
     )
+    held, _ = front_axes(problem.spec)
     plot_rmse(directory / PICTURES["rmse"], run["iterations"])
     plot_robustness(directory / PICTURES["robustness"], robustness)
 
@@ -349,7 +389,7 @@ def report(
     numbers = {
         "status": f"{last['status']} (after {last['iteration']} iterations)",
         "sigma(C, N), whole box": f"{sigma:.4f}",
-        f"sigma on the slice {SLICE_PARAMETER} = p_bar": f"{sigma_slice:.4f}",
+        f"sigma on the slice {', '.join(held) or 'none'} = p_bar": f"{sigma_slice:.4f}",
         "vol False(C) / vol False(N)": f"{reference.front.false_volume:.2f} / "
         f"{front.false_volume:.2f}",
         "judging starts (epsilon-net)": f"{len(reference.starts)} (eps = {config.eps})",
@@ -383,14 +423,7 @@ def run_certificate(
     if run.get("certificate") and path.exists():
         with np.load(path) as saved:
             return Certificate(**run["certificate"]), saved["robustness"]
-    certificate, judgement = certify(
-        policy,
-        problem.x0,
-        problem.spec,
-        samples,
-        confidence=config.confidence,
-        env_kwargs={"dynamics": config.dynamics},
-    )
+    certificate, judgement = certify(policy, problem, samples, confidence=config.confidence)
     return certificate, judgement.robustness
 
 

@@ -1,0 +1,289 @@
+"""Problems: a plant, its requirement and its expert, handed to the generic CEGIL loop.
+
+A :class:`Problem` says everything the loop needs and nothing in ``trainers/`` knows a plant:
+rollouts, grids, the falsifier, the certificate and the report all take one. Problems live in
+a registry that mirrors Gymnasium's::
+
+    import cegil_gym
+    from cegil_gym.problems import make_problem, list_problems, register_problem
+
+    list_problems()                          # ('AdaptiveCruise-v0', 'FlyingRobot-v0', ...)
+    problem = make_problem("FlyingRobot-v0", dynamics="rigid")   # kwargs go to the factory
+    register_problem("MyPlant-v0", "my_package.plant:make_problem")
+
+``python -m trainers.cegil_dagger --problem ID`` takes a registered id, or
+``--problem package.module:factory`` for a factory that nobody registered.
+
+The env contract (checked by :func:`check_problem` before any expert time is spent):
+
+* ``env.reset(options={"initial_state": x, "previous_action": u})`` starts from the plant
+  state x (shape (n,)) with u_{-1} = u; a vector env takes (N, n) and (N, m);
+* the observation is the plant state followed by the previous action, (x, u_{k-1}), so that
+  an observation of a counter-example trace is a state to restart the expert from;
+* ``info["substates"]`` holds the plant states sampled every ``dt`` seconds: (1, n) after
+  reset and (substeps, n) after each step (a vector env adds the batch axis first). The STL
+  requirement is judged on that trace.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from cegil_gym.specs import PSTLSpec
+
+
+@dataclass(frozen=True, eq=False)
+class Box:
+    """An axis-aligned box ``{x : low <= x <= high}``; dimensions with ``low == high`` are fixed.
+
+    :param low: lower corner, shape (d,).
+    :param high: upper corner, shape (d,), ``high >= low``.
+    """
+
+    low: np.ndarray
+    high: np.ndarray
+
+    def __post_init__(self) -> None:
+        low = np.array(self.low, dtype=np.float64)
+        high = np.array(self.high, dtype=np.float64)
+        if low.ndim != 1 or low.shape != high.shape or low.size == 0:
+            raise ValueError(
+                f"Box needs low and high of the same shape (d,), got {low.shape} and {high.shape}"
+            )
+        if not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise ValueError(f"Box bounds must be finite, got low={low}, high={high}")
+        bad = np.flatnonzero(low > high)
+        if bad.size:
+            raise ValueError(f"Box needs low <= high; violated in dimensions {bad.tolist()}")
+        low.flags.writeable = False
+        high.flags.writeable = False
+        object.__setattr__(self, "low", low)
+        object.__setattr__(self, "high", high)
+
+    @property
+    def dim(self) -> int:
+        """Number of dimensions d."""
+        return self.low.size
+
+    @property
+    def fixed(self) -> np.ndarray:
+        """Boolean mask (d,) of the fixed dimensions (``low == high``)."""
+        return self.low == self.high
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """Which points lie in the (closed) box.
+
+        :param points: shape (..., d).
+        :return: boolean mask of shape (...).
+        """
+        points = check_points(points, self.dim, "points")
+        return np.all((points >= self.low) & (points <= self.high), axis=-1)
+
+
+def check_points(points: np.ndarray, dim: int, name: str) -> np.ndarray:
+    """Return ``points`` as a float array whose last axis has length ``dim``."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim == 0 or points.shape[-1] != dim:
+        raise ValueError(f"{name} must have shape (..., {dim}), got {points.shape}")
+    return points
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A plant, its PSTL requirement and its expert: everything the CEGIL loop needs.
+
+    :param id: the registry id (a run directory is named after it).
+    :param env_id: the Gymnasium id of the plant, which follows the module's env contract.
+    :param x0: the initial set X0 (fixed dimensions have ``low == high``).
+    :param state_box: the box of the state-space grids (gridFilter, Cover, selectNeigh).
+    :param spec: the requirement Phi(p) and p_bar; its signals are computed from states.
+    :param expert: ``expert(**env_kwargs)`` builds the expert, any object with SB3's
+        ``predict``; an expert that may fail raises one of ``expert_failures``.
+    :param dt: sample period (s) of ``info["substates"]``, the trace that Phi is judged on.
+    :param control_period: seconds between two actions.
+    :param state_names: a name per plant state, for messages and plots.
+    :param env_kwargs: keyword arguments of ``gymnasium.make`` (and of ``expert``).
+    :param expert_failures: the exceptions of a failed expert solve: the loop leaves such a
+        label out and counts it, instead of stopping.
+    :param phase_plane: two state names whose paths the report draws, or None.
+    """
+
+    id: str
+    env_id: str
+    x0: Box
+    state_box: Box
+    spec: PSTLSpec
+    expert: Callable[..., Any]
+    dt: float
+    control_period: float
+    state_names: tuple[str, ...]
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    expert_failures: tuple[type[Exception], ...] = ()
+    phase_plane: tuple[str, str] | None = None
+
+    def __post_init__(self) -> None:
+        n = len(self.state_names)
+        if self.x0.dim != n or self.state_box.dim != n:
+            raise ValueError(
+                f"problem {self.id!r}: X0 ({self.x0.dim}-D) and the state box "
+                f"({self.state_box.dim}-D) must have one dimension per state {self.state_names}"
+            )
+        outside = np.flatnonzero(
+            (self.x0.low < self.state_box.low) | (self.x0.high > self.state_box.high)
+        )
+        if outside.size:
+            names = [self.state_names[i] for i in outside]
+            raise ValueError(f"problem {self.id!r}: X0 leaves the state box in {names}")
+        if not (self.dt > 0 and self.control_period >= self.dt):
+            raise ValueError(
+                f"problem {self.id!r}: need 0 < dt <= control_period, got {self.dt} and "
+                f"{self.control_period}"
+            )
+        if self.phase_plane is not None and not set(self.phase_plane) <= set(self.state_names):
+            raise ValueError(
+                f"problem {self.id!r}: phase_plane {self.phase_plane} names no states of "
+                f"{self.state_names}"
+            )
+
+    @property
+    def state_dim(self) -> int:
+        """n, the number of plant states."""
+        return len(self.state_names)
+
+    @functools.cached_property
+    def spaces(self) -> tuple[gym.Space, gym.Space]:
+        """The env's (observation space, action space), from one ``gymnasium.make``."""
+        env = gym.make(self.env_id, **self.env_kwargs)
+        spaces = env.observation_space, env.action_space
+        env.close()
+        return spaces
+
+    @property
+    def action_dim(self) -> int:
+        """m, the number of action components (a Box action space of shape (m,))."""
+        return int(np.prod(self.spaces[1].shape))
+
+    @property
+    def episode_steps(self) -> int:
+        """Control steps per episode: the env's registered ``max_episode_steps``."""
+        steps = gym.spec(self.env_id).max_episode_steps
+        if steps is None:
+            raise ValueError(f"problem {self.id!r}: {self.env_id} has no max_episode_steps")
+        return steps
+
+    def make_expert(self) -> Any:
+        """A new expert for this plant."""
+        return self.expert(**self.env_kwargs)
+
+    def split(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Observations (..., n + m) -> plant states (..., n) and previous actions (..., m)."""
+        observations = np.asarray(observations)
+        return observations[..., : self.state_dim], observations[..., self.state_dim :]
+
+
+# -- the registry ----------------------------------------------------------------------------
+
+Factory = Callable[..., Problem]
+_REGISTRY: dict[str, Factory | str] = {}
+
+
+def register_problem(id: str, entry_point: Factory | str) -> None:
+    """Register a problem factory under ``id``: a callable, or ``"package.module:function"``
+    (imported when the problem is first made, as Gymnasium's entry points are)."""
+    if id in _REGISTRY:
+        raise ValueError(f"problem {id!r} is already registered")
+    _REGISTRY[id] = entry_point
+
+
+def list_problems() -> tuple[str, ...]:
+    """The registered ids, sorted."""
+    return tuple(sorted(_REGISTRY))
+
+
+def make_problem(id: str, **kwargs: Any) -> Problem:
+    """The problem registered as ``id`` or named by ``"package.module:factory"``.
+
+    :param kwargs: passed to the factory (e.g. the flying robot's ``dynamics``).
+    :raises ValueError: an unknown id, with the registered ones.
+    """
+    if id in _REGISTRY:
+        entry_point = _REGISTRY[id]
+    elif ":" in id:
+        entry_point = id
+    else:
+        raise ValueError(
+            f"unknown problem {id!r}; registered: {', '.join(list_problems())}, or give "
+            "package.module:factory"
+        )
+    factory = _resolve(entry_point) if isinstance(entry_point, str) else entry_point
+    problem = factory(**kwargs)
+    if not isinstance(problem, Problem):
+        raise TypeError(f"{id}: the factory returned {type(problem).__name__}, not a Problem")
+    return problem
+
+
+def _resolve(path: str) -> Factory:
+    module_name, _, attribute = path.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:
+        raise ValueError(f"problem {path!r}: cannot import {module_name!r} ({e})") from e
+    try:
+        return getattr(module, attribute)
+    except AttributeError:
+        raise ValueError(f"problem {path!r}: {module_name} has no {attribute!r}") from None
+
+
+# -- the checks before any expert time -------------------------------------------------------
+
+
+def check_problem(problem: Problem) -> None:
+    """Check the env contract, the spec's signals and the expert's action shape.
+
+    Costs one env reset and step and one expert action, from the lower corner of X0.
+
+    :raises ValueError: naming the problem and what is missing.
+    """
+    where = f"problem {problem.id!r} ({problem.env_id})"
+    try:
+        env = gym.make(problem.env_id, **problem.env_kwargs)
+    except gym.error.Error as e:
+        raise ValueError(f"{where}: gymnasium cannot make the env: {e}") from e
+    n, (m,) = problem.state_dim, env.action_space.shape
+    start = problem.x0.low
+    try:
+        obs, info = env.reset(options={"initial_state": start, "previous_action": np.zeros(m)})
+    except (TypeError, ValueError, KeyError) as e:
+        raise ValueError(
+            f"{where}: reset(options={{'initial_state', 'previous_action'}}) failed: {e}"
+        ) from e
+    if np.shape(obs) != (n + m,) or not np.allclose(obs[:n], start):
+        raise ValueError(
+            f"{where}: the observation after reset must be the start and the previous action, "
+            f"shape ({n + m},); got {np.shape(obs)}: {obs}"
+        )
+    if np.shape(info.get("substates")) != (1, n):
+        raise ValueError(f"{where}: reset's info needs 'substates' of shape (1, {n})")
+    obs, *_, info = env.step(np.zeros(m, dtype=env.action_space.dtype))
+    substeps = round(problem.control_period / problem.dt)
+    if np.shape(info.get("substates")) != (substeps, n):
+        raise ValueError(
+            f"{where}: step's info needs 'substates' of shape ({substeps}, {n}) "
+            f"(control_period / dt = {problem.control_period} / {problem.dt})"
+        )
+    signals = problem.spec.signals(np.tile(start, (2, 1)))
+    missing = problem.spec.formula.names - set(problem.spec.names) - set(signals)
+    if missing:
+        raise ValueError(f"{where}: the spec's signals give no {sorted(missing)}")
+    action, _ = problem.make_expert().predict(obs, deterministic=True)
+    if np.shape(action) != (m,):
+        raise ValueError(
+            f"{where}: the expert's action has shape {np.shape(action)}, the env's {(m,)}"
+        )

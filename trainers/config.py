@@ -1,0 +1,109 @@
+"""The settings of a training run: one dataclass, every field a command-line flag and a TOML key."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import cegil_gym  # noqa: F401  (registers the problems)
+from cegil_gym.problems import list_problems
+from trainers.falsify import METHODS
+
+
+@dataclass
+class Config:
+    """Settings of a run; every field is also a command-line flag (``--k-max`` for k_max)."""
+
+    problem: str = field(
+        default="FlyingRobot-v0",
+        metadata={"help": "a registered problem id, or package.module:factory"},
+    )
+    problem_kwargs: dict[str, Any] = field(
+        default_factory=dict,
+        metadata={"help": "keyword arguments of the problem's factory, JSON, e.g. "
+                  '\'{"dynamics": "rigid"}\''},
+    )  # fmt: skip
+    algorithm: str = field(
+        default="cegil", metadata={"help": "cegil (Algorithms 1-3) or dagger (baseline)"}
+    )
+    eps: float = field(default=0.3, metadata={"help": "half side of the epsilon-net cells over X0"})
+    state_eps: float = field(
+        default=0.1, metadata={"help": "half side of the state-space grid cells (gridFilter)"}
+    )
+    fine_eps: float = field(
+        default=0.1, metadata={"help": "half side of the finer grid of the coverage measure"}
+    )
+    k_max: int = field(default=10, metadata={"help": "most iterations of Algorithm 1"})
+    budget: int = field(default=2000, metadata={"help": "falsification budget, simulations"})
+    method: str = field(
+        default="global-nelder-mead", metadata={"help": f"falsifier: {', '.join(METHODS)}"}
+    )
+    validation: int = field(
+        default=100_000,
+        metadata={
+            "help": "i.i.d. uniform starts of X0 that must be clean too before 'No "
+            "counter-example found.'; violating ones are counter-examples (0: the paper's loop)"
+        },
+    )
+    certificate: int = field(
+        default=100_000,
+        metadata={"help": "held-out uniform starts of the final certificate (0: none)"},
+    )
+    confidence: float = field(
+        default=0.95, metadata={"help": "confidence 1 - delta of the certificate's bound"}
+    )
+    neigh_budget: int = field(
+        default=128, metadata={"help": "selectNeigh: most new nominal traces per iteration"}
+    )
+    policy: str = field(
+        default="imitation",
+        metadata={"help": "learner: imitation, ppo, td3 or package.module:Class"},
+    )
+    epochs: int = field(default=300, metadata={"help": "most training epochs per iteration"})
+    batch_size: int = field(default=256, metadata={"help": "training minibatch size"})
+    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
+    patience: int = field(default=60, metadata={"help": "early-stopping patience, epochs"})
+    warm_start: bool = field(
+        default=True, metadata={"help": "continue training the previous network each iteration"}
+    )
+    dagger_rollouts: int = field(
+        default=32, metadata={"help": "dagger: learner rollouts labelled per iteration"}
+    )
+    dagger_beta: float = field(
+        default=0.5, metadata={"help": "dagger: expert share of the mixture, decays as beta^k"}
+    )
+    n_jobs: int = field(default=2, metadata={"help": "worker processes for the expert"})
+    torch_threads: int = field(default=1, metadata={"help": "torch threads for training"})
+    seed: int = field(default=0, metadata={"help": "seed of everything random"})
+    output_dir: str = field(default="runs", metadata={"help": "where run directories go"})
+    progress: bool = field(default=True, metadata={"help": "show progress bars"})
+
+    def __post_init__(self) -> None:
+        if self.problem not in list_problems() and ":" not in self.problem:
+            raise ValueError(
+                f"unknown problem {self.problem!r}; registered: {', '.join(list_problems())}, "
+                "or give package.module:factory"
+            )
+        if self.algorithm not in ("cegil", "dagger"):
+            raise ValueError(f"algorithm must be 'cegil' or 'dagger', got {self.algorithm!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        for name in ("eps", "state_eps", "fine_eps", "lr"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("validation", "certificate"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.confidence < 1:
+            raise ValueError(f"confidence must lie in (0, 1), got {self.confidence}")
+        for name in (
+            "k_max",
+            "budget",
+            "neigh_budget",
+            "epochs",
+            "batch_size",
+            "n_jobs",
+            "torch_threads",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

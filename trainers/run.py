@@ -1,0 +1,331 @@
+"""One training run: its settings, problem, dataset, policy and directory (checkpoints).
+
+:class:`Run` holds the paper's helper functions as methods (``simNominal``, ``gridFilter``,
+``Cover``, ``falsify``, ``Train``), bound to the run's problem and settings, so that
+Algorithms 1-3 in :mod:`trainers.cegil` read as the paper's lines. Each iteration is one
+:class:`IterationReport` row of ``report.json``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3.common.base_class import BasePolicy
+from stable_baselines3.common.logger import Logger, configure
+
+from cegil_gym.problems import Problem, make_problem
+from cegil_gym.rollout import Trajectory, rollout
+from cegil_gym.stl.mining import similarity_from_fronts
+from trainers.certificate import Certificate, Judgement, certify, validate
+from trainers.config import Config
+from trainers.dataset import Dataset
+from trainers.falsify import FalsificationResult, falsify
+from trainers.grid import StateGrid, coverage
+from trainers.policies import fit_policy, load_policy, make_policy, save_policy
+from trainers.report import CERTIFICATE_RHO, ExpertReference, expert_reference, learner_front
+from trainers.storage import atomic_write, write_json
+
+NEW_DATA = "New data available for training."
+NO_COUNTER_EXAMPLE = "No counter-example found."
+NO_NEW_DATA = "Counter-examples do not add new data."
+VALIDATION_STREAM = 1
+"""Third word of the validation starts' seed, (seed, k, VALIDATION_STREAM)."""
+
+
+@dataclass
+class IterationReport:
+    """The figures of one iteration of Algorithm 1, one row of ``report.json``."""
+
+    iteration: int
+    status: str
+    dataset_size: int
+    train_rmse: float | None
+    val_rmse: float | None
+    simulations: int
+    counter_examples: int
+    min_robustness: float | None
+    coverage_x0: float
+    visited_cells: int
+    expert_solves: int
+    expert_failures: int
+    wall_time: float
+    sigma: float | None = None
+    front: dict[str, Any] | None = None
+    validation_samples: int = 0
+    validation_violations: int | None = None
+
+    def summary(self) -> str:
+        rmse = "-" if self.train_rmse is None else f"{self.train_rmse:.4f}/{self.val_rmse:.4f}"
+        rho = "-" if self.min_robustness is None else f"{self.min_robustness:+.3f}"
+        sigma = "-" if self.sigma is None else f"{self.sigma:.3f}"
+        validated = (
+            "-"
+            if self.validation_violations is None
+            else f"{self.validation_violations} of {self.validation_samples:,} violate"
+        )
+        return (
+            f"iter {self.iteration} | data {self.dataset_size} | rmse train/val {rmse} | "
+            f"sims {self.simulations} | cex {self.counter_examples} | min rho {rho} | "
+            f"validation {validated} | "
+            f"coverage {100 * self.coverage_x0:.1f}% of X0, {self.visited_cells} cells | "
+            f"sigma {sigma} | {self.status}"
+        )
+
+
+class Run:
+    """The state of one training run and its directory: dataset, policy, report, checkpoint."""
+
+    def __init__(self, config: Config, directory: Path, problem: Problem | None = None):
+        self.config = config
+        self.dir = directory
+        self.problem = problem or make_problem(config.problem, **config.problem_kwargs)
+        # Training and the batched rollouts of the network share the process's torch threads.
+        torch.set_num_threads(config.torch_threads)
+        self.grid = StateGrid(self.problem.state_box, config.state_eps)
+        self.observation_space, self.action_space = self.problem.spaces
+        self.expert = self.problem.make_expert()
+        self.dataset = Dataset.empty(self.observation_space.shape[0], self.action_space.shape[0])
+        self.policy: BasePolicy | None = None
+        self.iteration = 0
+        self.history: list[IterationReport] = []
+        self.starts = np.zeros((0, self.problem.state_dim))
+        self.visited = np.zeros(0, dtype=np.int64)
+        self.logger: Logger = configure(str(directory), ["csv", *_tensorboard()])
+        self._expert_solves = 0
+        self._expert_failures = 0
+        self._falsified: FalsificationResult | None = None
+        self._validated: Judgement | None = None
+        self._reference: ExpertReference | None = None
+        self.certificate: Certificate | None = None
+
+    # -- the paper's helper functions -------------------------------------------------
+
+    def sim_nominal(
+        self, states: np.ndarray, previous_actions: np.ndarray | None = None
+    ) -> list[Trajectory]:
+        """``simNominal``: closed-loop traces of the expert from ``states``.
+
+        A trace whose expert solve fails (one of the problem's ``expert_failures``) keeps its
+        steps before the failure (each of those is a solved, valid expert action); the
+        failures are counted in the report.
+        """
+        traces = rollout(
+            self.expert,
+            self.problem,
+            states,
+            previous_actions=previous_actions,
+            batched=False,
+            n_jobs=self.config.n_jobs,
+            progress=self.config.progress,
+            catch=self.problem.expert_failures,
+        )
+        self._expert_solves += sum(t.steps for t in traces)
+        self._expert_failures += sum(t.failure is not None for t in traces)
+        for start, trace in zip(states, traces, strict=True):
+            if trace.failure is not None and trace.steps == 0:
+                x0 = np.array2string(np.asarray(start), precision=4)
+                print(f"the expert gave no action from x0 = {x0}: {trace.failure}", file=sys.stderr)
+        self._visit(traces)
+        return traces
+
+    def grid_filter(self, data: Dataset) -> Dataset:
+        """``gridFilter``: one sample per state-space cell, the first in order."""
+        return data.subset(self.grid.grid_filter(self.states(data.obs)))
+
+    def cover(self, data: Dataset) -> np.ndarray:
+        """``Cover(D)``: the cells that hold data."""
+        return self.grid.cover(self.states(data.obs))
+
+    def states(self, observations: np.ndarray) -> np.ndarray:
+        """The plant states x of observations (x, u_{k-1})."""
+        return self.problem.split(observations)[0]
+
+    def to_dataset(self, traces: Sequence[Trajectory]) -> Dataset:
+        """The (observation, expert action) pairs of nominal traces, with fresh trace ids."""
+        first = self.dataset.next_traj_id
+        return Dataset(
+            obs=np.concatenate([t.observations for t in traces]),
+            actions=np.concatenate([t.actions for t in traces]),
+            traj_id=np.concatenate([np.full(t.steps, first + i) for i, t in enumerate(traces)]),
+            time=np.concatenate([np.arange(t.steps) * self.problem.control_period for t in traces]),
+        )
+
+    def falsify(self) -> list[Trajectory]:
+        """``falsify(N)``: counter-example traces of the current network, worst first."""
+        result = falsify(
+            self.policy,
+            self.problem,
+            budget=self.config.budget,
+            method=self.config.method,
+            seed=self.config.seed + self.iteration,
+            progress=self.config.progress,
+        )
+        self._falsified = result
+        self.starts = np.concatenate([self.starts, result.starts])
+        return result.counter_examples
+
+    def validate(self) -> list[Trajectory]:
+        """Counter-examples among ``validation`` i.i.d. uniform starts of X0, worst first.
+
+        Drawn from a stream of their own, (seed, k, VALIDATION_STREAM), so that they are
+        neither the falsifier's nor the certificate's starts.
+        """
+        rng = np.random.default_rng((self.config.seed, self.iteration, VALIDATION_STREAM))
+        self._validated = validate(self.policy, self.problem, self.config.validation, rng)
+        return self._validated.counter_examples
+
+    def counter_examples(self) -> list[Trajectory]:
+        """``falsify(N)``, then, if it finds nothing, the validation's uniform starts."""
+        cex = self.falsify()
+        if not cex and self.config.validation:
+            cex = self.validate()
+        return cex
+
+    def certify(self) -> Certificate:
+        """The final policy's certificate on the held-out starts; its rho kept for the report."""
+        certificate, judgement = certify(
+            self.policy, self.problem, self.config.certificate, confidence=self.config.confidence
+        )
+        with atomic_write(self.dir / CERTIFICATE_RHO) as fh:
+            np.savez(fh, robustness=judgement.robustness)
+        self.certificate = certificate
+        self.save()
+        return certificate
+
+    def train(self, data: Dataset) -> BasePolicy:
+        """``Train(D)``: fit the network to D by RMSE (validation split, early stopping).
+
+        With ``warm_start`` (the default) the previous network goes on training on the
+        aggregated data, as DAgger implementations usually do; a fresh network each iteration
+        relearnt the whole map and often broke somewhere new (min rho -30 after -2.7 one
+        iteration before), a warm one keeps what it got right.
+        """
+        torch.manual_seed(self.config.seed + self.iteration)
+        warm = self.config.warm_start and self.policy is not None
+        policy = (
+            copy.deepcopy(self.policy)
+            if warm
+            else make_policy(self.config.policy, self.observation_space, self.action_space)
+        )
+        self._fit = fit_policy(
+            policy, data, epochs=self.config.epochs, batch_size=self.config.batch_size,
+            lr=self.config.lr, patience=self.config.patience, seed=self.config.seed,
+            progress=self.config.progress, prepare=not warm,
+        )  # fmt: skip
+        return policy
+
+    def _visit(self, traces: Sequence[Trajectory]) -> None:
+        states = np.concatenate([t.states for t in traces])
+        self.visited = np.union1d(self.visited, self.grid.cover(states))
+
+    # -- checkpointing ----------------------------------------------------------------
+
+    def save(self) -> None:
+        """Write dataset, policy, report and checkpoint, each atomically; checkpoint last."""
+        self.dataset.save(self.dir / "dataset.npz")
+        if self.policy is not None:
+            save_policy(self.policy, self.dir / "policy.pt")
+        write_json(
+            self.dir / "report.json",
+            {
+                "config": dataclasses.asdict(self.config),
+                "iterations": [dataclasses.asdict(r) for r in self.history],
+                "certificate": self.certificate.to_dict() if self.certificate else None,
+            },
+        )
+        with atomic_write(self.dir / "state.npz") as fh:
+            np.savez(fh, starts=self.starts, visited=self.visited)
+        write_json(
+            self.dir / "checkpoint.json",
+            {
+                "iteration": self.iteration,
+                "status": self.history[-1].status if self.history else None,
+            },
+        )
+
+    @classmethod
+    def resume(cls, directory: Path, overrides: dict[str, Any]) -> Run:
+        """Reload a run from its last checkpoint; ``overrides`` (e.g. k_max) replace settings."""
+        report = json.loads((directory / "report.json").read_text())
+        run = cls(Config(**{**report["config"], **overrides}), directory)
+        checkpoint = json.loads((directory / "checkpoint.json").read_text())
+        run.iteration = checkpoint["iteration"]
+        run.history = [IterationReport(**r) for r in report["iterations"]]
+        for row in run.history:  # SB3's CSV logger starts a new file: write the rows back
+            run._log(row)
+        run.dataset = Dataset.load(directory / "dataset.npz")
+        if (directory / "policy.pt").exists():
+            run.policy = load_policy(directory / "policy.pt")
+        with np.load(directory / "state.npz") as state:
+            run.starts, run.visited = state["starts"], state["visited"]
+        if report.get("certificate"):
+            run.certificate = Certificate(**report["certificate"])
+        return run
+
+    def judge(self) -> tuple[float, dict[str, Any]]:
+        """sigma(expert, N_k) and N_k's Pareto front, from the expert's judging starts.
+
+        The expert's traces and front are computed once per run (cached in the run dir).
+        """
+        if self._reference is None:
+            self._reference = expert_reference(
+                self.dir, self.problem, self.config, n_jobs=self.config.n_jobs
+            )
+        front = learner_front(self.policy, self._reference.starts, self.problem)
+        return similarity_from_fronts(self._reference.front, front), front.to_dict()
+
+    def _log(self, report: IterationReport) -> None:
+        """One row of SB3's logger (progress.csv, tensorboard) for an iteration."""
+        for key, value in dataclasses.asdict(report).items():
+            if isinstance(value, int | float):
+                self.logger.record(f"cegil/{key}", value)
+        self.logger.dump(step=report.iteration)
+
+    def record(self, status: str, started: float, trained: bool) -> IterationReport:
+        """Append this iteration's figures to the report, the logger and stdout."""
+        sigma, front = self.judge() if trained else (None, None)
+        falsified, validated = self._falsified, self._validated
+        report = IterationReport(
+            iteration=self.iteration,
+            status=status,
+            dataset_size=len(self.dataset),
+            train_rmse=self._fit.train_rmse if trained else None,
+            val_rmse=self._fit.val_rmse if trained else None,
+            simulations=falsified.simulations if falsified else 0,
+            counter_examples=len(falsified.counter_examples) if falsified else 0,
+            min_robustness=falsified.min_robustness if falsified else None,
+            coverage_x0=coverage(self.problem.x0, self.config.fine_eps, self.starts),
+            visited_cells=len(self.visited),
+            expert_solves=self._expert_solves,
+            expert_failures=self._expert_failures,
+            wall_time=time.perf_counter() - started,
+            sigma=sigma,
+            front=front,
+            validation_samples=len(validated.starts) if validated else 0,
+            validation_violations=validated.violations if validated else None,
+        )
+        self.history.append(report)
+        self.certificate = None  # it was for the previous network
+        self._log(report)
+        print(report.summary(), flush=True)
+        self._expert_solves, self._expert_failures = 0, 0
+        self._falsified, self._validated = None, None
+        return report
+
+
+def _tensorboard() -> list[str]:
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        return []
+    return ["tensorboard"]
