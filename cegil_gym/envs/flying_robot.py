@@ -6,7 +6,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 
 from cegil_gym.envs.dynamics import (
     ACTION_DIM,
@@ -18,6 +17,7 @@ from cegil_gym.envs.dynamics import (
     SinglePeriod,
     check_dynamics,
 )
+from cegil_gym.envs.plant import Plant, PlantEnv
 
 STATE_NAMES = ("x1", "x2", "theta", "x1dot", "x2dot", "thetadot")
 OBS_NAMES = (*STATE_NAMES, "a1_prev", "a2_prev")
@@ -30,89 +30,28 @@ X0_LOW = np.array([3.8, 3.8, -2.5, -1.6, -1.6, -0.8])
 X0_HIGH = np.array([3.8, 3.8, 2.5, 1.6, 1.6, 0.8])
 """The initial set X0 of the paper (Section V); x1 and x2 are fixed at 3.8."""
 
-OBS_HIGH = np.concatenate([np.full(STATE_DIM, STATE_BOUND), np.ones(ACTION_DIM)])
-OBS_LOW = -OBS_HIGH
+
+def _reward(states: np.ndarray) -> np.ndarray:
+    """-||x|| * Ts of the state at the end of a step."""
+    return -np.linalg.norm(states, axis=-1) * TS
 
 
-def check_in_box(values: Any, low: np.ndarray, high: np.ndarray, what: str, names: tuple[str, ...]):
-    """Return ``values`` as a float64 array of shape (..., len(names)) inside [low, high].
-
-    :raises ValueError: naming the first offending coordinate and the bound it breaks.
-    """
-    arr = np.asarray(values, dtype=np.float64)
-    if arr.ndim == 0 or arr.shape[-1] != len(names):
-        raise ValueError(f"{what} must have {len(names)} components {names}, got shape {arr.shape}")
-    bad = ~np.isfinite(arr) | (arr < low) | (arr > high)
-    if bad.any():
-        index = tuple(int(i) for i in np.argwhere(bad)[0])
-        coord = index[-1]
-        value = arr[index]
-        where = f"{what}[{', '.join(map(str, index))}] ({names[coord]}) = {value}"
-        if not np.isfinite(value):
-            raise ValueError(f"{where} is not finite")
-        raise ValueError(f"{where} is outside [{low[coord]}, {high[coord]}]")
-    return arr
+PLANT = Plant(
+    state_names=STATE_NAMES,
+    action_names=OBS_NAMES[STATE_DIM:],
+    state_low=np.full(STATE_DIM, -STATE_BOUND),
+    state_high=np.full(STATE_DIM, STATE_BOUND),
+    x0_low=X0_LOW,
+    x0_high=X0_HIGH,
+    control_low=np.full(ACTION_DIM, -U_MAX),
+    control_high=np.full(ACTION_DIM, U_MAX),
+    control_name="thrust",
+    ts=TS,
+    reward=_reward,
+)
 
 
-def check_action(action: Any, batch_shape: tuple[int, ...] = ()) -> np.ndarray:
-    """Validate an action of shape ``batch_shape + (2,)`` and clip it to [-1, 1].
-
-    Out-of-range actions are clipped (as the thrusters saturate); non-finite ones raise.
-    """
-    arr = np.asarray(action, dtype=np.float64)
-    expected = (*batch_shape, ACTION_DIM)
-    if arr.shape != expected:
-        raise ValueError(f"action must have shape {expected}, got {arr.shape}")
-    if not np.isfinite(arr).all():
-        index = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
-        raise ValueError(f"action[{', '.join(map(str, index))}] = {arr[index]} is not finite")
-    return np.clip(arr, -1.0, 1.0)
-
-
-def in_state_box(states: np.ndarray) -> np.ndarray:
-    """True where a state (..., 6) lies inside the state box."""
-    return (np.abs(states) <= STATE_BOUND).all(axis=-1)
-
-
-def reset_states(
-    options: dict[str, Any] | None, rng: np.random.Generator, batch_shape: tuple[int, ...]
-) -> tuple[np.ndarray, np.ndarray]:
-    """Initial states and previous actions from reset ``options``, else X0 uniformly.
-
-    Shared by the single env (``batch_shape=()``) and its vectorised twin (``(N,)``).
-    """
-    options = options or {}
-    unknown = set(options) - {"initial_state", "previous_action"}
-    if unknown:
-        raise ValueError(
-            f"unknown reset options {sorted(unknown)}; expected 'initial_state', 'previous_action'"
-        )
-    if options.get("initial_state") is None:
-        state = rng.uniform(X0_LOW, X0_HIGH, size=(*batch_shape, STATE_DIM))
-    else:
-        state = check_in_box(
-            options["initial_state"],
-            OBS_LOW[:STATE_DIM],
-            OBS_HIGH[:STATE_DIM],
-            "initial_state",
-            STATE_NAMES,
-        )
-        state = np.broadcast_to(state, (*batch_shape, STATE_DIM)).copy()
-    if options.get("previous_action") is None:
-        prev = np.zeros((*batch_shape, ACTION_DIM))
-    else:
-        prev = check_in_box(
-            options["previous_action"],
-            OBS_LOW[STATE_DIM:],
-            OBS_HIGH[STATE_DIM:],
-            "previous_action",
-            OBS_NAMES[STATE_DIM:],
-        )
-        prev = np.broadcast_to(prev, (*batch_shape, ACTION_DIM)).copy()
-    return state, prev
-
-
-class FlyingRobotEnv(gym.Env[np.ndarray, np.ndarray]):
+class FlyingRobotEnv(PlantEnv):
     """
     ## Description
 
@@ -188,46 +127,9 @@ class FlyingRobotEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def __init__(self, dynamics: Dynamics = "differential", render_mode: str | None = None):
         check_dynamics(dynamics)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode {render_mode!r} is not one of {self.metadata['render_modes']}"
-            )
+        super().__init__(PLANT, SinglePeriod(dynamics, N_SUBSTEPS), render_mode)
         self.dynamics = dynamics
-        self.render_mode = render_mode
-        self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32)
-        self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float64)
-        self._period = SinglePeriod(dynamics, N_SUBSTEPS)
-        self.state = np.zeros(STATE_DIM)
-        self.prev_action = np.zeros(ACTION_DIM)
-        self.t = 0.0
         self._renderer: Any = None
-
-    def _obs(self) -> np.ndarray:
-        return np.concatenate([self.state, self.prev_action])
-
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        super().reset(seed=seed)
-        self.state, self.prev_action = reset_states(options, self.np_random, ())
-        self.t = 0.0
-        if self.render_mode == "human":
-            self.render()
-        return self._obs(), {"t": self.t, "substates": self.state[None].copy()}
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        action = check_action(action)
-        thrust = U_MAX * action
-        substates = self._period(self.state, thrust)
-        self.state = substates[-1].copy()
-        self.prev_action = action
-        self.t += TS
-        reward = -float(np.linalg.norm(self.state)) * TS
-        terminated = not bool(in_state_box(self.state))
-        if self.render_mode == "human":
-            self.render()
-        info = {"t": self.t, "thrust": thrust, "substates": substates}
-        return self._obs(), reward, terminated, False, info
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
