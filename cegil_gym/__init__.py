@@ -1,7 +1,9 @@
 """cegil-gym: counter-example guided imitation learning of controllers from STL specifications.
 
 Importing the package registers the Gymnasium ids (Gymnasium 1.x has no plugin entry points);
-``gymnasium.make("cegil_gym:FlyingRobot-v0")`` imports it on demand.
+``gymnasium.make("cegil_gym:FlyingRobot-v0")`` imports it on demand. Plants: the paper's
+flying robot (``FlyingRobot-v0``) and the ARCH-COMP adaptive cruise control
+(``AdaptiveCruise-v0``).
 """
 
 from gymnasium.envs.registration import register, registry
@@ -17,4 +19,15 @@ if "FlyingRobot-v0" not in registry:
         entry_point="cegil_gym.envs.flying_robot:FlyingRobotEnv",
         vector_entry_point="cegil_gym.envs.flying_robot_vector:FlyingRobotVectorEnv",
         max_episode_steps=EPISODE_STEPS,
+    )
+
+ACC_EPISODE_STEPS = 50
+"""Control steps per AdaptiveCruise-v0 episode: the benchmark's 5 s at Ts = 0.1 s."""
+
+if "AdaptiveCruise-v0" not in registry:
+    register(
+        id="AdaptiveCruise-v0",
+        entry_point="cegil_gym.envs.adaptive_cruise:AdaptiveCruiseEnv",
+        vector_entry_point="cegil_gym.envs.adaptive_cruise_vector:AdaptiveCruiseVectorEnv",
+        max_episode_steps=ACC_EPISODE_STEPS,
     )
