@@ -1,7 +1,12 @@
-"""The paper's PSTL requirement for FlyingRobot-v0 (Section II, eq. (3); DESIGN.md).
+"""The PSTL requirements of the plants.
 
+FlyingRobot-v0, the paper's (Section II, eq. (3); DESIGN.md):
 Phi(p) = G (y <= s_ov) and G((y >= s_st) -> F[0, tau_tr] G (y < s_st)), y = ||x||, with
 tau_st = +inf. The training requirement is Phi(p_bar), p_bar = (15, 14, 2).
+
+AdaptiveCruise-v0, ARCH-COMP AINNCS ACC's safety property with its two constants as
+parameters: Phi_ACC(d_default, t_gap) = G[0, 5] (x_lead - x_ego - t_gap v_ego >= d_default),
+p_bar = (10, 1.4).
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from cegil_gym.stl import Formula, parse
+from cegil_gym.stl import Formula, nonlinear_terms, parse
 
 
 @dataclass(frozen=True)
@@ -54,6 +59,16 @@ class PSTLSpec:
         missing = self.formula.interval_names - set(self.names)
         if missing:
             raise ValueError(f"interval parameters {sorted(missing)} have no PSTLParameter")
+        unused = set(self.names) - self.formula.names
+        if unused:
+            raise ValueError(f"parameters {sorted(unused)} do not occur in {self.formula}")
+        nonlinear = nonlinear_terms(self.formula, self.names)
+        if nonlinear:
+            raise ValueError(
+                f"{nonlinear[0]} is not linear in the parameters {list(self.names)}; a "
+                "parameter may be a threshold or the coefficient of a signal (PSTL's linear "
+                "terms), on which mining's monotonicity rests"
+            )
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -128,4 +143,37 @@ def flying_robot_requirement() -> PSTLSpec:
             PSTLParameter("s_st", default=2.0, low=0.0, high=5.0, direction=1),
         ),
         signals=state_norm_signals,
+    )
+
+
+def acc_signals(states: ArrayLike) -> dict[str, np.ndarray]:
+    """d_rel = x_lead - x_ego and v_ego of AdaptiveCruise-v0's states.
+
+    :param states: array (..., T, 6) of (x_lead, v_lead, g_lead, x_ego, v_ego, g_ego).
+    :return: ``{"d_rel": array (..., T), "v_ego": array (..., T)}``.
+    """
+    states = np.asarray(states, dtype=float)
+    if states.shape[-1] != 6:
+        raise ValueError(f"states must have 6 components on the last axis, got {states.shape}")
+    return {"d_rel": states[..., 0] - states[..., 3], "v_ego": states[..., 4]}
+
+
+ACC_FORMULA = "always[0, 5](d_rel - t_gap * v_ego >= d_default)"
+
+
+def adaptive_cruise_requirement() -> PSTLSpec:
+    """ACC's Phi(d_default, t_gap) with p_bar = (10, 1.4); both: larger is harder.
+
+    Larger is harder for t_gap because v_ego >= 0 in the env's state box. Boxes: d_default in
+    [0, 40] (the training X0 starts 79 to 100 m apart, of which t_gap = 1.4 claims 30.8 to
+    44.8 m, so no start has more than 69 m to spare and the worst corner 34.2 m); t_gap in
+    [0, 3] (3 s at 32 m/s needs 96 m, more than the closest starts have).
+    """
+    return PSTLSpec(
+        formula=parse(ACC_FORMULA),
+        parameters=(
+            PSTLParameter("d_default", default=10.0, low=0.0, high=40.0, direction=-1),
+            PSTLParameter("t_gap", default=1.4, low=0.0, high=3.0, direction=-1),
+        ),
+        signals=acc_signals,
     )

@@ -30,6 +30,7 @@ from cegil_gym.stl import (
     UnknownNameError,
     Until,
     Var,
+    nonlinear_terms,
     parse,
     sliding,
 )
@@ -51,19 +52,25 @@ SIGNALS = ("x", "y")
 PARAMS = ("p", "q")
 
 
-def expressions(names: tuple[str, ...]) -> st.SearchStrategy[Expr]:
-    leaves = st.one_of(
-        st.sampled_from(names).map(Var),
-        st.integers(-8, 8).map(lambda v: Const(v / 4)),
-    )
+def expressions(
+    names: tuple[str, ...], coefficients: tuple[str, ...] = ()
+) -> st.SearchStrategy[Expr]:
+    """Arithmetic over ``names``; with ``coefficients``, also linear terms ``c * expr`` whose
+    coefficient is one of those names (parameters) or a number."""
+    constants = st.integers(-8, 8).map(lambda v: Const(v / 4))
+    leaves = st.one_of(st.sampled_from(names).map(Var), constants)
 
     def extend(children: st.SearchStrategy[Expr]) -> st.SearchStrategy[Expr]:
-        return st.one_of(
+        options = [
             st.builds(BinOp, st.sampled_from(["+", "-"]), children, children),
-            st.builds(BinOp, st.just("*"), children, leaves.filter(lambda e: isinstance(e, Const))),
+            st.builds(BinOp, st.just("*"), children, constants),
             st.builds(Neg, children),
             st.builds(Abs, children),
-        )
+        ]
+        if coefficients:
+            coefficient = st.one_of(st.sampled_from(coefficients).map(Var), constants)
+            options.append(st.builds(BinOp, st.just("*"), coefficient, children))
+        return st.one_of(*options)
 
     return st.recursive(leaves, extend, max_leaves=4)
 
@@ -84,14 +91,17 @@ def intervals(dt: float, bound_names: tuple[str, ...] = ()) -> st.SearchStrategy
 
 
 def formulas(
-    depth: int, dt: float = 1.0, names: tuple[str, ...] = SIGNALS, bound_names: tuple = ()
+    depth: int,
+    dt: float = 1.0,
+    names: tuple[str, ...] = SIGNALS,
+    bound_names: tuple = (),
+    coefficients: tuple[str, ...] = (),
 ) -> st.SearchStrategy[Formula]:
-    atoms = st.builds(
-        Predicate, expressions(names), st.sampled_from(["<", "<=", ">", ">="]), expressions(names)
-    )
+    terms = expressions(names, coefficients)
+    atoms = st.builds(Predicate, terms, st.sampled_from(["<", "<=", ">", ">="]), terms)
     if depth == 0:
         return atoms
-    sub = formulas(depth - 1, dt, names, bound_names)
+    sub = formulas(depth - 1, dt, names, bound_names, coefficients)
     interval = intervals(dt, bound_names)
     return st.one_of(
         atoms,
@@ -184,6 +194,38 @@ def test_agrees_with_rtamt(dt: float, data: st.DataObject) -> None:
     signals = dict(zip(SIGNALS, data.draw(traces(min_len=2)), strict=True))
     ours = formula.robustness_trace(signals, dt)
     np.testing.assert_allclose(ours, rtamt_trace(formula, signals, dt), rtol=0, atol=1e-9)
+
+
+@settings(SETTINGS, max_examples=100)
+@given(
+    formula=formulas(3, coefficients=PARAMS),
+    trace=traces(min_len=2),
+    values=st.lists(st.integers(-8, 8).map(lambda v: v / 4), min_size=2, max_size=2),
+)
+def test_parameter_coefficients_agree_with_rtamt(
+    formula: Formula, trace: np.ndarray, values: list[float]
+) -> None:
+    """Linear terms p * expr: ours with p bound equals rtamt on the formula with p's value."""
+    signals = dict(zip(SIGNALS, trace, strict=True))
+    valuation = dict(zip(PARAMS, values, strict=True))
+    ours = formula.robustness_trace(signals, 1.0, valuation)
+    reference = rtamt_trace(formula.substitute(valuation), signals, 1.0)
+    np.testing.assert_allclose(ours, reference, rtol=0, atol=1e-9)
+
+
+@SETTINGS
+@given(formulas(3, coefficients=PARAMS), traces(min_len=6, max_len=6), st.integers(0, 2**32 - 1))
+def test_coefficient_sweep_equals_one_at_a_time(
+    formula: Formula, trace: np.ndarray, seed: int
+) -> None:
+    """K valuations of coefficient parameters broadcast like thresholds do."""
+    signals = {name: np.stack([row, row[::-1]]) for name, row in zip(SIGNALS, trace, strict=True)}
+    sweep = {p: np.random.default_rng(seed).integers(-8, 9, 5) / 4 for p in PARAMS}
+    rho = formula.robustness(signals, 1.0, sweep)
+    assert rho.shape == (5, 2)
+    for k in range(5):
+        one = {p: float(v[k]) for p, v in sweep.items()}
+        np.testing.assert_array_equal(rho[k], formula.robustness(signals, 1.0, one))
 
 
 def test_reference_value_and_rtamt() -> None:
@@ -337,9 +379,66 @@ def test_lengths_argument_equals_ragged() -> None:
 
 
 @SETTINGS
-@given(formulas(4, dt=0.5, names=(*SIGNALS, *PARAMS), bound_names=PARAMS))
+@given(formulas(4, dt=0.5, names=(*SIGNALS, *PARAMS), bound_names=PARAMS, coefficients=PARAMS))
 def test_round_trip(formula: Formula) -> None:
     assert parse(str(formula)) == formula
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        (
+            "always[0, 5](d_rel - t_gap * v_ego >= d_default)",
+            Always(
+                Predicate(
+                    BinOp("-", Var("d_rel"), BinOp("*", Var("t_gap"), Var("v_ego"))),
+                    ">=",
+                    Var("d_default"),
+                ),
+                Interval(0.0, 5.0),
+            ),
+        ),
+        (
+            "2 * x - p * y <= 0",
+            Predicate(
+                BinOp("-", BinOp("*", Const(2), Var("x")), BinOp("*", Var("p"), Var("y"))),
+                "<=",
+                Const(0),
+            ),
+        ),
+        ("-1.5 * x >= p", Predicate(BinOp("*", Const(-1.5), Var("x")), ">=", Var("p"))),
+    ],
+)
+def test_linear_terms_parse_and_print_back(text: str, expected: Formula) -> None:
+    assert parse(text) == expected
+    assert str(expected) == text
+
+
+def test_coefficient_parameter_hand_worked() -> None:
+    phi = parse("always[0, 5](d_rel - t_gap * v_ego >= d_default)")
+    signals = {"d_rel": [60.0, 55.0, 58.0], "v_ego": [30.0, 25.0, 20.0]}
+    # margins at t_gap = 1.4, d_default = 10: 8, 10, 20; at t_gap = 1: 20, 20, 28
+    rho = phi.robustness(signals, 1.0, {"t_gap": [1.4, 1.0], "d_default": 10.0})
+    np.testing.assert_allclose(rho, [8.0, 20.0])
+
+
+@pytest.mark.parametrize(
+    ("text", "term"),
+    [
+        ("y <= p * p", "p * p"),
+        ("y - q * (x + p) >= 0", "q * (x + p)"),
+        ("abs(y - p) <= 1", "abs(y - p)"),
+        ("G (p * q * x >= 0) and F (2 * abs(p) > y)", "p * q"),
+    ],
+)
+def test_nonlinear_terms_are_found(text: str, term: str) -> None:
+    assert str(nonlinear_terms(parse(text), PARAMS)[0]) == term
+    assert nonlinear_terms(parse(text), ()) == ()
+
+
+def test_linear_terms_are_linear() -> None:
+    for text in ("y <= p", "x - p * y >= q", "2 * (p * x - y) + q < abs(x)", "G[0, p] x >= 0"):
+        assert nonlinear_terms(parse(text), PARAMS) == (), text
 
 
 @pytest.mark.parametrize(

@@ -26,6 +26,7 @@ from cegil_gym.stl.syntax import (
     Predicate,
     Until,
     Var,
+    nonlinear_terms,
 )
 
 __all__ = [
@@ -47,6 +48,7 @@ __all__ = [
     "UnknownNameError",
     "Until",
     "Var",
+    "nonlinear_terms",
     "parse",
     "robustness",
     "robustness_trace",

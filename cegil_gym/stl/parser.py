@@ -18,7 +18,8 @@ Grammar, loosest binding first (``a | b`` are synonyms)::
 So ``G a and b`` is ``(G a) and b``, ``not a U b`` is ``(not a) U b`` and ``a and b U c`` is
 ``a and (b U c)``. No interval means ``[0, inf)``. ``-`` directly before a number makes a
 negative constant. Whether an arithmetic name is a signal or a parameter is decided when the
-formula is evaluated (see :mod:`cegil_gym.stl.syntax`).
+formula is evaluated (see :mod:`cegil_gym.stl.syntax`), so a parameter or a number can be the
+coefficient of a signal, PSTL's linear terms: ``d_rel - t_gap * v_ego >= d_default``.
 """
 
 from __future__ import annotations

@@ -7,14 +7,16 @@ a unary operator is parenthesised unless it is itself unary (``always(y <= 15)``
 
 Names: an arithmetic :class:`Var` is a signal or a parameter, decided at evaluation time (a
 name bound in ``params`` is a parameter, any other is a signal). A name used as an interval
-bound is always a parameter.
+bound is always a parameter. A parameter may be a threshold (``y <= s_ov``) or the
+coefficient of a linear term (``d_rel - t_gap * v_ego >= d_default``); :func:`nonlinear_terms`
+finds where a formula leaves that PSTL fragment.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterator, Mapping
+from collections.abc import Collection, Iterator, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -391,6 +393,39 @@ def _names(node: Node, intervals_only: bool = False) -> Iterator[str]:
         for child in _children(node):
             if isinstance(child, (Formula, Expr, Interval)):
                 yield from _names(child, intervals_only)
+
+
+def nonlinear_terms(formula: Formula, parameters: Collection[str]) -> tuple[Expr, ...]:
+    """The subexpressions of ``formula`` that are not linear in ``parameters``.
+
+    A product both of whose factors contain a parameter (``p * q``, ``p * (x + p)``) or the
+    absolute value of a parameter-dependent expression is reported (outermost first);
+    thresholds, sums and products of a parameter-free factor with a linear one are the
+    linear terms of PSTL, in which each predicate's robustness is affine in every parameter.
+
+    :param formula: the formula.
+    :param parameters: the names that are parameters (the others are signals).
+    """
+    found: list[Expr] = []
+
+    def depends(expr: Expr) -> bool:
+        return not frozenset(_names(expr)).isdisjoint(parameters)
+
+    def visit(node: Node) -> None:
+        if isinstance(node, Abs) and depends(node.arg):
+            found.append(node)
+        elif isinstance(node, BinOp) and node.op == "*" and depends(node.left):
+            if depends(node.right):
+                found.append(node)
+            else:
+                visit(node.left)
+        else:
+            for child in _children(node):
+                if isinstance(child, (Formula, Expr)):
+                    visit(child)
+
+    visit(formula)
+    return tuple(found)
 
 
 def _substitute(node: Node, values: Mapping[str, float]) -> Node:
