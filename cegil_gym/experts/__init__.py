@@ -1,5 +1,6 @@
 """Expert controllers that CEGIL imitates."""
 
-from cegil_gym.experts.mpc import ExpertFailure, FlyingRobotMPC, SolveStats
+from cegil_gym.experts.mpc import FlyingRobotMPC
+from cegil_gym.experts.nmpc import NMPC, ExpertFailure, SolveStats
 
-__all__ = ["ExpertFailure", "FlyingRobotMPC", "SolveStats"]
+__all__ = ["NMPC", "ExpertFailure", "FlyingRobotMPC", "SolveStats"]

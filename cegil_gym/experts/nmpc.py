@@ -1,0 +1,408 @@
+"""What the NMPC experts share: SB3's predict row by row, warm starts, failures, pickling.
+
+An expert is an :class:`NMPC` subclass that builds its NLP (:meth:`NMPC._build_solvers`) in
+CasADi's ``{x, p, f, g}`` form with p the observation and the decision vector made of
+per-step blocks, states x_1..x_N first and inputs u_0..u_{N-1} second (then, say, slacks):
+``x = (vec(X), vec(U), ...)`` with X of shape (n, N). That layout is all the warm start needs
+to shift a solution by one step; :func:`build_solvers` makes IPOPT's cold and warm solvers
+and compiles them on request.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import casadi as ca
+import numpy as np
+
+SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+OnFailure = Literal["raise", "flag"]
+
+# IPOPT's warm start needs the shifted multipliers kept close to the bounds, and a small initial
+# barrier so that it does not first walk away from the good guess; a cold start does better with
+# IPOPT's defaults (fewer iterations from a poor guess), hence two solvers on the same NLP.
+_WARM_OPTIONS = {
+    "warm_start_init_point": "yes",
+    "warm_start_bound_push": 1e-6,
+    "warm_start_mult_bound_push": 1e-6,
+    "mu_init": 1e-4,
+}
+# MUMPS' scaling and IPOPT's gradient scaling cost more than they save on this small,
+# well-scaled NLP (measured: about 0.4 ms of a 2.5 ms warm solve).
+_COMMON_OPTIONS = {"nlp_scaling_method": "none", "mumps_scaling": 0, "mumps_permuting_scaling": 0}
+_NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
+"""The oracle's derived functions that IPOPT evaluates (what ``generate_dependencies`` emits)."""
+_JIT_CFLAGS = ("-O1", "-fPIC", "-shared")
+"""-O1 compiles the ~3 MB of generated C in ~20 s and runs as fast as -O2 (which takes ~50 s)."""
+
+
+class ExpertFailure(RuntimeError):
+    """IPOPT did not solve the NMPC's NLP; carries the observation and IPOPT's return status."""
+
+    def __init__(self, observation: np.ndarray, status: str) -> None:
+        self.observation = np.array(observation, dtype=float)
+        self.status = status
+        super().__init__(f"NMPC solve failed with status {status!r} at observation {observation}")
+
+    def __reduce__(self) -> tuple[type, tuple[np.ndarray, str]]:
+        # Rebuild from the constructor's arguments, so the failure crosses process boundaries
+        # (joblib workers) instead of breaking the pool.
+        return type(self), (self.observation, self.status)
+
+
+@dataclass
+class SolveStats:
+    """Counters over the expert's solves since construction (``reset`` keeps them).
+
+    :param solves: NLP solves.
+    :param warm_solves: solves started from the shifted previous solution.
+    :param iterations: IPOPT iterations summed over the solves.
+    :param failures: solves whose status was not success/acceptable.
+    :param solve_times: wall time of each solver call in seconds, in order.
+    :param solve_cpu_times: CPU time of each solver call in seconds; on a loaded machine it
+        shows the solver's own cost, which the wall time mixes with waiting for a core.
+    """
+
+    solves: int = 0
+    warm_solves: int = 0
+    iterations: int = 0
+    failures: int = 0
+    solve_times: list[float] = field(default_factory=list)
+    solve_cpu_times: list[float] = field(default_factory=list)
+
+    def median_ms(self) -> float:
+        """Median solve time in milliseconds (nan before the first solve)."""
+        return self._percentile_ms(50)
+
+    def p95_ms(self) -> float:
+        """95th percentile of the solve time in milliseconds (nan before the first solve)."""
+        return self._percentile_ms(95)
+
+    def _percentile_ms(self, q: float) -> float:
+        return float(np.percentile(self.solve_times, q) * 1e3) if self.solve_times else float("nan")
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """One row's last optimal solution, kept to warm-start the next step of the same loop.
+
+    :param w: the primal solution, per-step blocks as the NLP lays them out.
+    :param lam_g: the constraints' multipliers.
+    :param lam_x: the variable bounds' multipliers.
+    :param next_observation: the observation that this plan predicts for the next step.
+    """
+
+    w: np.ndarray
+    lam_g: np.ndarray
+    lam_x: np.ndarray
+    next_observation: np.ndarray
+
+
+def _shift(vector: np.ndarray, blocks: Sequence[int], horizon: int) -> np.ndarray:
+    """Drop the first step of each per-step block and repeat the last one (receding horizon).
+
+    :param vector: concatenated blocks, block j of ``blocks[j] * horizon`` entries, step-major.
+    """
+    parts, start = [], 0
+    for size in blocks:
+        steps = vector[start : start + size * horizon].reshape(horizon, size)
+        parts.append(np.concatenate([steps[1:], steps[-1:]]).ravel())
+        start += size * horizon
+    return np.concatenate(parts)
+
+
+@dataclass(frozen=True)
+class NLPSolvers:
+    """The CasADi functions of one configuration and the layout of its NLP.
+
+    :param cold: IPOPT with its defaults, for a start from ``guess``.
+    :param warm: IPOPT tuned for a start from the shifted previous solution.
+    :param guess: observation -> a cold-start decision vector.
+    :param lbx: lower bounds of the decision vector (the inputs' box in its input block).
+    :param ubx: upper bounds of the decision vector.
+    :param lbg: lower bounds of the constraints.
+    :param ubg: upper bounds of the constraints.
+    :param blocks: per-step sizes of the decision vector's blocks: (n states, m inputs, ...).
+    :param g_blocks: per-step sizes of the constraint blocks.
+    :param horizon: N, the steps of every block.
+    :param control_low: the input of normalised action -1, shape (m,).
+    :param control_high: the input of normalised action +1, shape (m,).
+    """
+
+    cold: ca.Function
+    warm: ca.Function
+    guess: Callable[[np.ndarray], np.ndarray]
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    blocks: tuple[int, ...]
+    g_blocks: tuple[int, ...]
+    horizon: int
+    control_low: np.ndarray
+    control_high: np.ndarray
+
+    def normalise(self, control: np.ndarray) -> np.ndarray:
+        """Normalised actions of inputs, the inverse of the env's affine map."""
+        mid = (self.control_low + self.control_high) / 2
+        return (control - mid) / ((self.control_high - self.control_low) / 2)
+
+    def first_states_and_input(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """x_1 and u_0 of a decision vector."""
+        n_x = self.blocks[0] * self.horizon
+        return w[: self.blocks[0]], w[n_x : n_x + self.blocks[1]]
+
+
+def build_solvers(
+    name: str,
+    nlp: dict[str, Any],
+    *,
+    guess: Callable[[np.ndarray], np.ndarray],
+    lbx: np.ndarray,
+    ubx: np.ndarray,
+    lbg: np.ndarray,
+    ubg: np.ndarray,
+    blocks: tuple[int, ...],
+    g_blocks: tuple[int, ...],
+    horizon: int,
+    control_low: np.ndarray,
+    control_high: np.ndarray,
+    tol: float,
+    max_iter: int,
+    jit: bool,
+    cache_dir: str | None,
+) -> NLPSolvers:
+    """IPOPT cold and warm on ``nlp``; with ``jit``, on its functions compiled by gcc."""
+    source: dict[str, Any] | str = nlp
+    ipopt = {"tol": tol, "max_iter": max_iter, "print_level": 0, "sb": "yes", **_COMMON_OPTIONS}
+    options = {"print_time": False, "error_on_fail": False}
+    cold = ca.nlpsol(name, "ipopt", source, {**options, "ipopt": ipopt})
+    if jit:
+        source = str(_compiled_library(cold, Path(cache_dir or _default_cache())))
+        cold = ca.nlpsol(name, "ipopt", source, {**options, "ipopt": ipopt})
+    warm = ca.nlpsol(name, "ipopt", source, {**options, "ipopt": {**ipopt, **_WARM_OPTIONS}})
+    return NLPSolvers(
+        cold,
+        warm,
+        guess,
+        *(np.asarray(b, dtype=float) for b in (lbx, ubx, lbg, ubg)),
+        blocks=blocks,
+        g_blocks=g_blocks,
+        horizon=horizon,
+        control_low=np.asarray(control_low, dtype=float),
+        control_high=np.asarray(control_high, dtype=float),
+    )
+
+
+def hold_trajectory(period: ca.Function, horizon: int) -> ca.Function:
+    """``(x, u) -> X (n, N)``: the states x_1..x_N under u held throughout, a dynamically
+    consistent cold-start guess. ``period`` maps (x, u) to a period's substates."""
+    x0, u = ca.SX.sym("x", period.size1_in(0)), ca.SX.sym("u", period.size1_in(1))
+    x, states = x0, []
+    for _ in range(horizon):
+        x = period(x, u)[:, -1]
+        states.append(x)
+    return ca.Function("hold", [x0, u], [ca.horzcat(*states)])
+
+
+class NMPC:
+    """Base of the NMPC experts: a stateful SB3-style policy that solves one NLP per row.
+
+    Successive solves of one closed loop start from the shifted previous solution, primal and
+    dual. A warm start is used only if the observation is the one the previous plan
+    predicted, so the action stays a function of the observation; a row of a batch keeps its
+    own plan. A failed solve raises :class:`ExpertFailure`, or with ``on_failure="flag"``
+    returns IPOPT's last iterate and sets ``last_failed`` for that row.
+
+    A subclass sets ``obs_names`` and implements :meth:`_build_solvers`; its constructor
+    passes every argument to :meth:`_configure` as one dict (that dict is what pickles), which
+    must hold ``horizon`` and ``on_failure``; :meth:`_check_config` may check the rest.
+    """
+
+    obs_names: tuple[str, ...]
+
+    def _configure(self, config: dict[str, Any]) -> None:
+        """Check the configuration and set the per-instance state (no solvers)."""
+        if config["horizon"] < 1:
+            raise ValueError(f"horizon must be >= 1, got {config['horizon']}")
+        if config["on_failure"] not in ("raise", "flag"):
+            raise ValueError(f"on_failure must be 'raise' or 'flag', got {config['on_failure']!r}")
+        self._check_config(config)
+        self._config = config
+        self.horizon: int = config["horizon"]
+        self.on_failure: OnFailure = config["on_failure"]
+        self.stats = SolveStats()
+        self.last_failed = np.zeros(0, dtype=bool)
+        self.last_status: list[str] = []
+        self._plans: dict[int, _Plan] = {}
+
+    def _check_config(self, config: dict[str, Any]) -> None:
+        """Raise ``ValueError`` on a subclass's bad arguments (called by :meth:`_configure`)."""
+
+    def _solver_config(self) -> dict[str, Any]:
+        """The constructor arguments that shape the solvers (``on_failure`` does not)."""
+        return {k: v for k, v in self._config.items() if k != "on_failure"}
+
+    @classmethod
+    def _build_solvers(cls, **solver_config: Any) -> NLPSolvers:
+        """The solvers of one configuration (:meth:`_solver_config`)."""
+        raise NotImplementedError
+
+    def reset(self) -> None:
+        """Forget the warm starts (keeps ``stats``)."""
+        self._plans.clear()
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | bool | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """Normalised actions for one observation (d,) or a batch (B, d), solved row by row.
+
+        :param observation: the env's observation, (x, a_prev).
+        :param state: recurrent state, unused and passed through (SB3's signature).
+        :param episode_start: per-row flags; True drops that row's warm start.
+        :param deterministic: unused, the NMPC is deterministic (SB3's signature).
+        :return: actions in [-1, 1], float32, shape (m,) or (B, m); and ``state``.
+        """
+        obs = check_observation(observation, self.obs_names)
+        batch = obs.reshape(-1, len(self.obs_names))
+        if episode_start is not None:
+            starts = np.broadcast_to(np.asarray(episode_start, dtype=bool), (len(batch),))
+            for row in np.flatnonzero(starts):
+                self._plans.pop(int(row), None)
+        actions = np.empty((len(batch), self._solvers.blocks[1]), dtype=np.float32)
+        self.last_failed = np.zeros(len(batch), dtype=bool)
+        self.last_status = []
+        for row, ob in enumerate(batch):
+            actions[row] = self._solve(row, ob)
+        return (actions[0] if obs.ndim == 1 else actions), state
+
+    def _solve(self, row: int, obs: np.ndarray) -> np.ndarray:
+        """First optimal normalised action for one observation; updates the plan and stats."""
+        solvers = self._solvers
+        plan = self._plans.pop(row, None)
+        # A plan only helps the step it predicted; elsewhere it could steer IPOPT to another
+        # local minimum and make the action depend on the call history.
+        if plan is not None and np.allclose(obs, plan.next_observation, rtol=1e-3, atol=1e-3):
+            solver = solvers.warm
+            guess = {
+                "x0": _shift(plan.w, solvers.blocks, solvers.horizon),
+                "lam_g0": _shift(plan.lam_g, solvers.g_blocks, solvers.horizon),
+                "lam_x0": _shift(plan.lam_x, solvers.blocks, solvers.horizon),
+            }
+            self.stats.warm_solves += 1
+        else:
+            solver = solvers.cold
+            guess = {"x0": solvers.guess(obs)}
+        bounds = {"lbx": solvers.lbx, "ubx": solvers.ubx, "lbg": solvers.lbg, "ubg": solvers.ubg}
+        start, start_cpu = time.perf_counter(), time.process_time()
+        result = solver(p=obs, **bounds, **guess)
+        self.stats.solve_cpu_times.append(time.process_time() - start_cpu)
+        self.stats.solve_times.append(time.perf_counter() - start)
+        info = solver.stats()
+        status = info["return_status"]
+        self.stats.solves += 1
+        self.stats.iterations += info["iter_count"]
+        self.last_status.append(status)
+
+        w = np.asarray(result["x"]).ravel()
+        next_state, control = solvers.first_states_and_input(w)
+        action = solvers.normalise(control)
+        if status not in SUCCESS_STATUSES:
+            self.stats.failures += 1
+            self.last_failed[row] = True
+            if self.on_failure == "raise" or not np.all(np.isfinite(action)):
+                raise ExpertFailure(obs, status)
+            return np.clip(action, -1.0, 1.0)
+        self._plans[row] = _Plan(
+            w=w,
+            lam_g=np.asarray(result["lam_g"]).ravel(),
+            lam_x=np.asarray(result["lam_x"]).ravel(),
+            next_observation=np.concatenate([next_state, action]),
+        )
+        # IPOPT keeps iterates inside the bounds up to its bound relaxation (~1e-8).
+        return np.clip(action, -1.0, 1.0)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle the configuration only: CasADi solvers do not pickle, the child rebuilds."""
+        return dict(self._config)
+
+    def __setstate__(self, config: dict[str, Any]) -> None:
+        # A joblib worker unpickles the expert once per task; building IPOPT's functions takes
+        # 0.1-0.6 s, as long as a trace, so a process builds each configuration once.
+        # Unpickled copies share solvers, which is safe because a process calls them in turn.
+        self._configure(config)
+        key = (type(self).__qualname__, *sorted(self._solver_config().items()))
+        if key not in _UNPICKLED_SOLVERS:
+            _UNPICKLED_SOLVERS[key] = self._build_solvers(**self._solver_config())
+        self._solvers = _UNPICKLED_SOLVERS[key]
+
+
+_UNPICKLED_SOLVERS: dict[tuple, NLPSolvers] = {}
+"""Solvers of unpickled experts in this process, by class and configuration."""
+
+
+def check_observation(observation: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+    """The observation as float64 of shape (d,) or (B, d); ValueError naming a bad entry."""
+    obs = np.asarray(observation, dtype=float)
+    d = len(names)
+    if obs.ndim not in (1, 2) or obs.shape[-1] != d:
+        raise ValueError(f"observation must have shape ({d},) or (B, {d}), got {obs.shape}")
+    rows = obs.reshape(-1, d)
+    bad = np.argwhere(~np.isfinite(rows))
+    if len(bad):
+        row, col = bad[0]
+        where = f" in row {row}" if obs.ndim == 2 else ""
+        raise ValueError(f"observation {names[col]} is not finite ({rows[row, col]}){where}")
+    return obs
+
+
+def _default_cache() -> Path:
+    """``$XDG_CACHE_HOME/cegil_gym/nmpc``, or ``~/.cache/cegil_gym/nmpc``."""
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "cegil_gym" / "nmpc"
+
+
+def _nlp_source(solver: ca.Function) -> str:
+    """C source of the NLP functions that IPOPT calls, as ``nlpsol`` loads them from a library."""
+    gen = ca.CodeGenerator("nmpc.c", {"with_header": False})
+    gen.add(solver.oracle())
+    for name in _NLP_FUNCTIONS:
+        if solver.has_function(name):
+            gen.add(solver.get_function(name))
+    return gen.dump()
+
+
+def _compiled_library(solver: ca.Function, cache_dir: Path) -> Path:
+    """A shared library of the solver's NLP functions, compiled once per distinct C source.
+
+    The key hashes the generated code, CasADi's version and the compiler flags, so a change
+    of any option that alters the NLP gets its own library. Compiling to a temporary name and
+    renaming keeps concurrent workers from loading a half-written file.
+    """
+    code = _nlp_source(solver).encode()
+    key = hashlib.sha256(code + ca.__version__.encode() + " ".join(_JIT_CFLAGS).encode())
+    library = cache_dir / f"nmpc_{key.hexdigest()[:16]}.so"
+    if library.exists():
+        return library
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=cache_dir) as tmp:
+        source, built = Path(tmp) / "nmpc.c", Path(tmp) / "nmpc.so"
+        source.write_bytes(code)
+        subprocess.run(
+            ["gcc", *_JIT_CFLAGS, str(source), "-o", str(built), "-lm"],
+            check=True,
+            capture_output=True,
+        )
+        built.replace(library)
+    return library
