@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import pickle
 import re
 import warnings
 
@@ -17,6 +18,7 @@ import cegil_gym
 from cegil_gym.envs import AdaptiveCruiseEnv, AdaptiveCruiseVectorEnv
 from cegil_gym.envs import adaptive_cruise_dynamics as acc
 from cegil_gym.envs.adaptive_cruise import (
+    PLANT,
     PUBLISHED_X0_HIGH,
     PUBLISHED_X0_LOW,
     STATE_HIGH,
@@ -24,10 +26,17 @@ from cegil_gym.envs.adaptive_cruise import (
     X0_HIGH,
     X0_LOW,
 )
+from cegil_gym.experts import AdaptiveCruiseMPC, ExpertFailure
+from cegil_gym.specs import PSTLParameter, PSTLSpec, acc_signals, adaptive_cruise_requirement
+from cegil_gym.stl import parse
+from cegil_gym.stl.mining import check_monotone, mine_front
 
 START = np.array([100.0, 30.0, 0.0, 10.5, 28.0, 0.0])
 FREE = (0, 1, 3, 4)
 """The dimensions of X0 that are intervals (the accelerations start at 0)."""
+DT = acc.TS / acc.N_SUBSTEPS
+"""Sample period of the substep trace that the requirement is judged on."""
+SPEC = adaptive_cruise_requirement()
 
 
 def corner_starts(low: np.ndarray = X0_LOW, high: np.ndarray = X0_HIGH) -> np.ndarray:
@@ -207,3 +216,168 @@ def test_reversing_terminates() -> None:
     env.reset(options={"initial_state": [100.0, 30.0, 0.0, 10.0, 0.05, -3.0]})
     _, _, terminated, truncated, _ = env.step(np.array([-1.0], np.float32))
     assert terminated and not truncated
+
+
+# --------------------------------------------------------------------------------------------
+# Closed loops and the requirement
+
+
+def closed_loop(policy, starts: np.ndarray) -> np.ndarray:
+    """States of a policy's closed loops from a batch of starts, at dt = 0.01 s incl. t = 0.
+
+    :return: shape (B, 1 + 50 * 10, 6).
+    """
+    x, action = starts.copy(), np.zeros((len(starts), acc.ACTION_DIM))
+    trace = [x[:, None]]
+    for step in range(cegil_gym.ACC_EPISODE_STEPS):
+        obs = np.concatenate([x, action], axis=1)
+        action, _ = policy.predict(obs, episode_start=np.full(len(x), step == 0))
+        action = PLANT.check_action(action, (len(x),))
+        substates = acc.simulate_period(x, PLANT.control(action))
+        trace.append(substates)
+        x = substates[:, -1]
+    return np.concatenate(trace, axis=1)
+
+
+def requirement_robustness(trace: np.ndarray) -> np.ndarray:
+    """rho(Phi(p_bar)) of each trace, (B, T, 6) -> (B,)."""
+    return np.atleast_1d(SPEC.formula.robustness(SPEC.signals(trace), DT, SPEC.default))
+
+
+def test_requirement_prints_and_parses_back() -> None:
+    assert str(SPEC.formula) == "always[0, 5](d_rel - t_gap * v_ego >= d_default)"
+    assert parse(str(SPEC.formula)) == SPEC.formula
+    assert SPEC.default == {"d_default": 10.0, "t_gap": 1.4}
+    assert SPEC.directions == {"d_default": -1, "t_gap": -1}
+    assert str(SPEC.instantiate()) == "always[0, 5](d_rel - 1.4 * v_ego >= 10)"
+
+
+def test_constant_braking_satisfies_the_requirement_at_the_corners() -> None:
+    """The reference the expert is measured against: full braking keeps rho > 3.8."""
+
+    class Brake:
+        def predict(self, obs, **_):
+            return -np.ones((len(obs), 1)), None
+
+    rho = requirement_robustness(closed_loop(Brake(), corner_starts()))
+    assert rho.min() == pytest.approx(3.80, abs=0.01)
+
+
+@pytest.mark.parametrize(
+    ("formula", "parameters", "message"),
+    [
+        ("G (d_rel - t_gap * t_gap * v_ego >= 0)", ("t_gap",), "t_gap * t_gap is not linear"),
+        ("G (abs(d_rel - t_gap) >= 0)", ("t_gap",), "abs(d_rel - t_gap) is not linear"),
+        ("G (d_rel >= 10)", ("t_gap",), "parameters ['t_gap'] do not occur"),
+    ],
+)
+def test_spec_rejects_nonlinear_or_unused_parameters(
+    formula: str, parameters: tuple[str, ...], message: str
+) -> None:
+    params = tuple(PSTLParameter(p, 1.0, 0.0, 3.0, -1) for p in parameters)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        PSTLSpec(parse(formula), params, acc_signals)
+
+
+def test_mining_a_satisfied_trace_gives_a_monotone_front() -> None:
+    """d_rel = 80 m at v_ego = 30 m/s throughout: valid iff d_default + 30 t_gap <= 80."""
+    states = np.tile([100.0, 30.0, 0.0, 20.0, 30.0, 0.0], (501, 1))
+    assert SPEC.robustness(states, DT) == pytest.approx(80 - 10 - 1.4 * 30)
+    front = mine_front(SPEC, states[None], DT, grid=9)
+    assert front.bisected == "t_gap" and not front.unsatisfiable.any()
+    d_default, t_gap = front.points.T
+    np.testing.assert_allclose(t_gap, np.minimum((80 - d_default) / 30, 3.0), atol=front.tol)
+    assert np.all(np.diff(t_gap[np.argsort(d_default)]) <= 0)
+    assert not front.is_false([10.0, 1.4]) and front.is_false([40.0, 2.0])
+    assert check_monotone(SPEC, states[None], DT)
+
+
+# --------------------------------------------------------------------------------------------
+# The expert
+
+
+@pytest.fixture(scope="module")
+def expert() -> AdaptiveCruiseMPC:
+    return AdaptiveCruiseMPC()
+
+
+@pytest.mark.parametrize(
+    "starts", [corner_starts(), random_starts(20, seed=0)], ids=["corners", "random"]
+)
+def test_expert_satisfies_the_requirement(expert: AdaptiveCruiseMPC, starts: np.ndarray) -> None:
+    trace = closed_loop(expert, starts)
+    assert trace.shape == (len(starts), 501, 6)
+    rho = requirement_robustness(trace)
+    assert rho.min() > 3.0, f"rho {rho}"
+    assert expert.stats.failures == 0
+
+
+@pytest.mark.slow
+def test_expert_satisfies_the_requirement_on_1000_starts(expert: AdaptiveCruiseMPC) -> None:
+    """1,000 uniform starts of the training X0 (measured: min rho 3.40, ~3 min)."""
+    rho = requirement_robustness(closed_loop(expert, random_starts(1000, seed=1)))
+    assert rho.min() > 3.0, f"min rho {rho.min()}"
+
+
+def test_expert_in_env_is_warm_started() -> None:
+    env = gym.make("AdaptiveCruise-v0")
+    expert = AdaptiveCruiseMPC()
+    obs, _ = env.reset(options={"initial_state": START})
+    for step in range(cegil_gym.ACC_EPISODE_STEPS):
+        action, _ = expert.predict(obs, episode_start=step == 0)
+        assert action.dtype == np.float32 and action.shape == (1,)
+        obs, _, terminated, truncated, _ = env.step(action)
+        assert not terminated
+    assert truncated
+    assert expert.stats.warm_solves == cegil_gym.ACC_EPISODE_STEPS - 1
+
+
+def test_warm_start_gives_the_cold_action(expert: AdaptiveCruiseMPC) -> None:
+    expert.reset()
+    obs = np.r_[START, 0.3]
+    action, _ = expert.predict(obs)
+    x = acc.simulate_period(START[None], PLANT.control(action[None].astype(float)))[0, -1]
+    successor = np.r_[x, action]
+    warm_before = expert.stats.warm_solves
+    warm, _ = expert.predict(successor)
+    assert expert.stats.warm_solves == warm_before + 1
+    cold, _ = expert.predict(successor, episode_start=True)
+    np.testing.assert_allclose(warm, cold, atol=1e-3)
+
+
+def test_batch_equals_rows(expert: AdaptiveCruiseMPC) -> None:
+    batch = np.c_[random_starts(3, seed=4), [[0.0], [0.5], [-1.0]]]
+    expert.reset()
+    actions, state = expert.predict(batch)
+    assert state is None and actions.shape == (3, 1)
+    rows = []
+    for obs in batch:
+        expert.reset()
+        rows.append(expert.predict(obs)[0])
+    np.testing.assert_allclose(actions, np.array(rows), atol=1e-5)
+
+
+def test_expert_pickles_and_shares_solvers(expert: AdaptiveCruiseMPC) -> None:
+    expert.reset()
+    obs = np.r_[START, 0.0]
+    action, _ = expert.predict(obs)
+    clone = pickle.loads(pickle.dumps(expert))
+    assert clone.horizon == expert.horizon
+    np.testing.assert_allclose(clone.predict(obs)[0], action, atol=1e-6)
+    assert pickle.loads(pickle.dumps(expert))._solvers is clone._solvers
+
+
+def test_expert_failure_and_bad_observations() -> None:
+    failing = AdaptiveCruiseMPC(tol=1e-12, max_iter=1)
+    obs = np.r_[START, 0.0]
+    with pytest.raises(ExpertFailure) as caught:
+        failing.predict(obs)
+    assert caught.value.status == "Maximum_Iterations_Exceeded"
+    np.testing.assert_array_equal(caught.value.observation, obs)
+    obs[4] = np.nan
+    with pytest.raises(ValueError, match="observation v_ego is not finite"):
+        failing.predict(obs)
+    with pytest.raises(ValueError, match=re.escape("shape (7,) or (B, 7)")):
+        failing.predict(np.zeros(6))
+    with pytest.raises(ValueError, match="margin must be >= 0"):
+        AdaptiveCruiseMPC(margin=-1.0)
