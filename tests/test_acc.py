@@ -27,6 +27,7 @@ from cegil_gym.envs.adaptive_cruise import (
     X0_LOW,
 )
 from cegil_gym.experts import AdaptiveCruiseMPC, ExpertFailure
+from cegil_gym.peers import ACC_PEERS, PolarNetwork, acc_peer
 from cegil_gym.specs import PSTLParameter, PSTLSpec, acc_signals, adaptive_cruise_requirement
 from cegil_gym.stl import parse
 from cegil_gym.stl.mining import check_monotone, mine_front
@@ -381,3 +382,52 @@ def test_expert_failure_and_bad_observations() -> None:
         failing.predict(np.zeros(6))
     with pytest.raises(ValueError, match="margin must be >= 0"):
         AdaptiveCruiseMPC(margin=-1.0)
+
+
+# --------------------------------------------------------------------------------------------
+# The published networks
+
+
+def test_polar_networks_load() -> None:
+    relu, tanh = acc_peer("relu").network, acc_peer("tanh").network
+    assert [w.shape for w in relu.weights] == [(20, 5), *[(20, 20)] * 4, (1, 20)]
+    assert relu.activations == ("ReLU",) * 5 + ("Affine",)
+    assert [w.shape for w in tanh.weights] == [(20, 5), (20, 20), (20, 20), (1, 20)]
+    assert (relu.offset, relu.scale) == (0.0, 1.0)
+    assert sorted(ACC_PEERS) == ["relu", "tanh"]
+
+
+def test_polar_file_of_the_wrong_length_raises(tmp_path) -> None:
+    path = tmp_path / "short.polar"
+    path.write_text("2 1 1 3 ReLU Affine 1 2 3")
+    with pytest.raises(ValueError, match="3 numbers, the layer sizes need 15"):
+        PolarNetwork.read(path)
+
+
+def test_peer_inputs_and_clipping() -> None:
+    peer = acc_peer("relu")
+    obs = np.r_[START, 0.0]
+    inputs = [30.0, 1.4, START[4], START[0] - START[3], START[1] - START[4]]
+    a_ego = peer.network(np.array(inputs))[0]
+    action, _ = peer.predict(obs)
+    assert action.dtype == np.float32 and action.shape == (1,)
+    assert action[0] == pytest.approx(np.clip((a_ego + 0.5) / 2.5, -1, 1), abs=1e-6)
+    closing_fast = np.r_[200.0, 44.0, 0.0, 94.0, 58.0, 0.0, 0.0]  # the network asks for < -3
+    assert peer.network(np.array([30.0, 1.4, 58.0, 106.0, -14.0]))[0] < -3.0
+    assert peer.predict(closing_fast[None])[0][0, 0] == -1.0
+
+
+@pytest.mark.parametrize("name", ["relu", "tanh"])
+def test_peers_satisfy_the_requirement_on_the_published_x0(name: str) -> None:
+    """The benchmark's claim on its own set (README of the peers: min margin 24.6 and 16.3
+    over 1,000 starts)."""
+    starts = random_starts(100, seed=3, low=PUBLISHED_X0_LOW, high=PUBLISHED_X0_HIGH)
+    rho = requirement_robustness(closed_loop(acc_peer(name), starts))
+    assert rho.min() > {"relu": 20.0, "tanh": 15.0}[name], f"min rho {rho.min()}"
+
+
+def test_relu_peer_violates_on_the_training_x0() -> None:
+    """On the wider training set the ReLU network fails from a few percent of the starts
+    (measured: 6.6% of 1,000; tanh 7.2%), which is what makes it a peer worth beating."""
+    rho = requirement_robustness(closed_loop(acc_peer("relu"), random_starts(1000, seed=5)))
+    assert 0.02 < np.mean(rho < 0) < 0.1

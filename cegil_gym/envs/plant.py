@@ -112,6 +112,11 @@ class Plant:
         mid = (self.control_low + self.control_high) / 2
         return mid + (self.control_high - self.control_low) / 2 * action
 
+    def action(self, control: np.ndarray) -> np.ndarray:
+        """The normalised actions (..., m) of plant inputs, the inverse of :meth:`control`."""
+        mid = (self.control_low + self.control_high) / 2
+        return (control - mid) / ((self.control_high - self.control_low) / 2)
+
     def in_state_box(self, states: np.ndarray) -> np.ndarray:
         """True where a state (..., n) lies inside the state box."""
         return ((states >= self.state_low) & (states <= self.state_high)).all(axis=-1)

@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 
 from cegil_gym.envs import adaptive_cruise_dynamics as acc
-from cegil_gym.envs.adaptive_cruise import OBS_NAMES
+from cegil_gym.envs.adaptive_cruise import OBS_NAMES, PLANT
 from cegil_gym.experts.nmpc import NMPC, NLPSolvers, OnFailure, build_solvers, hold_trajectory
 
 NLP_SUBSTEPS = 2
@@ -115,7 +115,8 @@ class AdaptiveCruiseMPC(NMPC):
         accels = ca.SX.sym("A", 1, horizon)
         slacks = ca.SX.sym("S", 1, horizon)
         obs = ca.SX.sym("obs", len(OBS_NAMES))
-        low, high = acc.A_EGO_MIN, acc.A_EGO_MAX
+        low, high = float(PLANT.control_low[0]), float(PLANT.control_high[0])
+        # The env's affine map from the normalised a_prev, written out for CasADi symbols.
         x_prev, a_prev = obs[:n], (low + high) / 2 + (high - low) / 2 * obs[n]
         cost, gaps, safety = 0, [], []
         for i in range(horizon):
@@ -135,7 +136,7 @@ class AdaptiveCruiseMPC(NMPC):
         hold = hold_trajectory(period, horizon)
 
         def guess(ob: np.ndarray) -> np.ndarray:
-            a = (low + high) / 2 + (high - low) / 2 * ob[n]
+            a = float(PLANT.control(ob[n:])[0])
             held = np.asarray(hold(ob[:n], a))
             return np.r_[held.T.ravel(), np.full(horizon, a), np.zeros(horizon)]
 
@@ -150,8 +151,7 @@ class AdaptiveCruiseMPC(NMPC):
             blocks=(n, 1, 1),
             g_blocks=(n, 1),
             horizon=horizon,
-            control_low=np.array([low]),
-            control_high=np.array([high]),
+            plant=PLANT,
             tol=tol,
             max_iter=max_iter,
             jit=jit,

@@ -10,6 +10,7 @@ import casadi as ca
 import numpy as np
 
 from cegil_gym.envs import dynamics as dyn
+from cegil_gym.envs.flying_robot import PLANT
 from cegil_gym.experts.nmpc import NMPC, NLPSolvers, OnFailure, build_solvers, hold_trajectory
 
 OBS_NAMES: tuple[str, ...] = (
@@ -143,8 +144,7 @@ class FlyingRobotMPC(NMPC):
             blocks=(dyn.STATE_DIM, dyn.ACTION_DIM),
             g_blocks=(dyn.STATE_DIM,),
             horizon=horizon,
-            control_low=np.full(dyn.ACTION_DIM, -dyn.U_MAX),
-            control_high=np.full(dyn.ACTION_DIM, dyn.U_MAX),
+            plant=PLANT,
             tol=tol,
             max_iter=max_iter,
             jit=jit,

@@ -23,6 +23,8 @@ from typing import Any, Literal
 import casadi as ca
 import numpy as np
 
+from cegil_gym.envs.plant import Plant
+
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 OnFailure = Literal["raise", "flag"]
 
@@ -133,8 +135,8 @@ class NLPSolvers:
     :param blocks: per-step sizes of the decision vector's blocks: (n states, m inputs, ...).
     :param g_blocks: per-step sizes of the constraint blocks.
     :param horizon: N, the steps of every block.
-    :param control_low: the input of normalised action -1, shape (m,).
-    :param control_high: the input of normalised action +1, shape (m,).
+    :param plant: the plant, whose affine map between inputs and normalised actions the
+        expert inverts.
     """
 
     cold: ca.Function
@@ -147,13 +149,7 @@ class NLPSolvers:
     blocks: tuple[int, ...]
     g_blocks: tuple[int, ...]
     horizon: int
-    control_low: np.ndarray
-    control_high: np.ndarray
-
-    def normalise(self, control: np.ndarray) -> np.ndarray:
-        """Normalised actions of inputs, the inverse of the env's affine map."""
-        mid = (self.control_low + self.control_high) / 2
-        return (control - mid) / ((self.control_high - self.control_low) / 2)
+    plant: Plant
 
     def first_states_and_input(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """x_1 and u_0 of a decision vector."""
@@ -173,8 +169,7 @@ def build_solvers(
     blocks: tuple[int, ...],
     g_blocks: tuple[int, ...],
     horizon: int,
-    control_low: np.ndarray,
-    control_high: np.ndarray,
+    plant: Plant,
     tol: float,
     max_iter: int,
     jit: bool,
@@ -197,8 +192,7 @@ def build_solvers(
         blocks=blocks,
         g_blocks=g_blocks,
         horizon=horizon,
-        control_low=np.asarray(control_low, dtype=float),
-        control_high=np.asarray(control_high, dtype=float),
+        plant=plant,
     )
 
 
@@ -318,7 +312,7 @@ class NMPC:
 
         w = np.asarray(result["x"]).ravel()
         next_state, control = solvers.first_states_and_input(w)
-        action = solvers.normalise(control)
+        action = solvers.plant.action(control)
         if status not in SUCCESS_STATUSES:
             self.stats.failures += 1
             self.last_failed[row] = True

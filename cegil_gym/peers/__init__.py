@@ -1,0 +1,129 @@
+"""Published controllers to compare against: the ARCH-COMP AINNCS ACC networks.
+
+``data/`` holds the two networks of the ACC benchmark as JuliaReach/ClosedLoopReachability.jl
+distributes them (``models/ACC/``, MIT licence, ``data/LICENSE-ClosedLoopReachability.jl``):
+``controller_5_20_relu.polar`` (5 hidden layers of 20 ReLU, the network ARCH-COMP evaluates)
+and ``controller_tanh.polar`` (3 hidden layers of 20 tanh, Verisig's).
+
+>>> peer = acc_peer("relu")
+>>> peer.predict(np.array([100.0, 32.0, 0.0, 10.0, 30.0, 0.0, 0.0]))[0].shape
+(1,)
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from cegil_gym.envs.adaptive_cruise import PLANT
+from cegil_gym.envs.adaptive_cruise_dynamics import T_GAP, V_SET
+
+ACTIVATIONS = {
+    "ReLU": lambda z: np.maximum(z, 0.0),
+    "tanh": np.tanh,
+    "Affine": lambda z: z,
+}
+"""POLAR's activation names and what they compute."""
+
+ACC_PEERS = {"relu": "controller_5_20_relu.polar", "tanh": "controller_tanh.polar"}
+"""The packaged ACC networks by short name."""
+
+
+@dataclass(frozen=True, eq=False)
+class PolarNetwork:
+    """A feed-forward network read from POLAR's text format, evaluated with NumPy.
+
+    :param weights: per layer, the (outputs, inputs) weight matrix.
+    :param biases: per layer, the (outputs,) biases.
+    :param activations: per layer, a key of :data:`ACTIVATIONS`.
+    :param offset: subtracted from the last layer's output.
+    :param scale: multiplies the output after the offset.
+    """
+
+    weights: tuple[np.ndarray, ...]
+    biases: tuple[np.ndarray, ...]
+    activations: tuple[str, ...]
+    offset: float
+    scale: float
+
+    @classmethod
+    def read(cls, path: str | Path) -> PolarNetwork:
+        """Parse a POLAR file: input count, output count, hidden layer count, the hidden
+        sizes, one activation per layer (output layer included), then per layer and neuron
+        its input weights and its bias, and last the output offset and scale."""
+        tokens = Path(path).read_text().split()
+        n_in, n_out, n_hidden = (int(t) for t in tokens[:3])
+        sizes = [n_in, *(int(t) for t in tokens[3 : 3 + n_hidden]), n_out]
+        activations = tuple(tokens[3 + n_hidden : 4 + 2 * n_hidden])
+        unknown = set(activations) - set(ACTIVATIONS)
+        if unknown:
+            raise ValueError(f"{path}: unknown activations {sorted(unknown)}")
+        numbers = np.array(tokens[4 + 2 * n_hidden :], dtype=float)
+        expected = sum((a + 1) * b for a, b in itertools.pairwise(sizes)) + 2
+        if numbers.size != expected:
+            raise ValueError(f"{path}: {numbers.size} numbers, the layer sizes need {expected}")
+        weights, biases, start = [], [], 0
+        for fan_in, fan_out in itertools.pairwise(sizes):
+            layer = numbers[start : start + (fan_in + 1) * fan_out].reshape(fan_out, fan_in + 1)
+            weights.append(layer[:, :-1])
+            biases.append(layer[:, -1])
+            start += layer.size
+        return cls(tuple(weights), tuple(biases), activations, numbers[-2], numbers[-1])
+
+    def __call__(self, inputs: np.ndarray) -> np.ndarray:
+        """Outputs (..., n_out) of inputs (..., n_in)."""
+        z = np.asarray(inputs, dtype=float)
+        for w, b, name in zip(self.weights, self.biases, self.activations, strict=True):
+            z = ACTIVATIONS[name](z @ w.T + b)
+        return (z - self.offset) * self.scale
+
+
+class AdaptiveCruisePeer:
+    """An ACC benchmark network as a stable-baselines3-style policy on AdaptiveCruise-v0.
+
+    The network reads (v_set, T_gap, v_ego, D_rel = x_lead - x_ego, v_rel = v_lead - v_ego)
+    and gives a_ego in m/s^2; :meth:`predict` builds those inputs from the observation and
+    returns the normalised action, clipped to [-1, 1] (the env's a_ego in [-3, 2]; the
+    benchmark itself does not clip).
+
+    :param network: the network.
+    :param v_set: the set speed input in m/s.
+    :param t_gap: the time gap input in s.
+    """
+
+    def __init__(self, network: PolarNetwork, v_set: float = V_SET, t_gap: float = T_GAP):
+        self.network = network
+        self.v_set = v_set
+        self.t_gap = t_gap
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | bool | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """Normalised actions (1,) or (B, 1), float32, for observations (7,) or (B, 7)."""
+        obs = np.asarray(observation, dtype=float)
+        if obs.ndim not in (1, 2) or obs.shape[-1] != len(PLANT.state_names) + 1:
+            raise ValueError(f"observation must have shape (7,) or (B, 7), got {obs.shape}")
+        x_lead, v_lead, _, x_ego, v_ego, _ = np.moveaxis(obs[..., :6], -1, 0)
+        inputs = np.stack(
+            np.broadcast_arrays(self.v_set, self.t_gap, v_ego, x_lead - x_ego, v_lead - v_ego),
+            axis=-1,
+        )
+        action = PLANT.action(self.network(inputs))
+        return np.clip(action, -1.0, 1.0).astype(np.float32), state
+
+
+def acc_peer(name: Literal["relu", "tanh"] = "relu") -> AdaptiveCruisePeer:
+    """A packaged ACC network (:data:`ACC_PEERS`) as a policy on AdaptiveCruise-v0."""
+    if name not in ACC_PEERS:
+        raise ValueError(f"unknown ACC peer {name!r}; expected one of {sorted(ACC_PEERS)}")
+    with resources.as_file(resources.files(__package__) / "data" / ACC_PEERS[name]) as path:
+        return AdaptiveCruisePeer(PolarNetwork.read(path))
