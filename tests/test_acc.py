@@ -315,7 +315,7 @@ def test_expert_satisfies_the_requirement(expert: AdaptiveCruiseMPC, starts: np.
 
 @pytest.mark.slow
 def test_expert_satisfies_the_requirement_on_1000_starts(expert: AdaptiveCruiseMPC) -> None:
-    """1,000 uniform starts of the training X0 (measured: min rho 3.40, ~3 min)."""
+    """1,000 uniform starts of the training X0 (measured: min rho 4.03, ~4.5 min)."""
     rho = requirement_robustness(closed_loop(expert, random_starts(1000, seed=1)))
     assert rho.min() > 3.0, f"min rho {rho.min()}"
 
