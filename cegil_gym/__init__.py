@@ -2,7 +2,8 @@
 
 Importing the package registers the Gymnasium ids (Gymnasium 1.x has no plugin entry points)
 and the problems of :mod:`cegil_gym.problems`; ``gymnasium.make("cegil_gym:FlyingRobot-v0")``
-imports it on demand.
+imports it on demand. Plants: the paper's flying robot (``FlyingRobot-v0``) and the ARCH-COMP
+adaptive cruise control (``AdaptiveCruise-v0``).
 """
 
 from gymnasium.envs.registration import register, registry
@@ -22,5 +23,17 @@ if "FlyingRobot-v0" not in registry:
         max_episode_steps=EPISODE_STEPS,
     )
 
-if "FlyingRobot-v0" not in list_problems():
-    register_problem("FlyingRobot-v0", "cegil_gym.case_studies:flying_robot")
+ACC_EPISODE_STEPS = 50
+"""Control steps per AdaptiveCruise-v0 episode: the benchmark's 5 s at Ts = 0.1 s."""
+
+if "AdaptiveCruise-v0" not in registry:
+    register(
+        id="AdaptiveCruise-v0",
+        entry_point="cegil_gym.envs.adaptive_cruise:AdaptiveCruiseEnv",
+        vector_entry_point="cegil_gym.envs.adaptive_cruise_vector:AdaptiveCruiseVectorEnv",
+        max_episode_steps=ACC_EPISODE_STEPS,
+    )
+
+for _id, _factory in (("FlyingRobot-v0", "flying_robot"), ("AdaptiveCruise-v0", "adaptive_cruise")):
+    if _id not in list_problems():
+        register_problem(_id, f"cegil_gym.case_studies:{_factory}")

@@ -1,4 +1,4 @@
-"""The registered problems: the paper's flying robot (and further case studies).
+"""The registered problems: the paper's flying robot and the ARCH-COMP adaptive cruise control.
 
 Each factory returns a :class:`cegil_gym.problems.Problem`; ``cegil_gym`` registers them on
 import, so ``make_problem("FlyingRobot-v0")`` works after ``import cegil_gym``.
@@ -6,33 +6,58 @@ import, so ``make_problem("FlyingRobot-v0")`` works after ``import cegil_gym``.
 
 from __future__ import annotations
 
-import numpy as np
-
-from cegil_gym.envs.dynamics import N_SUBSTEPS, TS, Dynamics, check_dynamics
-from cegil_gym.envs.flying_robot import STATE_BOUND, STATE_NAMES, X0_HIGH, X0_LOW
-from cegil_gym.experts.mpc import ExpertFailure, FlyingRobotMPC
+from cegil_gym.envs import adaptive_cruise_dynamics as acc_dynamics
+from cegil_gym.envs import dynamics as robot_dynamics
+from cegil_gym.envs.adaptive_cruise import PLANT as ACC_PLANT
+from cegil_gym.envs.flying_robot import PLANT as ROBOT_PLANT
+from cegil_gym.envs.plant import Plant
+from cegil_gym.experts import AdaptiveCruiseMPC, ExpertFailure, FlyingRobotMPC
 from cegil_gym.problems import Box, Problem
-from cegil_gym.specs import flying_robot_requirement
+from cegil_gym.specs import adaptive_cruise_requirement, flying_robot_requirement
 
 
-def flying_robot(dynamics: Dynamics = "differential") -> Problem:
+def _boxes(plant: Plant) -> dict[str, Box]:
+    return {
+        "x0": Box(plant.x0_low, plant.x0_high),
+        "state_box": Box(plant.state_low, plant.state_high),
+    }
+
+
+def flying_robot(dynamics: str = "differential") -> Problem:
     """FlyingRobot-v0 with the paper's Phi(s_ov, tau_tr, s_st), X0 and the NMPC expert.
 
     :param dynamics: the plant model variant, of the env and of the expert alike.
     """
-    check_dynamics(dynamics)
-    n = len(STATE_NAMES)
+    robot_dynamics.check_dynamics(dynamics)
+    plant = ROBOT_PLANT
     return Problem(
         id="FlyingRobot-v0",
         env_id="FlyingRobot-v0",
-        x0=Box(X0_LOW, X0_HIGH),
-        state_box=Box(np.full(n, -STATE_BOUND), np.full(n, STATE_BOUND)),
+        **_boxes(plant),
         spec=flying_robot_requirement(),
         expert=FlyingRobotMPC,
-        dt=TS / N_SUBSTEPS,
-        control_period=TS,
-        state_names=STATE_NAMES,
+        dt=robot_dynamics.TS / robot_dynamics.N_SUBSTEPS,
+        control_period=robot_dynamics.TS,
+        state_names=plant.state_names,
         env_kwargs={"dynamics": dynamics},
         expert_failures=(ExpertFailure,),
         phase_plane=("x1", "x2"),
+    )
+
+
+def adaptive_cruise() -> Problem:
+    """AdaptiveCruise-v0: ARCH-COMP's ACC with Phi_ACC(d_default, t_gap), p_bar = (10, 1.4),
+    trained on a wider X0 than the published one, and the soft safe-distance NMPC expert."""
+    plant = ACC_PLANT
+    return Problem(
+        id="AdaptiveCruise-v0",
+        env_id="AdaptiveCruise-v0",
+        **_boxes(plant),
+        spec=adaptive_cruise_requirement(),
+        expert=AdaptiveCruiseMPC,
+        dt=acc_dynamics.TS / acc_dynamics.N_SUBSTEPS,
+        control_period=acc_dynamics.TS,
+        state_names=plant.state_names,
+        expert_failures=(ExpertFailure,),
+        phase_plane=("x_ego", "v_ego"),
     )
