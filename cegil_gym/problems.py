@@ -8,7 +8,7 @@ a registry that mirrors Gymnasium's::
     from cegil_gym.problems import make_problem, list_problems, register_problem
 
     list_problems()                          # ('AdaptiveCruise-v0', 'FlyingRobot-v0', ...)
-    problem = make_problem("FlyingRobot-v0", dynamics="rigid")   # kwargs go to the factory
+    problem = make_problem("FlyingRobot-v0", dynamics="paper-literal")   # kwargs go to the factory
     register_problem("MyPlant-v0", "my_package.plant:make_problem")
 
 ``python -m trainers.cegil_dagger --problem ID`` takes a registered id, or
@@ -113,6 +113,9 @@ class Problem:
     :param expert_failures: the exceptions of a failed expert solve: the loop leaves such a
         label out and counts it, instead of stopping.
     :param phase_plane: two state names whose paths the report draws, or None.
+    :param settings: the trainer's defaults for this plant (fields of
+        :class:`trainers.config.Config`, e.g. its epsilon-nets' half sides in its state
+        units, one per state); flags and ``--config`` override them.
     """
 
     id: str
@@ -127,6 +130,7 @@ class Problem:
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     expert_failures: tuple[type[Exception], ...] = ()
     phase_plane: tuple[str, str] | None = None
+    settings: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         n = len(self.state_names)
@@ -254,8 +258,10 @@ def check_problem(problem: Problem) -> None:
     where = f"problem {problem.id!r} ({problem.env_id})"
     try:
         env = gym.make(problem.env_id, **problem.env_kwargs)
-    except gym.error.Error as e:
+    except (gym.error.Error, TypeError) as e:
         raise ValueError(f"{where}: gymnasium cannot make the env: {e}") from e
+    if not isinstance(env.action_space, gym.spaces.Box) or len(env.action_space.shape) != 1:
+        raise ValueError(f"{where}: needs a Box action space of shape (m,), has {env.action_space}")
     n, (m,) = problem.state_dim, env.action_space.shape
     start = problem.x0.low
     try:

@@ -1,6 +1,6 @@
 """The PSTL requirements of the plants.
 
-FlyingRobot-v0, the paper's (Section II, eq. (3); DESIGN.md):
+FlyingRobot-v0, the paper's (Section II, eq. (3); docs/design.md):
 Phi(p) = G (y <= s_ov) and G((y >= s_st) -> F[0, tau_tr] G (y < s_st)), y = ||x||, with
 tau_st = +inf. The training requirement is Phi(p_bar), p_bar = (15, 14, 2).
 

@@ -87,7 +87,7 @@ def test_closed_loop_in_env() -> None:
 def test_paper_literal_dynamics_does_not_stabilise() -> None:
     """With thetaddot = alpha u1 + beta u2 as the paper prints it, the thrusts act only through
     their sum: the plant has effectively one input and is not stabilisable at the origin
-    (Brockett's condition fails). That is why DESIGN.md makes the MathWorks model
+    (Brockett's condition fails). That is why docs/design.md makes the MathWorks model
     (alpha u1 - beta u2, "differential") the default and keeps this one only as a variant.
     """
     expert = FlyingRobotMPC(dynamics="paper-literal")

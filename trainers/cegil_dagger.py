@@ -26,9 +26,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from cegil_gym.problems import check_problem, make_problem
+from cegil_gym.problems import check_problem
 from trainers.cegil import cegil
-from trainers.config import Config
+from trainers.config import Config, configure, parse_eps
 from trainers.dagger import dagger
 from trainers.report import report
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Run
@@ -59,14 +59,22 @@ def _parser() -> argparse.ArgumentParser:
                 help=f.metadata["help"],
             )
         else:
-            kind = {"int": int, "float": float, "dict[str, Any]": json.loads}.get(str(f.type), str)
+            kinds = {"int": int, "float": float, "Eps": parse_eps, "dict[str, Any]": json.loads}
+            kind = kinds.get(str(f.type), str)
             parser.add_argument(
                 flag,
                 type=kind,
                 default=argparse.SUPPRESS,
-                help=f"{f.metadata['help']} (default: {f.default})",
+                help=f"{f.metadata['help']} (default: {_default(f)})",
             )
     return parser
+
+
+def _default(f: dataclasses.Field) -> Any:
+    """A field's default as ``--help`` shows it."""
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    return f.default_factory()  # type: ignore[misc]
 
 
 def _settings(args: argparse.Namespace) -> dict[str, Any]:
@@ -91,8 +99,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.resume is not None:
             run = Run.resume(args.resume, settings)
         else:
-            config = Config(**settings)
-            problem = make_problem(config.problem, **config.problem_kwargs)
+            config, problem = configure(settings)
             check_problem(problem)
             name = f"{problem.id}__{config.algorithm}__{config.seed}__{int(time.time())}"
             directory = Path(config.output_dir) / name

@@ -2,12 +2,24 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 import cegil_gym  # noqa: F401  (registers the problems)
-from cegil_gym.problems import list_problems
+from cegil_gym.problems import Problem, list_problems, make_problem
 from trainers.falsify import METHODS
+
+Eps = float | list[float]
+"""A half side for every dimension, or one per dimension (in the problem's state units)."""
+
+
+def parse_eps(text: str) -> Eps:
+    """The command-line form of :data:`Eps`: ``"0.3"`` -> 0.3, ``"2.5,1"`` -> [2.5, 1.0]."""
+    values = [float(v) for v in text.split(",")]
+    return values[0] if len(values) == 1 else values
 
 
 @dataclass
@@ -21,16 +33,19 @@ class Config:
     problem_kwargs: dict[str, Any] = field(
         default_factory=dict,
         metadata={"help": "keyword arguments of the problem's factory, JSON, e.g. "
-                  '\'{"dynamics": "rigid"}\''},
+                  '\'{"dynamics": "paper-literal"}\''},
     )  # fmt: skip
     algorithm: str = field(
         default="cegil", metadata={"help": "cegil (Algorithms 1-3) or dagger (baseline)"}
     )
-    eps: float = field(default=0.3, metadata={"help": "half side of the epsilon-net cells over X0"})
-    state_eps: float = field(
+    eps: Eps = field(
+        default=0.3,
+        metadata={"help": "half side of the epsilon-net cells over X0, one or one per state"},
+    )
+    state_eps: Eps = field(
         default=0.1, metadata={"help": "half side of the state-space grid cells (gridFilter)"}
     )
-    fine_eps: float = field(
+    fine_eps: Eps = field(
         default=0.1, metadata={"help": "half side of the finer grid of the coverage measure"}
     )
     k_max: int = field(default=10, metadata={"help": "most iterations of Algorithm 1"})
@@ -89,7 +104,7 @@ class Config:
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         for name in ("eps", "state_eps", "fine_eps", "lr"):
-            if not getattr(self, name) > 0:
+            if not np.all(np.asarray(getattr(self, name)) > 0):
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("validation", "certificate"):
             if getattr(self, name) < 0:
@@ -107,3 +122,11 @@ class Config:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+def configure(settings: Mapping[str, Any]) -> tuple[Config, Problem]:
+    """The run's settings and problem: the problem's own defaults (``Problem.settings``, e.g.
+    its epsilon-nets in its state units), overridden by ``settings`` (flags, TOML)."""
+    problem_id = settings.get("problem", Config.problem)
+    problem = make_problem(problem_id, **settings.get("problem_kwargs", {}))
+    return Config(**{**problem.settings, **settings}), problem

@@ -1,4 +1,4 @@
-"""The expert: a nonlinear MPC of the flying robot in CasADi/IPOPT (DESIGN.md, "The expert")."""
+"""The expert: a nonlinear MPC of the flying robot in CasADi/IPOPT (docs/design.md, "Experts")."""
 
 from __future__ import annotations
 
@@ -32,7 +32,7 @@ class FlyingRobotMPC(NMPC):
     """Nonlinear MPC of the flying robot, the expert that CEGIL imitates (paper Section V).
 
     At each step it solves the optimal control problem of the MathWorks controller the paper
-    imitated (DESIGN.md, "The expert"), from the observation (x, a_prev) with u_{-1} = 3 a_prev;
+    imitated (docs/design.md, "Experts"), from the observation (x, a_prev) with u_{-1} = 3 a_prev;
     with the default weights:
 
         min   sum_{i=1..N} x1_i^2 + x2_i^2 + (2 theta_i)^2

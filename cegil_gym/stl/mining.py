@@ -9,7 +9,7 @@ end. :func:`mine_front` finds where that interval starts by bisection (as Breach
 bisection step is one robustness call with K = the number of grid points.
 
 The False domain inside the box is then approximated from below by the union of the boxes
-spanned by the hard corner and each front point (the staircase of DESIGN.md, "Judging
+spanned by the hard corner and each front point (the staircase of docs/design.md, "Judging
 controllers"); :func:`false_volume` computes the exact volume of that union as a hypervolume
 (moocore), and :func:`similarity_from_fronts` is the paper's sigma (Definition 1).
 

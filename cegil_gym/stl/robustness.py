@@ -1,4 +1,4 @@
-"""Discrete-time quantitative robustness of STL/PSTL formulas (DESIGN.md, "STL semantics").
+"""Discrete-time quantitative robustness of STL/PSTL formulas (docs/design.md, "STL semantics").
 
 Semantics on a trace sampled every ``dt`` seconds (sample t at time t * dt):
 
