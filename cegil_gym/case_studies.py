@@ -15,6 +15,17 @@ from cegil_gym.experts import AdaptiveCruiseMPC, ExpertFailure, FlyingRobotMPC
 from cegil_gym.problems import Box, Problem
 from cegil_gym.specs import adaptive_cruise_requirement, flying_robot_requirement
 
+ACC_SETTINGS = {
+    "eps": [2.5, 1.275, 1.0, 0.5, 1.25, 1.0],
+    "state_eps": [2.5, 0.5, 0.25, 2.5, 0.5, 0.25],
+    "fine_eps": [1.0, 0.5, 1.0, 0.25, 0.5, 1.0],
+}
+"""The ACC's grids in its own units (m, m/s, m/s^2; states in the env's order). The
+epsilon-net has 4 x 4 x 1 x 4 = 64 starts over X0's free sides (20 m, 10.2 m/s, 1 m,
+10 m/s); the state grid's cells are 5 m by 1 m/s by 0.5 m/s^2, a car's scale rather than the
+flying robot's 0.2. Measured: the default run ends "No counter-example found." after 3
+iterations (BENCHMARKS.md, "Adaptive cruise control")."""
+
 
 def _boxes(plant: Plant) -> dict[str, Box]:
     return {
@@ -60,4 +71,5 @@ def adaptive_cruise() -> Problem:
         state_names=plant.state_names,
         expert_failures=(ExpertFailure,),
         phase_plane=("x_ego", "v_ego"),
+        settings=ACC_SETTINGS,
     )

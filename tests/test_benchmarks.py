@@ -14,6 +14,7 @@ from torch import nn
 
 import cegil_gym  # noqa: F401  (registers the env)
 from benchmarks import (
+    bench_acc,
     bench_controller,
     bench_falsify,
     bench_imitation,
@@ -145,4 +146,16 @@ def test_imitation_benchmark_quick_mode(tmp_path: Path, capsys: pytest.CaptureFi
         ["--quick", "--imitation-python", str(IMITATION_PYTHON), "--output", str(tmp_path)]
     )
     assert " DAgger | imitation's defaults | 152 | 2 | - |" in capsys.readouterr().out
+    assert BENCHMARKS_MD.read_text() == before
+
+
+@pytest.mark.slow
+def test_acc_benchmark_quick_mode(capsys: pytest.CaptureFixture[str]) -> None:
+    """Trains a tiny ACC learner (~2 min) and judges it beside the NMPC and the peers."""
+    before = BENCHMARKS_MD.read_text()
+    bench_acc.main(["--quick"])
+    out = capsys.readouterr().out
+    for name in ("NMPC (the expert)", "ARCH-COMP ReLU network", "CEGIL learner (ours)"):
+        assert out.count(f"| {name}") == 2  # the published and the training X0
+    assert "| NMPC (the expert) | 0 of 16 |" in out and " | 1.000 |" in out
     assert BENCHMARKS_MD.read_text() == before

@@ -1,0 +1,149 @@
+"""The adaptive cruise control: ARCH-COMP's published networks vs the NMPC vs our CEGIL learner.
+
+Run: ``python -m benchmarks.bench_acc [--cegil-run DIR] [--samples N] [--quick]``; writes the
+"Adaptive cruise control" section of BENCHMARKS.md. Without ``--cegil-run`` it first trains
+the learner as a user would, ``python -m trainers.cegil_dagger --problem AdaptiveCruise-v0``
+on its defaults, and reports that run's status, iterations and wall time.
+
+Every controller is judged on the same held-out starts (``samples`` i.i.d. uniform starts of
+each initial set, seed ``trainers.certificate.HELD_OUT_SEED``): the published X0 of the
+benchmark and the wider training X0. Per controller and set: violations of Phi(p_bar), the
+minimum and median robustness, and sigma, the ratio of the volume of the False domain of its
+Pareto front to the expert's, both mined from the traces of those starts (1: as good as the
+NMPC; larger: worse).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, run_trainer, write_section
+from cegil_gym.envs.adaptive_cruise import PUBLISHED_X0_HIGH, PUBLISHED_X0_LOW
+from cegil_gym.peers import acc_peer
+from cegil_gym.problems import Box, Problem, make_problem
+from cegil_gym.rollout import Policy, rollout
+from cegil_gym.stl.mining import ParetoFront, mine_front, similarity_from_fronts
+from trainers.certificate import HELD_OUT_SEED, uniform_starts
+from trainers.policies import load_policy
+
+PROBLEM_ID = "AdaptiveCruise-v0"
+
+
+def judge(policy: Policy, problem: Problem, starts: np.ndarray, expert: bool) -> dict[str, Any]:
+    """rho of each closed loop and the Pareto front of the traces (the expert one at a time)."""
+    traces = rollout(
+        policy,
+        problem,
+        starts,
+        robustness=True,
+        batched=not expert,
+        n_jobs=2 if expert else 1,
+        catch=problem.expert_failures,
+    )
+    rho = np.array([t.robustness for t in traces])
+    front = mine_front(problem.spec, [t.states for t in traces], problem.dt)
+    failures = sum(t.failure is not None for t in traces)
+    return {"rho": rho, "front": front, "failures": failures}
+
+
+def row(name: str, result: dict[str, Any], expert_front: ParetoFront) -> str:
+    rho = result["rho"]
+    sigma = similarity_from_fronts(expert_front, result["front"])
+    return (
+        f"| {name} | {int((rho < 0).sum())} of {len(rho):,} | {rho.min():+.2f} | "
+        f"{np.median(rho):+.2f} | {sigma:.3f} |"
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--cegil-run", type=Path, help="an ACC run to judge (default: train one)")
+    parser.add_argument("--samples", type=int, default=1000, help="held-out starts per set")
+    parser.add_argument("--quick", action="store_true", help="a tiny run, no BENCHMARKS.md")
+    args = parser.parse_args(argv)
+    samples = 16 if args.quick else args.samples
+    load_before = os.getloadavg()[0]
+    with contextlib.ExitStack() as stack:
+        if args.cegil_run is None:
+            output = Path(stack.enter_context(tempfile.TemporaryDirectory()))
+            flags = ["--problem", PROBLEM_ID, *(QUICK_TRAINER_FLAGS if args.quick else [])]
+            run_dir, code, wall = run_trainer(flags, output)
+        else:
+            run_dir, code, wall = args.cegil_run, None, None
+        report = json.loads((run_dir / "report.json").read_text())
+        torch.set_num_threads(report["config"]["torch_threads"])
+        learner = load_policy(run_dir / "policy.pt")
+        training = make_problem(PROBLEM_ID)
+        sets = {
+            "published X0": dataclasses.replace(
+                training, x0=Box(PUBLISHED_X0_LOW, PUBLISHED_X0_HIGH)
+            ),
+            "training X0": training,
+        }
+        controllers: dict[str, tuple[Policy, bool]] = {
+            "NMPC (the expert)": (training.make_expert(), True),
+            "ARCH-COMP ReLU network (5 x 20)": (acc_peer("relu"), False),
+            "ARCH-COMP tanh network (3 x 20)": (acc_peer("tanh"), False),
+            "CEGIL learner (ours)": (learner, False),
+        }
+        tables = []
+        for set_name, problem in sets.items():
+            starts = uniform_starts(problem.x0, samples, np.random.default_rng(HELD_OUT_SEED))
+            results = {
+                name: judge(policy, problem, starts, expert)
+                for name, (policy, expert) in controllers.items()
+            }
+            expert_front = results["NMPC (the expert)"]["front"]
+            lines = [
+                f"**{set_name}** ({samples:,} held-out uniform starts, seed {HELD_OUT_SEED}):",
+                "",
+                "| controller | violations | min rho | median rho | sigma |",
+                "|---|---:|---:|---:|---:|",
+                *(row(name, result, expert_front) for name, result in results.items()),
+            ]
+            failures = results["NMPC (the expert)"]["failures"]
+            if failures:
+                lines.append(f"\nThe NMPC failed on {failures} of the starts (traces cut short).")
+            tables.append("\n".join(lines))
+    last = report["iterations"][-1]
+    cert = report.get("certificate")
+    run_line = (
+        f'The learner: `{run_dir.name}`, "{last["status"]}" after {last["iteration"]} '
+        f"iterations, {sum(r['expert_solves'] for r in report['iterations']):,} expert solves"
+        + ("" if wall is None else f", {wall / 60:.1f} min wall (exit {code})")
+        + (
+            ""
+            if cert is None
+            else f"; its certificate: {cert['violations']} of {cert['samples']:,} "
+            f"held-out starts violate, P(violation) <= {cert['upper_bound']:.1e} at 95%"
+        )
+        + "."
+    )
+    body = "\n\n".join([run_line, *tables])
+    print(body)
+    if not args.quick:
+        write_section(
+            "Adaptive cruise control",
+            "ARCH-COMP AINNCS ACC (`AdaptiveCruise-v0`), Phi(d_default, t_gap) = G[0,5](d_rel - "
+            "t_gap v_ego >= d_default) at p_bar = (10, 1.4). sigma: vol False of the "
+            "controller's Pareto front over vol False of the NMPC's, both from the same starts "
+            f"(1: the expert's; larger: worse). {load_note(load_before)}.\n\n{body}",
+            "python -m benchmarks.bench_acc"
+            + ("" if args.cegil_run is None else f" --cegil-run {args.cegil_run}")
+            + ("" if args.samples == 1000 else f" --samples {args.samples}"),
+        )
+
+
+if __name__ == "__main__":
+    main()
