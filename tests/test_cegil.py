@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from benchmarks.common import QUICK_TRAINER_FLAGS
 from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import Trajectory
 from trainers import load_policy
@@ -161,3 +164,24 @@ def test_counter_example_samples_start_where_each_trace_leaves_the_data():
     uncovered = order[order != 0]
     # first departures of both traces (worst first), then the second ones, then the third
     np.testing.assert_array_equal(uncovered, [5, 3, 6, 9, 7])
+
+
+def test_a_run_logged_to_a_file_has_lines_and_no_progress_bars(tmp_path: Path) -> None:
+    """As CI, nohup and cluster jobs run it: bars only on a terminal, or with --progress."""
+    logs = {}
+    for flags in ([], ["--progress"]):
+        log = tmp_path / f"log{len(flags)}.txt"
+        with log.open("w") as fh:
+            command = [sys.executable, "-m", "trainers.cegil_dagger", *QUICK_TRAINER_FLAGS,
+                       "--output-dir", str(tmp_path / "runs"), *flags]  # fmt: skip
+            code = subprocess.run(command, stdout=fh, stderr=subprocess.STDOUT).returncode
+        assert code == EXIT_CODES[NEW_DATA]  # the tiny run stops at k_max = 2
+        logs[bool(flags)] = log.read_bytes().decode()  # read_text would turn "\r" into "\n"
+    quiet, bars = logs[False], logs[True]
+    assert "\r" not in quiet and len(quiet) < 3000
+    assert [line.split(" |")[0] for line in quiet.splitlines() if line.startswith("iter ")] == [
+        "iter 1",
+        "iter 2",
+    ]
+    assert "certificate: " in quiet and "(expert " in quiet
+    assert "\r" in bars and len(bars) > len(quiet)

@@ -96,8 +96,7 @@ def cegil(run: Run) -> str:
         run.dataset = new_data
         if changed:
             run.policy = run.train(run.dataset)  # N_k <- Train(D_k)
-        run.record(status, started, trained=changed)
-        run.save()
+        run.end_iteration(status, started, trained=changed)
     if status == NEW_DATA and run.config.validation:
         status = check_last_network(run)
     return status  # the loop ends when D_k = D_{k-1}, i.e. the status is no longer NEW_DATA
@@ -115,12 +114,11 @@ def check_last_network(run: Run) -> str:
     started = time.perf_counter()
     cex = run.counter_examples()
     if not cex:
-        run.record(NO_COUNTER_EXAMPLE, started, trained=False)
-        run.save()
+        run.end_iteration(NO_COUNTER_EXAMPLE, started, trained=False)
         return NO_COUNTER_EXAMPLE
     found = run._validated.violations if run._validated else len(cex)
     source = "validation starts" if run._validated else "falsification"
     print(f"k_max reached; the last network still fails: {found} counter-examples ({source})")
     run.iteration -= 1
-    run._falsified, run._validated = None, None
+    run._falsified, run._validated, run._phases = None, None, {}
     return NEW_DATA

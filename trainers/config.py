@@ -91,7 +91,10 @@ class Config:
     torch_threads: int = field(default=1, metadata={"help": "torch threads for training"})
     seed: int = field(default=0, metadata={"help": "seed of everything random"})
     output_dir: str = field(default="runs", metadata={"help": "where run directories go"})
-    progress: bool = field(default=True, metadata={"help": "show progress bars"})
+    progress: bool | None = field(
+        default=None,
+        metadata={"help": "show progress bars (default: only when stdout is a terminal)"},
+    )
 
     def __post_init__(self) -> None:
         if self.problem not in list_problems() and ":" not in self.problem:

@@ -79,6 +79,5 @@ def dagger(run: Run) -> str:
             run.dataset = Dataset.concat(run.dataset, label_with_expert(run, traces))
         run.policy = run.train(run.dataset)
         status = NEW_DATA if run.counter_examples() else NO_COUNTER_EXAMPLE
-        run.record(status, started, trained=True)
-        run.save()
+        run.end_iteration(status, started, trained=True)
     return status

@@ -10,13 +10,15 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -38,6 +40,7 @@ from trainers.storage import atomic_write, write_json
 NEW_DATA = "New data available for training."
 NO_COUNTER_EXAMPLE = "No counter-example found."
 NO_NEW_DATA = "Counter-examples do not add new data."
+T = TypeVar("T")
 VALIDATION_STREAM = 1
 """Third word of the validation starts' seed, (seed, k, VALIDATION_STREAM)."""
 
@@ -63,6 +66,7 @@ class IterationReport:
     front: dict[str, Any] | None = None
     validation_samples: int = 0
     validation_violations: int | None = None
+    phases: dict[str, float] = dataclasses.field(default_factory=dict)
 
     def summary(self) -> str:
         rmse = "-" if self.train_rmse is None else f"{self.train_rmse:.4f}/{self.val_rmse:.4f}"
@@ -73,13 +77,28 @@ class IterationReport:
             if self.validation_violations is None
             else f"{self.validation_violations} of {self.validation_samples:,} violate"
         )
+        times = ", ".join(f"{name} {seconds:.0f}" for name, seconds in self.phases.items())
         return (
             f"iter {self.iteration} | data {self.dataset_size} | rmse train/val {rmse} | "
             f"sims {self.simulations} | cex {self.counter_examples} | min rho {rho} | "
             f"validation {validated} | "
             f"coverage {100 * self.coverage_x0:.1f}% of X0, {self.visited_cells} cells | "
-            f"sigma {sigma} | {self.status}"
+            f"sigma {sigma} | {self.wall_time:.0f} s ({times}) | {self.status}"
         )
+
+
+def _phase(name: str) -> Callable[[Callable[..., T]], Callable[..., T]]:
+    """Time a :class:`Run` method as phase ``name`` of the iteration (:meth:`Run.timed`)."""
+
+    def decorate(method: Callable[..., T]) -> Callable[..., T]:
+        @functools.wraps(method)
+        def timed(self: Run, *args: Any, **kwargs: Any) -> T:
+            with self.timed(name):
+                return method(self, *args, **kwargs)
+
+        return timed
+
+    return decorate
 
 
 class Run:
@@ -106,10 +125,13 @@ class Run:
         self._falsified: FalsificationResult | None = None
         self._validated: Judgement | None = None
         self._reference: ExpertReference | None = None
+        self._phases: dict[str, float] = {}
         self.certificate: Certificate | None = None
+        self.progress = sys.stdout.isatty() if config.progress is None else config.progress
 
     # -- the paper's helper functions -------------------------------------------------
 
+    @_phase("expert")
     def sim_nominal(
         self, states: np.ndarray, previous_actions: np.ndarray | None = None
     ) -> list[Trajectory]:
@@ -126,7 +148,7 @@ class Run:
             previous_actions=previous_actions,
             batched=False,
             n_jobs=self.config.n_jobs,
-            progress=self.config.progress,
+            progress=self.progress,
             catch=self.problem.expert_failures,
         )
         self._expert_solves += sum(t.steps for t in traces)
@@ -160,6 +182,7 @@ class Run:
             time=np.concatenate([np.arange(t.steps) * self.problem.control_period for t in traces]),
         )
 
+    @_phase("falsification")
     def falsify(self) -> list[Trajectory]:
         """``falsify(N)``: counter-example traces of the current network, worst first."""
         result = falsify(
@@ -168,12 +191,13 @@ class Run:
             budget=self.config.budget,
             method=self.config.method,
             seed=self.config.seed + self.iteration,
-            progress=self.config.progress,
+            progress=self.progress,
         )
         self._falsified = result
         self.starts = np.concatenate([self.starts, result.starts])
         return result.counter_examples
 
+    @_phase("validation")
     def validate(self) -> list[Trajectory]:
         """Counter-examples among ``validation`` i.i.d. uniform starts of X0, worst first.
 
@@ -202,6 +226,7 @@ class Run:
         self.save()
         return certificate
 
+    @_phase("training")
     def train(self, data: Dataset) -> BasePolicy:
         """``Train(D)``: fit the network to D by RMSE (validation split, early stopping).
 
@@ -220,7 +245,7 @@ class Run:
         self._fit = fit_policy(
             policy, data, epochs=self.config.epochs, batch_size=self.config.batch_size,
             lr=self.config.lr, patience=self.config.patience, seed=self.config.seed,
-            progress=self.config.progress, prepare=not warm,
+            progress=self.progress, prepare=not warm,
         )  # fmt: skip
         return policy
 
@@ -230,11 +255,26 @@ class Run:
 
     # -- checkpointing ----------------------------------------------------------------
 
+    @contextmanager
+    def timed(self, phase: str) -> Iterator[None]:
+        """Add the wall time of the block to this iteration's ``phase`` (report.json, the line)."""
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            elapsed = time.perf_counter() - started
+            self._phases[phase] = self._phases.get(phase, 0.0) + elapsed
+
     def save(self) -> None:
         """Write dataset, policy, report and checkpoint, each atomically; checkpoint last."""
-        self.dataset.save(self.dir / "dataset.npz")
-        if self.policy is not None:
-            save_policy(self.policy, self.dir / "policy.pt")
+        with self.timed("writing"):
+            self.dataset.save(self.dir / "dataset.npz")
+            if self.policy is not None:
+                save_policy(self.policy, self.dir / "policy.pt")
+            with atomic_write(self.dir / "state.npz") as fh:
+                np.savez(fh, starts=self.starts, visited=self.visited)
+        if self.history and not self.history[-1].phases:
+            self.history[-1].phases = dict(self._phases)
         write_json(
             self.dir / "report.json",
             {
@@ -243,8 +283,6 @@ class Run:
                 "certificate": self.certificate.to_dict() if self.certificate else None,
             },
         )
-        with atomic_write(self.dir / "state.npz") as fh:
-            np.savez(fh, starts=self.starts, visited=self.visited)
         write_json(
             self.dir / "checkpoint.json",
             {
@@ -289,11 +327,26 @@ class Run:
         for key, value in dataclasses.asdict(report).items():
             if isinstance(value, int | float):
                 self.logger.record(f"cegil/{key}", value)
+        for phase, seconds in report.phases.items():
+            self.logger.record(f"time/{phase}", seconds)
         self.logger.dump(step=report.iteration)
 
+    def end_iteration(self, status: str, started: float, trained: bool) -> IterationReport:
+        """Record the iteration, checkpoint it, then log it (progress.csv) and print its line."""
+        report = self.record(status, started, trained)
+        self.save()
+        self._log(report)
+        print(report.summary(), flush=True)
+        self._phases = {}
+        return report
+
     def record(self, status: str, started: float, trained: bool) -> IterationReport:
-        """Append this iteration's figures to the report, the logger and stdout."""
-        sigma, front = self.judge() if trained else (None, None)
+        """Append this iteration's figures to the report (not yet saved or printed)."""
+        if trained:
+            with self.timed("judging"):
+                sigma, front = self.judge()
+        else:
+            sigma, front = None, None
         falsified, validated = self._falsified, self._validated
         report = IterationReport(
             iteration=self.iteration,
@@ -316,8 +369,6 @@ class Run:
         )
         self.history.append(report)
         self.certificate = None  # it was for the previous network
-        self._log(report)
-        print(report.summary(), flush=True)
         self._expert_solves, self._expert_failures = 0, 0
         self._falsified, self._validated = None, None
         return report
