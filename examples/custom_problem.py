@@ -11,11 +11,13 @@ The requirement, "stay within p_max, and within t_st seconds settle into |p| <= 
 
     Phi(p_max, t_st, p_st) = always(abs(p) <= p_max) and eventually[0, t_st] always(abs(p) <= p_st)
 
-with p_bar = (2, 5, 0.07); the report draws the Pareto fronts over (t_st, p_st).
+with p_bar = (2, 5, 0.07); the report draws the Pareto fronts over (t_st, p_st). The default
+run takes three iterations: the first network's counter-examples settle too slowly, the
+expert's fixes of them give the second network, which nothing falsifies.
 
 Run from the repository root (extra flags go to the trainer and override the defaults here)::
 
-    python examples/custom_problem.py                  # about 25 s on 2 cores
+    python examples/custom_problem.py                  # 25-35 s on 2 busy cores
     python examples/custom_problem.py --k-max 2 --output-dir /tmp/runs
 
 or without this script, through the trainer's CLI and the factory's import path (the grid
@@ -24,9 +26,9 @@ settings are in this plant's units, so pass them too; see ``TRAINER_FLAGS``)::
     python -m trainers.cegil_dagger --problem examples.custom_problem:make_problem \\
         --eps 0.25 --state-eps 0.05 --fine-eps 0.05 --n-jobs 1
 
-A run made by this script names the problem ``DoubleIntegrator-v0``, an id that exists only in
-the process that registered it; ``python -m trainers.evaluate RUN`` (or ``--resume``) in a new
-process needs the import-path form's runs.
+A run of this script records the problem as ``DoubleIntegrator-v0``, an id registered only in
+the process that imported this module; ``python -m trainers.evaluate RUN`` or ``--resume RUN``
+in a new process finds the problem of a run made with the import path above.
 """
 
 from __future__ import annotations
