@@ -46,6 +46,8 @@ from cegil_gym.stl import (
     Until,
     Var,
     parse,
+    robustness,
+    robustness_trace,
 )
 
 try:
@@ -171,7 +173,7 @@ def case_batch(n_traces: int, n_peer: int, repeats: int) -> dict[str, float]:
     scale = np.array([1, 0.05, 0.2])[:, None, None]
     amp, rate, freq = rng.uniform(2, 16, (3, n_traces, 1)) * scale
     y = amp * np.exp(-rate * t) * np.abs(np.cos(freq * t)) + 0.3
-    ours = phi.robustness({"y": y}, 0.1, P_BAR)
+    ours = robustness(phi, {"y": y}, 0.1, P_BAR)
     subset = y[:n_peer]  # the peers are slow: time and check them on the first traces
     by_rtamt = rtamt_monitor(concrete, 0.1)
     feed = stlrom_feeder(concrete, 0.1, len(t))
@@ -184,7 +186,7 @@ def case_batch(n_traces: int, n_peer: int, repeats: int) -> dict[str, float]:
         )
 
     return {
-        "ours": median_time(lambda: phi.robustness({"y": y}, 0.1, P_BAR), repeats) / n_traces,
+        "ours": median_time(lambda: robustness(phi, {"y": y}, 0.1, P_BAR), repeats) / n_traces,
         "rtamt": median_time(lambda: [by_rtamt(trace) for trace in subset], 3) / n_peer,
         "stlrom": median_time(lambda: [stlrom_rho(feed(trace)) for trace in subset], 3) / n_peer,
         "stlrom_eval": median_time(lambda: [stlrom_rho(driver) for driver in fed], 3) / n_peer,
@@ -202,15 +204,15 @@ def case_long_window(n_samples: int, dt: float, repeats: int) -> dict[str, float
     formula = parse(WINDOW_FORMULA)
     t = np.arange(n_samples) * dt
     y = np.abs(np.sin(0.7 * t)) * np.exp(-0.05 * t)
-    ours_trace = formula.robustness_trace({"y": y}, dt)
+    ours_trace = robustness_trace(formula, {"y": y}, dt)
     feed = stlrom_feeder(formula, dt, n_samples)
     fed = feed(y)
     start = time.perf_counter()
     rtamt_trace = rtamt_monitor(formula, dt)(y)
     rtamt_seconds = time.perf_counter() - start
     return {
-        "ours_zero": median_time(lambda: formula.robustness({"y": y}, dt), repeats),
-        "ours_trace": median_time(lambda: formula.robustness_trace({"y": y}, dt), repeats),
+        "ours_zero": median_time(lambda: robustness(formula, {"y": y}, dt), repeats),
+        "ours_trace": median_time(lambda: robustness_trace(formula, {"y": y}, dt), repeats),
         "rtamt": rtamt_seconds,
         "stlrom": median_time(lambda: stlrom_rho(feed(y)), 3),
         "stlrom_eval": median_time(lambda: stlrom_rho(fed), 3),

@@ -23,6 +23,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 
 from cegil_gym.problems import Problem, check_points
+from cegil_gym.stl import robustness
 from cegil_gym.stl.mining import trace_signals
 
 WORKER_RETRIES = 2
@@ -314,4 +315,4 @@ def trace_robustness(
     spec = problem.spec
     signals = trace_signals(spec, state_traces)
     valuation = {**spec.default, **(params or {})}
-    return np.asarray(spec.formula.robustness(signals, problem.dt, valuation))
+    return np.asarray(robustness(spec.formula, signals, problem.dt, valuation))

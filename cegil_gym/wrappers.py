@@ -10,6 +10,7 @@ import numpy as np
 
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.specs import PSTLSpec
+from cegil_gym.stl import robustness
 
 REWARDS = ("env", "robustness")
 
@@ -76,7 +77,7 @@ class STLMonitor(gym.Wrapper):
 
     def robustness(self) -> float:
         """rho at t = 0 of the trace recorded so far."""
-        return float(self.requirement.formula.robustness(self.signals, self.dt, self.params))
+        return float(robustness(self.requirement.formula, self.signals, self.dt, self.params))
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)

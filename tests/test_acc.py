@@ -29,7 +29,7 @@ from cegil_gym.envs.adaptive_cruise import (
 from cegil_gym.experts import AdaptiveCruiseMPC, ExpertFailure
 from cegil_gym.peers import ACC_PEERS, PolarNetwork, acc_peer
 from cegil_gym.specs import PSTLParameter, PSTLSpec, acc_signals, adaptive_cruise_requirement
-from cegil_gym.stl import parse
+from cegil_gym.stl import parse, robustness
 from cegil_gym.stl.mining import check_monotone, mine_front
 
 START = np.array([100.0, 30.0, 0.0, 10.5, 28.0, 0.0])
@@ -242,7 +242,7 @@ def closed_loop(policy, starts: np.ndarray) -> np.ndarray:
 
 def requirement_robustness(trace: np.ndarray) -> np.ndarray:
     """rho(Phi(p_bar)) of each trace, (B, T, 6) -> (B,)."""
-    return np.atleast_1d(SPEC.formula.robustness(SPEC.signals(trace), DT, SPEC.default))
+    return np.atleast_1d(robustness(SPEC.formula, SPEC.signals(trace), DT, SPEC.default))
 
 
 def test_requirement_prints_and_parses_back() -> None:

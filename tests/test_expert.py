@@ -13,6 +13,7 @@ from cegil_gym import EPISODE_STEPS
 from cegil_gym.envs import dynamics as dyn
 from cegil_gym.experts import ExpertFailure, FlyingRobotMPC
 from cegil_gym.specs import flying_robot_requirement
+from cegil_gym.stl import robustness
 
 X0_LOW = np.array([3.8, 3.8, -2.5, -1.6, -1.6, -0.8])
 X0_HIGH = np.array([3.8, 3.8, 2.5, 1.6, 1.6, 0.8])
@@ -48,7 +49,7 @@ def requirement_robustness(trace: np.ndarray) -> np.ndarray:
     """rho(Phi(p_bar)) of each trace, (B, T, 6) -> (B,)."""
     spec = flying_robot_requirement()
     dt = dyn.TS / dyn.N_SUBSTEPS
-    return np.atleast_1d(spec.formula.robustness(spec.signals(trace), dt, spec.default))
+    return np.atleast_1d(robustness(spec.formula, spec.signals(trace), dt, spec.default))
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cegil_gym.specs import PSTLParameter, PSTLSpec, flying_robot_requirement
-from cegil_gym.stl import parse
+from cegil_gym.stl import parse, robustness
 from cegil_gym.stl.mining import (
     ParetoFront,
     check_monotone,
@@ -58,13 +58,13 @@ def test_tau_closed_form_agrees_with_engine(seed: int) -> None:
         for s_st in (0.5, 1.0, 2.0, 3.0):
             tau = tau_closed_form(y, s_st)
             if not np.isfinite(tau):
-                rho = STABILISATION.robustness({"y": y}, DT, {"s_st": s_st, "tau_tr": 1e3})
+                rho = robustness(STABILISATION, {"y": y}, DT, {"s_st": s_st, "tau_tr": 1e3})
                 assert rho < 0
                 continue
-            assert STABILISATION.robustness({"y": y}, DT, {"s_st": s_st, "tau_tr": tau}) > 0
+            assert robustness(STABILISATION, {"y": y}, DT, {"s_st": s_st, "tau_tr": tau}) > 0
             if tau > 0:
                 before = {"s_st": s_st, "tau_tr": tau - DT}
-                assert STABILISATION.robustness({"y": y}, DT, before) < 0
+                assert robustness(STABILISATION, {"y": y}, DT, before) < 0
 
 
 @pytest.mark.parametrize("seed", range(5))

@@ -32,6 +32,8 @@ from cegil_gym.stl import (
     Var,
     nonlinear_terms,
     parse,
+    robustness,
+    robustness_trace,
     sliding,
 )
 
@@ -192,7 +194,7 @@ def rtamt_trace(formula: Formula, signals: dict[str, np.ndarray], dt: float) -> 
 def test_agrees_with_rtamt(dt: float, data: st.DataObject) -> None:
     formula = data.draw(formulas(4, dt))
     signals = dict(zip(SIGNALS, data.draw(traces(min_len=2)), strict=True))
-    ours = formula.robustness_trace(signals, dt)
+    ours = robustness_trace(formula, signals, dt)
     np.testing.assert_allclose(ours, rtamt_trace(formula, signals, dt), rtol=0, atol=1e-9)
 
 
@@ -208,7 +210,7 @@ def test_parameter_coefficients_agree_with_rtamt(
     """Linear terms p * expr: ours with p bound equals rtamt on the formula with p's value."""
     signals = dict(zip(SIGNALS, trace, strict=True))
     valuation = dict(zip(PARAMS, values, strict=True))
-    ours = formula.robustness_trace(signals, 1.0, valuation)
+    ours = robustness_trace(formula, signals, 1.0, valuation)
     reference = rtamt_trace(formula.substitute(valuation), signals, 1.0)
     np.testing.assert_allclose(ours, reference, rtol=0, atol=1e-9)
 
@@ -221,18 +223,18 @@ def test_coefficient_sweep_equals_one_at_a_time(
     """K valuations of coefficient parameters broadcast like thresholds do."""
     signals = {name: np.stack([row, row[::-1]]) for name, row in zip(SIGNALS, trace, strict=True)}
     sweep = {p: np.random.default_rng(seed).integers(-8, 9, 5) / 4 for p in PARAMS}
-    rho = formula.robustness(signals, 1.0, sweep)
+    rho = robustness(formula, signals, 1.0, sweep)
     assert rho.shape == (5, 2)
     for k in range(5):
         one = {p: float(v[k]) for p, v in sweep.items()}
-        np.testing.assert_array_equal(rho[k], formula.robustness(signals, 1.0, one))
+        np.testing.assert_array_equal(rho[k], robustness(formula, signals, 1.0, one))
 
 
 def test_reference_value_and_rtamt() -> None:
     y = reference_trace()
-    assert PHI.robustness({"y": y}, 0.1, P_BAR) == pytest.approx(1.6809808768437406, abs=1e-12)
+    assert robustness(PHI, {"y": y}, 0.1, P_BAR) == pytest.approx(1.6809808768437406, abs=1e-12)
     np.testing.assert_allclose(
-        PHI.robustness_trace({"y": y}, 0.1, P_BAR),
+        robustness_trace(PHI, {"y": y}, 0.1, P_BAR),
         rtamt_trace(PHI.substitute(P_BAR), {"y": y}, 0.1),
         rtol=0,
         atol=1e-12,
@@ -246,26 +248,26 @@ def test_reference_value_and_rtamt() -> None:
 def test_hand_worked_until() -> None:
     # a must hold on [t, t') excluding t'; windows clipped; -inf past the end.
     a, b = [1.0, 2.0, 3.0, -1.0, 5.0], [-1.0, -2.0, 4.0, 6.0, 7.0]
-    rho = parse("a > 0 until[1, 3] b > 0").robustness_trace({"a": a, "b": b}, 1.0)
+    rho = robustness_trace(parse("a > 0 until[1, 3] b > 0"), {"a": a, "b": b}, 1.0)
     np.testing.assert_array_equal(rho, [1.0, 2.0, 3.0, -1.0, -np.inf])
 
 
 def test_window_past_end_is_neutral() -> None:
     x = {"x": [1.0, 2.0, 3.0]}
-    np.testing.assert_array_equal(parse("G[1, 5] x > 0").robustness_trace(x, 1.0), [2, 3, np.inf])
+    np.testing.assert_array_equal(robustness_trace(parse("G[1, 5] x > 0"), x, 1.0), [2, 3, np.inf])
     np.testing.assert_array_equal(
-        parse("F[2, inf) x > 0").robustness_trace(x, 1.0), [3, -np.inf, -np.inf]
+        robustness_trace(parse("F[2, inf) x > 0"), x, 1.0), [3, -np.inf, -np.inf]
     )
 
 
 def test_bounds_are_rounded_inward_with_tolerance() -> None:
     x = {"x": np.arange(30.0)}
     # 1.4 / 0.1 = 13.999999999999998 must still reach offset 14.
-    assert parse("F[0, 1.4] x > 0").robustness(x, 0.1) == 14.0
+    assert robustness(parse("F[0, 1.4] x > 0"), x, 0.1) == 14.0
     # [0.05, 0.25] at dt = 0.1 holds the samples at 0.1 and 0.2 only.
-    assert parse("F[0.05, 0.25] x > 0").robustness(x, 0.1) == 2.0
-    assert parse("G[0.05, 0.25] x > 0").robustness(x, 0.1) == 1.0
-    assert parse("G[0.01, 0.02] x > 0").robustness(x, 0.1) == math.inf
+    assert robustness(parse("F[0.05, 0.25] x > 0"), x, 0.1) == 2.0
+    assert robustness(parse("G[0.05, 0.25] x > 0"), x, 0.1) == 1.0
+    assert robustness(parse("G[0.01, 0.02] x > 0"), x, 0.1) == math.inf
 
 
 @SETTINGS
@@ -275,8 +277,8 @@ def test_always_is_not_eventually_not(
 ) -> None:
     interval = Interval() if lo is None else Interval(lo, None if hi is None else lo + hi)
     signals = dict(zip(SIGNALS, trace, strict=True))
-    g = Always(formula, interval).robustness_trace(signals, 1.0)
-    not_f_not = Not(Eventually(Not(formula), interval)).robustness_trace(signals, 1.0)
+    g = robustness_trace(Always(formula, interval), signals, 1.0)
+    not_f_not = robustness_trace(Not(Eventually(Not(formula), interval)), signals, 1.0)
     np.testing.assert_array_equal(g, not_f_not)
 
 
@@ -299,11 +301,11 @@ valuations = st.fixed_dictionaries(
 def test_phi_is_monotone(p: dict, name: str, increase: float, y: list[float]) -> None:
     larger = {**p, name: p[name] + increase}
     signals = {"y": np.array(y)}
-    assert PHI.robustness(signals, 0.4, larger) >= PHI.robustness(signals, 0.4, p)
+    assert robustness(PHI, signals, 0.4, larger) >= robustness(PHI, signals, 0.4, p)
 
 
 def test_predicate_over_parameters_only() -> None:
-    rho = parse("s >= 1 and x > 0").robustness({"x": [[5.0, 5.0]]}, 1.0, {"s": [0.0, 3.0]})
+    rho = robustness(parse("s >= 1 and x > 0"), {"x": [[5.0, 5.0]]}, 1.0, {"s": [0.0, 3.0]})
     np.testing.assert_array_equal(rho, [[-1.0], [2.0]])
 
 
@@ -315,9 +317,9 @@ def test_predicate_over_parameters_only() -> None:
 @given(formulas(3), st.lists(traces(min_len=10, max_len=10), min_size=1, max_size=4))
 def test_batched_equals_one_by_one(formula: Formula, batch: list[np.ndarray]) -> None:
     stacked = {name: np.stack([t[i] for t in batch]) for i, name in enumerate(SIGNALS)}
-    together = formula.robustness_trace(stacked, 0.5)
+    together = robustness_trace(formula, stacked, 0.5)
     for b, trace in enumerate(batch):
-        alone = formula.robustness_trace(dict(zip(SIGNALS, trace, strict=True)), 0.5)
+        alone = robustness_trace(formula, dict(zip(SIGNALS, trace, strict=True)), 0.5)
         np.testing.assert_array_equal(together[b], alone)
 
 
@@ -329,10 +331,10 @@ def test_wide_batch_scans_equal_narrow_ones(formula: Formula, seed: int) -> None
     n_traces = sliding.SCAN_LOOP_WIDTH + 1
     signals = {name: rng.integers(-20, 21, (n_traces, 12)) / 4 for name in SIGNALS}
     lengths = rng.integers(1, 13, n_traces)
-    wide = formula.robustness_trace(signals, 1.0, lengths=lengths)
+    wide = robustness_trace(formula, signals, 1.0, lengths=lengths)
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(sliding, "SCAN_LOOP_WIDTH", 10 * n_traces)
-        narrow = formula.robustness_trace(signals, 1.0, lengths=lengths)
+        narrow = robustness_trace(formula, signals, 1.0, lengths=lengths)
     np.testing.assert_array_equal(wide, narrow)
 
 
@@ -341,14 +343,14 @@ def test_wide_batch_scans_equal_narrow_ones(formula: Formula, seed: int) -> None
 def test_sweep_equals_one_at_a_time(points: list[dict], seed: int) -> None:
     y = np.random.default_rng(seed).uniform(0, 8, size=(3, 39))
     sweep = {name: np.array([p[name] for p in points]) for name in P_BAR}
-    rho = PHI.robustness({"y": y}, 0.4, sweep)
-    trace = PHI.robustness_trace({"y": y}, 0.4, sweep)
+    rho = robustness(PHI, {"y": y}, 0.4, sweep)
+    trace = robustness_trace(PHI, {"y": y}, 0.4, sweep)
     assert rho.shape == (len(points), 3)
     assert trace.shape == (len(points), 3, 39)
     for k, p in enumerate(points):
-        np.testing.assert_array_equal(rho[k], PHI.robustness({"y": y}, 0.4, p))
-        np.testing.assert_array_equal(trace[k], PHI.robustness_trace({"y": y}, 0.4, p))
-    single = PHI.robustness({"y": y[0]}, 0.4, sweep)
+        np.testing.assert_array_equal(rho[k], robustness(PHI, {"y": y}, 0.4, p))
+        np.testing.assert_array_equal(trace[k], robustness_trace(PHI, {"y": y}, 0.4, p))
+    single = robustness(PHI, {"y": y[0]}, 0.4, sweep)
     np.testing.assert_array_equal(single, rho[:, 0])
 
 
@@ -356,10 +358,10 @@ def test_sweep_equals_one_at_a_time(points: list[dict], seed: int) -> None:
 @given(formulas(3), st.lists(traces(), min_size=1, max_size=4))
 def test_ragged_equals_one_by_one(formula: Formula, batch: list[np.ndarray]) -> None:
     ragged = {name: [t[i] for t in batch] for i, name in enumerate(SIGNALS)}
-    rho = formula.robustness(ragged, 1.0)
-    trace = formula.robustness_trace(ragged, 1.0)
+    rho = robustness(formula, ragged, 1.0)
+    trace = robustness_trace(formula, ragged, 1.0)
     for b, t in enumerate(batch):
-        alone = formula.robustness_trace(dict(zip(SIGNALS, t, strict=True)), 1.0)
+        alone = robustness_trace(formula, dict(zip(SIGNALS, t, strict=True)), 1.0)
         assert rho[b] == alone[0] or (np.isnan(rho[b]) and np.isnan(alone[0]))
         np.testing.assert_array_equal(trace[b, : t.shape[1]], alone)
         assert np.all(np.isnan(trace[b, t.shape[1] :]))
@@ -369,8 +371,8 @@ def test_lengths_argument_equals_ragged() -> None:
     rng = np.random.default_rng(1)
     padded = rng.normal(size=(3, 20))
     lengths = [20, 7, 1]
-    by_lengths = PHI.robustness({"y": padded}, 0.4, P_BAR, lengths=lengths)
-    ragged = PHI.robustness({"y": [padded[b, :n] for b, n in enumerate(lengths)]}, 0.4, P_BAR)
+    by_lengths = robustness(PHI, {"y": padded}, 0.4, P_BAR, lengths=lengths)
+    ragged = robustness(PHI, {"y": [padded[b, :n] for b, n in enumerate(lengths)]}, 0.4, P_BAR)
     np.testing.assert_array_equal(by_lengths, ragged)
 
 
@@ -418,7 +420,7 @@ def test_coefficient_parameter_hand_worked() -> None:
     phi = parse("always[0, 5](d_rel - t_gap * v_ego >= d_default)")
     signals = {"d_rel": [60.0, 55.0, 58.0], "v_ego": [30.0, 25.0, 20.0]}
     # margins at t_gap = 1.4, d_default = 10: 8, 10, 20; at t_gap = 1: 20, 20, 28
-    rho = phi.robustness(signals, 1.0, {"t_gap": [1.4, 1.0], "d_default": 10.0})
+    rho = robustness(phi, signals, 1.0, {"t_gap": [1.4, 1.0], "d_default": 10.0})
     np.testing.assert_allclose(rho, [8.0, 20.0])
 
 
@@ -496,7 +498,7 @@ def test_syntax_errors(text: str, line: int, column: int, reason: str) -> None:
 
 def test_unknown_signal_lists_known_names() -> None:
     with pytest.raises(UnknownNameError) as info:
-        PHI.robustness({"z": np.zeros(3)}, 0.1, P_BAR)
+        robustness(PHI, {"z": np.zeros(3)}, 0.1, P_BAR)
     assert isinstance(info.value, KeyError) and isinstance(info.value, ValueError)
     assert str(info.value) == (
         "unknown name(s) 'y': neither a signal nor a bound parameter; "
@@ -506,31 +508,31 @@ def test_unknown_signal_lists_known_names() -> None:
 
 def test_unbound_parameter_lists_bound_names() -> None:
     with pytest.raises(UnknownNameError) as info:
-        PHI.robustness({"y": np.zeros(3)}, 0.1, {"s_ov": 1.0, "s_st": 2.0})
+        robustness(PHI, {"y": np.zeros(3)}, 0.1, {"s_ov": 1.0, "s_st": 2.0})
     assert str(info.value) == (
         "unbound interval parameter(s) 'tau_tr'; bound parameters: 's_ov', 's_st'"
     )
     with pytest.raises(UnknownNameError, match="unknown name\\(s\\) 's_st'"):
-        PHI.robustness({"y": np.zeros(3)}, 0.1, {"s_ov": 1.0, "tau_tr": 2.0})
+        robustness(PHI, {"y": np.zeros(3)}, 0.1, {"s_ov": 1.0, "tau_tr": 2.0})
 
 
 @pytest.mark.parametrize(
     ("call", "match"),
     [
-        (lambda: PHI.robustness({"y": np.zeros(3)}, 0.1, {**P_BAR, "y": 1.0}), "both as signal"),
+        (lambda: robustness(PHI, {"y": np.zeros(3)}, 0.1, {**P_BAR, "y": 1.0}), "both as signal"),
         (
-            lambda: PHI.robustness({"y": np.zeros(3)}, 0.1, {**P_BAR, "tau_tr": -1.0}),
+            lambda: robustness(PHI, {"y": np.zeros(3)}, 0.1, {**P_BAR, "tau_tr": -1.0}),
             "0 <= lo <= hi",
         ),
-        (lambda: PHI.robustness({"y": np.zeros(3)}, 0.0, P_BAR), "dt must be positive"),
-        (lambda: PHI.robustness({"y": np.zeros((2, 2, 3))}, 0.1, P_BAR), "shape"),
+        (lambda: robustness(PHI, {"y": np.zeros(3)}, 0.0, P_BAR), "dt must be positive"),
+        (lambda: robustness(PHI, {"y": np.zeros((2, 2, 3))}, 0.1, P_BAR), "shape"),
         (
-            lambda: PHI.robustness(
-                {"y": np.zeros(3)}, 0.1, {**P_BAR, "s_ov": [1, 2], "s_st": [1, 2, 3]}
+            lambda: robustness(
+                PHI, {"y": np.zeros(3)}, 0.1, {**P_BAR, "s_ov": [1, 2], "s_st": [1, 2, 3]}
             ),
             "same length K",
         ),
-        (lambda: PHI.robustness({"y": np.zeros((2, 3))}, 0.1, P_BAR, lengths=[3, 4]), "lengths"),
+        (lambda: robustness(PHI, {"y": np.zeros((2, 3))}, 0.1, P_BAR, lengths=[3, 4]), "lengths"),
     ],
 )
 def test_bad_inputs(call, match: str) -> None:
@@ -553,4 +555,4 @@ def test_substitute_and_names() -> None:
     concrete = PHI.substitute(P_BAR)
     assert concrete.names == {"y"}
     y = {"y": reference_trace()}
-    assert concrete.robustness(y, 0.1) == PHI.robustness(y, 0.1, P_BAR)
+    assert robustness(concrete, y, 0.1) == robustness(PHI, y, 0.1, P_BAR)

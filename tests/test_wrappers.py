@@ -8,6 +8,7 @@ import pytest
 
 from cegil_gym.experts import FlyingRobotMPC
 from cegil_gym.specs import flying_robot_requirement
+from cegil_gym.stl import robustness
 from cegil_gym.wrappers import STLMonitor
 
 START = np.array([3.8, 3.8, 0.4, -0.5, 0.3, 0.1])
@@ -40,7 +41,7 @@ def test_episode_robustness_equals_engine_on_recorded_trace(controller):
     trace = env.trace
     assert trace.shape == (1 + 38 * 8, 6)
     np.testing.assert_array_equal(trace[0], START)
-    expected = spec.formula.robustness({"y": np.linalg.norm(trace, axis=1)}, 0.05, spec.default)
+    expected = robustness(spec.formula, {"y": np.linalg.norm(trace, axis=1)}, 0.05, spec.default)
     assert info["stl"]["robustness"] == pytest.approx(expected, abs=1e-12)
     assert info["stl"]["violated"] == (expected < 0) == (controller == "coast")
 

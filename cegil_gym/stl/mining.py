@@ -32,7 +32,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from cegil_gym.specs import PSTLParameter, PSTLSpec
+from cegil_gym.stl.pstl import PSTLParameter, PSTLSpec
+from cegil_gym.stl.semantics import robustness
 
 Signals = Mapping[str, ArrayLike | Sequence[np.ndarray]]
 """Signals as the engine takes them: name -> (T,), (B, T) or a list of B 1-D arrays."""
@@ -182,7 +183,7 @@ def _min_robustness(
     spec: PSTLSpec, signals: Signals, dt: float, valuations: Mapping[str, np.ndarray]
 ) -> np.ndarray:
     """min over traces of rho(Phi(p)) at t = 0 for K valuations (name -> (K,)), shape (K,)."""
-    rho = np.asarray(spec.formula.robustness(signals, dt, valuations))
+    rho = np.asarray(robustness(spec.formula, signals, dt, valuations))
     return rho.reshape(len(next(iter(valuations.values()))), -1).min(axis=1)
 
 
@@ -379,8 +380,11 @@ def check_monotone(
     easier = harder + rng.uniform(size=harder.shape) * (easy - harder)
     both = np.concatenate([harder, easier])
     rho = np.asarray(
-        spec.formula.robustness(
-            trace_signals(spec, traces), dt, dict(zip(spec.names, both.T, strict=True))
+        robustness(
+            spec.formula,
+            trace_signals(spec, traces),
+            dt,
+            dict(zip(spec.names, both.T, strict=True)),
         )
     ).reshape(2 * n_samples, -1)
     broken = (rho[:n_samples] >= 0) & (rho[n_samples:] < 0)

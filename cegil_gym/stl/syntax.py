@@ -20,10 +20,8 @@ from collections.abc import Collection, Iterator, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 if TYPE_CHECKING:
-    from numpy.typing import ArrayLike
+    pass
 
 #: Words the parser reserves; none of them can name a signal or a parameter.
 KEYWORDS = frozenset(
@@ -205,7 +203,7 @@ class Interval:
 
 
 class Formula:
-    """Base of STL/PSTL formulas; see :mod:`cegil_gym.stl.robustness` for the semantics."""
+    """Base of STL/PSTL formulas; see :mod:`cegil_gym.stl.semantics` for the semantics."""
 
     precedence = ATOM
 
@@ -235,30 +233,6 @@ class Formula:
         :param values: parameter name -> number; names not in the formula are ignored.
         """
         return _substitute(self, values)
-
-    def robustness_trace(
-        self,
-        signals: Mapping[str, ArrayLike],
-        dt: float,
-        params: Mapping[str, ArrayLike] | None = None,
-        lengths: ArrayLike | None = None,
-    ) -> np.ndarray:
-        """Robustness at every sample; see :func:`cegil_gym.stl.robustness.robustness_trace`."""
-        from cegil_gym.stl.robustness import robustness_trace  # that module imports this one
-
-        return robustness_trace(self, signals, dt, params, lengths)
-
-    def robustness(
-        self,
-        signals: Mapping[str, ArrayLike],
-        dt: float,
-        params: Mapping[str, ArrayLike] | None = None,
-        lengths: ArrayLike | None = None,
-    ) -> float | np.ndarray:
-        """Robustness at t = 0; see :func:`cegil_gym.stl.robustness.robustness`."""
-        from cegil_gym.stl.robustness import robustness  # that module imports this one
-
-        return robustness(self, signals, dt, params, lengths)
 
 
 #: Comparison operators; ``<`` has the robustness of ``<=`` and ``>`` that of ``>=``.
