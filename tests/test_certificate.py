@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.stats import beta
 
-from cegil_gym.experts import ExpertFailure, FlyingRobotMPC
+from cegil_gym.experts import Attempt, ExpertFailure, FlyingRobotMPC
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import rollout
 from cegil_gym.specs import PSTLParameter, PSTLSpec, state_norm_signals
@@ -190,7 +190,9 @@ class _FailsFrom:
 
     def predict(self, obs, state=None, episode_start=None, deterministic=True):
         if np.linalg.norm(np.asarray(obs)[:6] - self.bad) < 0.5:
-            raise ExpertFailure(np.asarray(obs), "Infeasible_Problem_Detected")
+            raise ExpertFailure(
+                np.asarray(obs), [Attempt("cold", "Infeasible_Problem_Detected", 0)]
+            )
         return self.expert.predict(obs, state, episode_start, deterministic)
 
 

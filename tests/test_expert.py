@@ -1,4 +1,5 @@
-"""The NMPC expert: closed-loop quality from X0, failure reporting, batching and pickling."""
+"""The NMPC expert: closed-loop quality from X0, retries and failure reporting, batching and
+pickling."""
 
 from __future__ import annotations
 
@@ -11,7 +12,15 @@ import pytest
 
 from cegil_gym import EPISODE_STEPS
 from cegil_gym.envs import dynamics as dyn
-from cegil_gym.experts import ExpertFailure, FlyingRobotMPC
+from cegil_gym.experts import (
+    LADDER,
+    NMPC,
+    AdaptiveCruiseMPC,
+    Attempt,
+    ExpertFailure,
+    FlyingRobotMPC,
+    Rung,
+)
 from cegil_gym.specs import flying_robot_requirement
 
 X0_LOW = np.array([3.8, 3.8, -2.5, -1.6, -1.6, -0.8])
@@ -145,17 +154,97 @@ def test_wrong_observation_shape_raises(expert: FlyingRobotMPC, shape: tuple[int
         expert.predict(np.zeros(shape))
 
 
-def test_solver_failure_raises() -> None:
-    expert = FlyingRobotMPC(tol=1e-12, max_iter=1)
-    obs = observation()
+STALLING_OBSERVATION = np.array(
+    [-0.0102, -0.2921, -0.0106, 0.0086, 0.0427, 0.0049, -0.0095, 0.0137]
+)
+"""A learner's state near the origin, rounded, from the rollouts of ``benchmarks.bench_expert``:
+its cold solve stalls at max_iter = 200 (from the coasting guess it needs 273 iterations)."""
+
+
+def test_ladder_rescues_a_stalled_solve() -> None:
+    alone = FlyingRobotMPC(ladder=(), on_failure="flag")
+    alone.predict(STALLING_OBSERVATION)
+    assert alone.last_status == ["Maximum_Iterations_Exceeded"]
+
+    expert = FlyingRobotMPC()
+    action, _ = expert.predict(STALLING_OBSERVATION)
+    ((cold, retry),) = expert.last_attempts
+    assert (cold.name, cold.status, cold.iterations) == ("cold", "Maximum_Iterations_Exceeded", 200)
+    assert (retry.name, retry.status) == (LADDER[0].name, "Solve_Succeeded")
+    assert expert.stats.retried == 1 and expert.stats.rescues == {LADDER[0].name: 1}
+    assert expert.stats.solves == 1 and expert.stats.failures == 0
+    assert np.all(np.abs(action) <= 1)
+    # A valid solve: the optimum that IPOPT reaches at a tighter tolerance from scratch.
+    tight, _ = FlyingRobotMPC(tol=1e-10, max_iter=3000, ladder=()).predict(STALLING_OBSERVATION)
+    np.testing.assert_allclose(action, tight, atol=1e-4)
+
+
+ACC_OBSERVATIONS = np.array(
+    [
+        [100.0, 30.0, 0.0, 10.5, 28.0, 0.0, 0.0],
+        [95.0, 25.0, 0.0, 10.0, 30.0, 0.0, 0.5],
+        [110.0, 32.0, 0.0, 11.0, 22.0, 0.0, -1.0],
+    ]
+)
+"""Observations of AdaptiveCruise-v0 from its training X0, with several previous actions."""
+EXPERTS = {
+    "robot": (FlyingRobotMPC, np.stack([observation(seed) for seed in range(3)])),
+    "acc": (AdaptiveCruiseMPC, ACC_OBSERVATIONS),
+}
+"""Each expert class with observations of its plant: the ladder's rules hold for both."""
+
+
+@pytest.mark.parametrize(("make", "batch"), EXPERTS.values(), ids=EXPERTS.keys())
+def test_ladder_leaves_first_try_solves_alone(make: type[NMPC], batch: np.ndarray) -> None:
+    """Only failed solves go down the ladder, so the labels of the others stay the same."""
+    expert = make()
+    with_ladder, _ = expert.predict(batch)
+    assert [len(a) for a in expert.last_attempts] == [1, 1, 1]
+    without, _ = make(ladder=()).predict(batch)
+    np.testing.assert_array_equal(with_ladder, without)
+
+
+@pytest.mark.parametrize(("make", "batch"), EXPERTS.values(), ids=EXPERTS.keys())
+def test_solver_failure_names_every_attempt(make: type[NMPC], batch: np.ndarray) -> None:
+    ladder = (
+        Rung("restart", "last"),
+        Rung("zero, adaptive", "zero", (("mu_strategy", "adaptive"),)),
+    )
+    expert = make(tol=1e-12, max_iter=1, ladder=ladder)
+    obs = batch[0]
     with pytest.raises(ExpertFailure) as caught:
         expert.predict(obs)
-    assert caught.value.status == "Maximum_Iterations_Exceeded"
-    np.testing.assert_array_equal(caught.value.observation, obs)
-    assert expert.stats.failures == 1
+    failure = caught.value
+    assert [a.name for a in failure.attempts] == ["cold", "restart", "zero, adaptive"]
+    assert failure.attempts[-1] == Attempt("zero, adaptive", "Maximum_Iterations_Exceeded", 1)
+    assert failure.status == "Maximum_Iterations_Exceeded"
+    for attempt in failure.attempts:
+        assert f"{attempt.name} 'Maximum_Iterations_Exceeded' after 1 iterations" in str(failure)
+    np.testing.assert_array_equal(failure.observation, obs)
+    assert str(obs) in str(failure)
+    assert expert.stats.failures == 1 and expert.stats.retried == 1
+    assert expert.stats.rescues == {} and expert.stats.iterations == 3
     # It crosses process boundaries (joblib workers) intact.
-    copy = pickle.loads(pickle.dumps(caught.value))
-    assert copy.status == caught.value.status and str(copy) == str(caught.value)
+    copy = pickle.loads(pickle.dumps(failure))
+    assert copy.attempts == failure.attempts and str(copy) == str(failure)
+    np.testing.assert_array_equal(copy.observation, obs)
+
+
+def test_acc_expert_goes_down_the_default_ladder() -> None:
+    """The ACC expert gets the flying robot's ladder by default, and keeps it when pickled."""
+    expert = AdaptiveCruiseMPC(tol=1e-12, max_iter=1, on_failure="flag")
+    expert.predict(ACC_OBSERVATIONS)
+    names = [["cold", *(rung.name for rung in LADDER)]] * len(ACC_OBSERVATIONS)
+    assert [[a.name for a in row] for row in expert.last_attempts] == names
+    assert expert.stats.failures == expert.stats.retried == len(ACC_OBSERVATIONS)
+    clone = pickle.loads(pickle.dumps(expert))
+    clone.predict(ACC_OBSERVATIONS[0])
+    assert [a.name for a in clone.last_attempts[0]] == names[0]
+
+
+def test_bad_rung_raises() -> None:
+    with pytest.raises(ValueError, match="rung 'shifted plan': guess must be one of"):
+        FlyingRobotMPC(ladder=[Rung("shifted plan", "plan")])  # type: ignore[arg-type]
 
 
 def test_solver_failure_flagged() -> None:
@@ -165,7 +254,9 @@ def test_solver_failure_flagged() -> None:
     assert actions.shape == (2, dyn.ACTION_DIM) and np.all(np.abs(actions) <= 1)
     np.testing.assert_array_equal(expert.last_failed, [True, True])
     assert expert.last_status == ["Maximum_Iterations_Exceeded"] * 2
-    assert expert.stats.failures == 2
+    names = [["cold", *(rung.name for rung in LADDER)]] * 2
+    assert [[a.name for a in row] for row in expert.last_attempts] == names
+    assert expert.stats.failures == 2 and expert.stats.retried == 2
 
 
 def test_batch_equals_rows(expert: FlyingRobotMPC) -> None:

@@ -2,6 +2,15 @@
 
 from cegil_gym.experts.adaptive_cruise_mpc import AdaptiveCruiseMPC
 from cegil_gym.experts.mpc import FlyingRobotMPC
-from cegil_gym.experts.nmpc import NMPC, ExpertFailure, SolveStats
+from cegil_gym.experts.nmpc import LADDER, NMPC, Attempt, ExpertFailure, Rung, SolveStats
 
-__all__ = ["NMPC", "AdaptiveCruiseMPC", "ExpertFailure", "FlyingRobotMPC", "SolveStats"]
+__all__ = [
+    "LADDER",
+    "NMPC",
+    "AdaptiveCruiseMPC",
+    "Attempt",
+    "ExpertFailure",
+    "FlyingRobotMPC",
+    "Rung",
+    "SolveStats",
+]

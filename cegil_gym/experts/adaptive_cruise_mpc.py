@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -10,7 +11,15 @@ import numpy as np
 
 from cegil_gym.envs import adaptive_cruise_dynamics as acc
 from cegil_gym.envs.adaptive_cruise import OBS_NAMES, PLANT
-from cegil_gym.experts.nmpc import NMPC, NLPSolvers, OnFailure, build_solvers, hold_trajectory
+from cegil_gym.experts.nmpc import (
+    LADDER,
+    NMPC,
+    NLPSolvers,
+    OnFailure,
+    Rung,
+    build_solvers,
+    hold_trajectory,
+)
 
 NLP_SUBSTEPS = 2
 """RK4 substeps per control period inside the NLP (the simulator uses 10)."""
@@ -36,8 +45,8 @@ class AdaptiveCruiseMPC(NMPC):
     brake fully from the start (measured at N = 30: the worst corner keeps 1.75 m with a 1 m
     margin, 3.4 m with 3 m; constant full braking keeps 3.8 m, N = 50 reaches that at twice
     the solve time). Multiple shooting, expanded to SX, solved by IPOPT; the first
-    acceleration a_0 is applied, as a normalised action. Warm starts, batches, failures and
-    pickling are those of :class:`~cegil_gym.experts.nmpc.NMPC`.
+    acceleration a_0 is applied, as a normalised action. Warm starts, batches, the ladder of
+    retries, failures and pickling are those of :class:`~cegil_gym.experts.nmpc.NMPC`.
 
     :param horizon: prediction and control horizon N in steps of Ts.
     :param v_set: the set speed in m/s.
@@ -47,7 +56,9 @@ class AdaptiveCruiseMPC(NMPC):
     :param rate_weight: weight r of the jerk cost (r (a_i - a_{i-1}))^2.
     :param slack_weight: weight w of the slack's penalty w (s_i + s_i^2).
     :param tol: IPOPT's convergence tolerance.
-    :param max_iter: IPOPT's iteration limit per solve.
+    :param max_iter: IPOPT's iteration limit per attempt.
+    :param ladder: the retries of a failed solve, in order (``()``: none), as
+        :class:`~cegil_gym.experts.nmpc.NMPC`; a rung's ``"cold"`` guess holds a_prev.
     :param on_failure: ``"raise"`` or ``"flag"``, as :class:`~cegil_gym.experts.nmpc.NMPC`.
     :param jit: compile the NLP's functions to C with gcc, cached under ``cache_dir``.
     :param cache_dir: where the JIT libraries live; default ``$XDG_CACHE_HOME/cegil_gym/nmpc``.
@@ -66,6 +77,7 @@ class AdaptiveCruiseMPC(NMPC):
         slack_weight: float = 1e3,
         tol: float = 1e-6,
         max_iter: int = 200,
+        ladder: Sequence[Rung] = LADDER,
         on_failure: OnFailure = "raise",
         jit: bool = False,
         cache_dir: str | Path | None = None,
@@ -81,6 +93,7 @@ class AdaptiveCruiseMPC(NMPC):
                 "slack_weight": float(slack_weight),
                 "tol": float(tol),
                 "max_iter": int(max_iter),
+                "ladder": tuple(ladder),
                 "on_failure": on_failure,
                 "jit": jit,
                 "cache_dir": None if cache_dir is None else str(cache_dir),

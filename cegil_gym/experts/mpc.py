@@ -11,7 +11,15 @@ import numpy as np
 
 from cegil_gym.envs import dynamics as dyn
 from cegil_gym.envs.flying_robot import PLANT
-from cegil_gym.experts.nmpc import NMPC, NLPSolvers, OnFailure, build_solvers, hold_trajectory
+from cegil_gym.experts.nmpc import (
+    LADDER,
+    NMPC,
+    NLPSolvers,
+    OnFailure,
+    Rung,
+    build_solvers,
+    hold_trajectory,
+)
 
 OBS_NAMES: tuple[str, ...] = (
     "x1",
@@ -48,9 +56,11 @@ class FlyingRobotMPC(NMPC):
     one plan per row of a batch).
 
     :meth:`predict` has stable-baselines3's signature and returns normalised actions
-    (thrust / 3) as float32. After each call, ``last_failed`` (bool, one per row) and
-    ``last_status`` (IPOPT's return status per row) describe the solves; ``stats`` counts them.
-    A failed solve never passes silently: it raises :class:`ExpertFailure`, or with
+    (thrust / 3) as float32. A failed solve goes down ``ladder``, retries from another start
+    or with other IPOPT options; after each call, ``last_failed`` (bool, one per row),
+    ``last_attempts`` (each row's tuple of :class:`~cegil_gym.experts.nmpc.Attempt`) and
+    ``last_status`` describe the solves; ``stats`` counts them. A solve that fails at every
+    rung never passes silently: it raises :class:`ExpertFailure`, or with
     ``on_failure="flag"`` returns IPOPT's last iterate and sets ``last_failed`` for that row.
 
     :param horizon: prediction and control horizon N in steps of Ts.
@@ -58,10 +68,12 @@ class FlyingRobotMPC(NMPC):
     :param rate_weight: weight r of the thrust-rate cost sum (r (u_i - u_{i-1}))^2.
     :param dynamics: model variant, the same as the env's (see :mod:`cegil_gym.envs.dynamics`).
     :param tol: IPOPT's convergence tolerance.
-    :param max_iter: IPOPT's iteration limit per solve.
-    :param on_failure: ``"raise"`` raises :class:`ExpertFailure` when IPOPT fails; ``"flag"``
-        returns the last iterate's first thrust and sets ``last_failed`` for that row (a
-        non-finite iterate raises in both modes, there is no action to return).
+    :param max_iter: IPOPT's iteration limit per attempt.
+    :param ladder: the retries of a failed solve, in order (``()``: none); see
+        :data:`~cegil_gym.experts.nmpc.LADDER` for the default's measured reasons.
+    :param on_failure: ``"raise"`` raises :class:`ExpertFailure` when every attempt fails;
+        ``"flag"`` returns the last attempt's first thrust and sets ``last_failed`` for that
+        row (a non-finite iterate raises in both modes, there is no action to return).
     :param jit: compile the NLP's functions to C with gcc; the shared library is cached under
         ``cache_dir``, keyed by a hash of the generated code, so only the first run compiles.
     :param cache_dir: where the JIT libraries live; default ``$XDG_CACHE_HOME/cegil_gym/nmpc``.
@@ -80,6 +92,7 @@ class FlyingRobotMPC(NMPC):
         dynamics: dyn.Dynamics = "differential",
         tol: float = 1e-6,
         max_iter: int = 200,
+        ladder: Sequence[Rung] = LADDER,
         on_failure: OnFailure = "raise",
         jit: bool = False,
         cache_dir: str | Path | None = None,
@@ -93,6 +106,7 @@ class FlyingRobotMPC(NMPC):
                 "dynamics": dynamics,
                 "tol": float(tol),
                 "max_iter": int(max_iter),
+                "ladder": tuple(ladder),
                 "on_failure": on_failure,
                 "jit": jit,
                 "cache_dir": None if cache_dir is None else str(cache_dir),

@@ -27,6 +27,8 @@ from cegil_gym.envs.plant import Plant
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 OnFailure = Literal["raise", "flag"]
+Guess = Literal["last", "cold", "zero"]
+GUESSES: tuple[Guess, ...] = ("last", "cold", "zero")
 
 # IPOPT's warm start needs the shifted multipliers kept close to the bounds, and a small initial
 # barrier so that it does not first walk away from the good guess; a cold start does better with
@@ -46,37 +48,91 @@ _JIT_CFLAGS = ("-O1", "-fPIC", "-shared")
 """-O1 compiles the ~3 MB of generated C in ~20 s and runs as fast as -O2 (which takes ~50 s)."""
 
 
+@dataclass(frozen=True)
+class Rung:
+    """One retry of a solve that failed: where IPOPT starts again and which options change.
+
+    :param name: how attempts, failures and ``SolveStats.rescues`` name this retry.
+    :param guess: the primal start: ``"last"`` the previous attempt's last iterate, ``"cold"``
+        the cold start's guess (the expert's: the flying robot's coasting trajectory, the
+        ACC's held acceleration), ``"zero"`` every decision variable 0. No multipliers are
+        passed, so IPOPT starts its barrier afresh.
+    :param ipopt: IPOPT options that replace the cold solver's, as (name, value) pairs
+        (hashable: they key the rung's solver, built at the first retry that needs it).
+    """
+
+    name: str
+    guess: Guess
+    ipopt: tuple[tuple[str, Any], ...] = ()
+
+
+LADDER: tuple[Rung, ...] = (Rung("accept after 4", "cold", (("accept_after_max_steps", 4),)),)
+"""The default retries, measured on the flying robot. Its cold solves that fail (1 in 1,000 of a
+trained learner's states, all near the origin; none of 10,000 uniform states around the origin
+and X0) stall in IPOPT's filter line search: 10-12 backtracks to steps of ~5e-4 each iteration
+until max_iter, within 0.2% of the optimal cost. Accepting a trial step after 4 backtracks, from
+the same coasting guess, rescued every failure of the benchmark in 25-34 iterations, with the
+action of a tol 1e-10 solve (BENCHMARKS.md, "Expert (NMPC)"). Of the other rungs tried, the zero
+guess and adaptive mu rescue fewer, 1000 iterations takes ~370, and restarting from the last
+iterate fails at the state of ``tests/test_expert.py``. The ACC expert gets the same ladder: a
+solve that succeeds at its first attempt never reaches it."""
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """One IPOPT call of a solve: ``"warm"``, ``"cold"`` or a rung's name, and its outcome."""
+
+    name: str
+    status: str
+    iterations: int
+
+    def __str__(self) -> str:
+        return f"{self.name} {self.status!r} after {self.iterations} iterations"
+
+
 class ExpertFailure(RuntimeError):
-    """IPOPT did not solve the NMPC's NLP; carries the observation and IPOPT's return status."""
+    """IPOPT did not solve the NMPC's NLP; carries the observation and every attempt."""
 
-    def __init__(self, observation: np.ndarray, status: str) -> None:
+    def __init__(self, observation: np.ndarray, attempts: Sequence[Attempt]) -> None:
         self.observation = np.array(observation, dtype=float)
-        self.status = status
-        super().__init__(f"NMPC solve failed with status {status!r} at observation {observation}")
+        self.attempts = tuple(attempts)
+        super().__init__(
+            f"NMPC solve failed at observation {observation}: "
+            + ", ".join(str(a) for a in self.attempts)
+        )
 
-    def __reduce__(self) -> tuple[type, tuple[np.ndarray, str]]:
+    @property
+    def status(self) -> str:
+        """IPOPT's return status of the last attempt."""
+        return self.attempts[-1].status
+
+    def __reduce__(self) -> tuple[type, tuple[np.ndarray, tuple[Attempt, ...]]]:
         # Rebuild from the constructor's arguments, so the failure crosses process boundaries
         # (joblib workers) instead of breaking the pool.
-        return type(self), (self.observation, self.status)
+        return type(self), (self.observation, self.attempts)
 
 
 @dataclass
 class SolveStats:
     """Counters over the expert's solves since construction (``reset`` keeps them).
 
-    :param solves: NLP solves.
+    :param solves: observations solved, one per row of ``predict`` (retries do not count).
     :param warm_solves: solves started from the shifted previous solution.
-    :param iterations: IPOPT iterations summed over the solves.
-    :param failures: solves whose status was not success/acceptable.
-    :param solve_times: wall time of each solver call in seconds, in order.
-    :param solve_cpu_times: CPU time of each solver call in seconds; on a loaded machine it
-        shows the solver's own cost, which the wall time mixes with waiting for a core.
+    :param iterations: IPOPT iterations summed over the solves, retries included.
+    :param failures: solves whose last attempt's status was not success/acceptable.
+    :param retried: solves whose first attempt failed, so that the ladder ran.
+    :param rescues: how many retried solves each rung solved, by the rung's name.
+    :param solve_times: wall time of each solve in seconds, all its attempts, in order.
+    :param solve_cpu_times: CPU time of each solve in seconds; on a loaded machine it shows
+        the solver's own cost, which the wall time mixes with waiting for a core.
     """
 
     solves: int = 0
     warm_solves: int = 0
     iterations: int = 0
     failures: int = 0
+    retried: int = 0
+    rescues: dict[str, int] = field(default_factory=dict)
     solve_times: list[float] = field(default_factory=list)
     solve_cpu_times: list[float] = field(default_factory=list)
 
@@ -137,6 +193,10 @@ class NLPSolvers:
     :param horizon: N, the steps of every block.
     :param plant: the plant, whose affine map between inputs and normalised actions the
         expert inverts.
+    :param name: the solvers' CasADi name.
+    :param source: the NLP, as CasADi's dict or a compiled library's path.
+    :param ipopt: the cold solver's IPOPT options.
+    :param variants: cold solvers with other options (the ladder's), by those options.
     """
 
     cold: ca.Function
@@ -150,6 +210,19 @@ class NLPSolvers:
     g_blocks: tuple[int, ...]
     horizon: int
     plant: Plant
+    name: str
+    source: dict[str, Any] | str
+    ipopt: dict[str, Any]
+    variants: dict[tuple[tuple[str, Any], ...], ca.Function] = field(default_factory=dict)
+
+    def with_options(self, options: tuple[tuple[str, Any], ...]) -> ca.Function:
+        """The cold solver with ``options`` changed. Built at the first call: building one
+        takes 0.1-0.2 s, and most experts never retry (5 in 20,000 cold solves fail)."""
+        if not options:
+            return self.cold
+        if options not in self.variants:
+            self.variants[options] = _ipopt(self.name, self.source, {**self.ipopt, **dict(options)})
+        return self.variants[options]
 
     def first_states_and_input(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """x_1 and u_0 of a decision vector."""
@@ -178,12 +251,11 @@ def build_solvers(
     """IPOPT cold and warm on ``nlp``; with ``jit``, on its functions compiled by gcc."""
     source: dict[str, Any] | str = nlp
     ipopt = {"tol": tol, "max_iter": max_iter, "print_level": 0, "sb": "yes", **_COMMON_OPTIONS}
-    options = {"print_time": False, "error_on_fail": False}
-    cold = ca.nlpsol(name, "ipopt", source, {**options, "ipopt": ipopt})
+    cold = _ipopt(name, source, ipopt)
     if jit:
         source = str(_compiled_library(cold, Path(cache_dir or _default_cache())))
-        cold = ca.nlpsol(name, "ipopt", source, {**options, "ipopt": ipopt})
-    warm = ca.nlpsol(name, "ipopt", source, {**options, "ipopt": {**ipopt, **_WARM_OPTIONS}})
+        cold = _ipopt(name, source, ipopt)
+    warm = _ipopt(name, source, {**ipopt, **_WARM_OPTIONS})
     return NLPSolvers(
         cold,
         warm,
@@ -193,7 +265,16 @@ def build_solvers(
         g_blocks=g_blocks,
         horizon=horizon,
         plant=plant,
+        name=name,
+        source=source,
+        ipopt=ipopt,
     )
+
+
+def _ipopt(name: str, source: dict[str, Any] | str, ipopt: dict[str, Any]) -> ca.Function:
+    """IPOPT with these options on the NLP (a CasADi dict, or a compiled library's path)."""
+    options = {"print_time": False, "error_on_fail": False, "ipopt": ipopt}
+    return ca.nlpsol(name, "ipopt", source, options)
 
 
 def hold_trajectory(period: ca.Function, horizon: int) -> ca.Function:
@@ -213,12 +294,23 @@ class NMPC:
     Successive solves of one closed loop start from the shifted previous solution, primal and
     dual. A warm start is used only if the observation is the one the previous plan
     predicted, so the action stays a function of the observation; a row of a batch keeps its
-    own plan. A failed solve raises :class:`ExpertFailure`, or with ``on_failure="flag"``
-    returns IPOPT's last iterate and sets ``last_failed`` for that row.
+    own plan.
+
+    When IPOPT fails, the solve goes down the ``ladder`` (a sequence of :class:`Rung`, default
+    :data:`LADDER`): each rung solves the same NLP again from another start or with other
+    options, until one succeeds. A solve that succeeds at its first attempt never reaches the
+    ladder, so its action does not depend on it. After each :meth:`predict`, ``last_failed``
+    (bool, one per row), ``last_attempts`` (each row's tuple of :class:`Attempt`) and
+    ``last_status`` (IPOPT's return status of each row's last attempt) describe the solves;
+    ``stats`` counts them. A solve that fails at every rung never passes silently: it raises
+    :class:`ExpertFailure`, or with ``on_failure="flag"`` returns the last attempt's iterate
+    and sets ``last_failed`` for that row (a non-finite iterate raises in both modes, there is
+    no action to return).
 
     A subclass sets ``obs_names`` and implements :meth:`_build_solvers`; its constructor
     passes every argument to :meth:`_configure` as one dict (that dict is what pickles), which
-    must hold ``horizon`` and ``on_failure``; :meth:`_check_config` may check the rest.
+    must hold ``horizon``, ``ladder`` and ``on_failure``; :meth:`_check_config` may check the
+    rest.
     """
 
     obs_names: tuple[str, ...]
@@ -229,21 +321,32 @@ class NMPC:
             raise ValueError(f"horizon must be >= 1, got {config['horizon']}")
         if config["on_failure"] not in ("raise", "flag"):
             raise ValueError(f"on_failure must be 'raise' or 'flag', got {config['on_failure']!r}")
+        for rung in config["ladder"]:
+            if rung.guess not in GUESSES:
+                raise ValueError(
+                    f"rung {rung.name!r}: guess must be one of {GUESSES}, got {rung.guess!r}"
+                )
         self._check_config(config)
         self._config = config
         self.horizon: int = config["horizon"]
         self.on_failure: OnFailure = config["on_failure"]
         self.stats = SolveStats()
         self.last_failed = np.zeros(0, dtype=bool)
-        self.last_status: list[str] = []
+        self.last_attempts: list[tuple[Attempt, ...]] = []
         self._plans: dict[int, _Plan] = {}
+
+    @property
+    def last_status(self) -> list[str]:
+        """IPOPT's return status of each row's last attempt in the last :meth:`predict`."""
+        return [attempts[-1].status for attempts in self.last_attempts]
 
     def _check_config(self, config: dict[str, Any]) -> None:
         """Raise ``ValueError`` on a subclass's bad arguments (called by :meth:`_configure`)."""
 
     def _solver_config(self) -> dict[str, Any]:
-        """The constructor arguments that shape the solvers (``on_failure`` does not)."""
-        return {k: v for k, v in self._config.items() if k != "on_failure"}
+        """The constructor arguments that shape the solvers (``on_failure`` and ``ladder`` do
+        not: a rung's solver is built at its first use)."""
+        return {k: v for k, v in self._config.items() if k not in ("on_failure", "ladder")}
 
     @classmethod
     def _build_solvers(cls, **solver_config: Any) -> NLPSolvers:
@@ -277,7 +380,7 @@ class NMPC:
                 self._plans.pop(int(row), None)
         actions = np.empty((len(batch), self._solvers.blocks[1]), dtype=np.float32)
         self.last_failed = np.zeros(len(batch), dtype=bool)
-        self.last_status = []
+        self.last_attempts = []
         for row, ob in enumerate(batch):
             actions[row] = self._solve(row, ob)
         return (actions[0] if obs.ndim == 1 else actions), state
@@ -289,7 +392,7 @@ class NMPC:
         # A plan only helps the step it predicted; elsewhere it could steer IPOPT to another
         # local minimum and make the action depend on the call history.
         if plan is not None and np.allclose(obs, plan.next_observation, rtol=1e-3, atol=1e-3):
-            solver = solvers.warm
+            name, solver = "warm", solvers.warm
             guess = {
                 "x0": _shift(plan.w, solvers.blocks, solvers.horizon),
                 "lam_g0": _shift(plan.lam_g, solvers.g_blocks, solvers.horizon),
@@ -297,27 +400,35 @@ class NMPC:
             }
             self.stats.warm_solves += 1
         else:
-            solver = solvers.cold
-            guess = {"x0": solvers.guess(obs)}
-        bounds = {"lbx": solvers.lbx, "ubx": solvers.ubx, "lbg": solvers.lbg, "ubg": solvers.ubg}
+            name, solver, guess = "cold", solvers.cold, {"x0": solvers.guess(obs)}
         start, start_cpu = time.perf_counter(), time.process_time()
-        result = solver(p=obs, **bounds, **guess)
+        attempts: list[Attempt] = []
+        result = self._attempt(name, solver, obs, guess, attempts)
+        for rung in self._config["ladder"]:
+            if attempts[-1].status in SUCCESS_STATUSES:
+                break
+            x0 = result["x"] if rung.guess == "last" else self._guess(rung.guess, obs)
+            solver = solvers.with_options(rung.ipopt)
+            result = self._attempt(rung.name, solver, obs, {"x0": x0}, attempts)
         self.stats.solve_cpu_times.append(time.process_time() - start_cpu)
         self.stats.solve_times.append(time.perf_counter() - start)
-        info = solver.stats()
-        status = info["return_status"]
         self.stats.solves += 1
-        self.stats.iterations += info["iter_count"]
-        self.last_status.append(status)
+        self.last_attempts.append(tuple(attempts))
+        succeeded = attempts[-1].status in SUCCESS_STATUSES
+        if len(attempts) > 1:
+            self.stats.retried += 1
+            if succeeded:
+                rescues = self.stats.rescues
+                rescues[attempts[-1].name] = rescues.get(attempts[-1].name, 0) + 1
 
         w = np.asarray(result["x"]).ravel()
         next_state, control = solvers.first_states_and_input(w)
         action = solvers.plant.action(control)
-        if status not in SUCCESS_STATUSES:
+        if not succeeded:
             self.stats.failures += 1
             self.last_failed[row] = True
             if self.on_failure == "raise" or not np.all(np.isfinite(action)):
-                raise ExpertFailure(obs, status)
+                raise ExpertFailure(obs, attempts)
             return np.clip(action, -1.0, 1.0)
         self._plans[row] = _Plan(
             w=w,
@@ -327,6 +438,28 @@ class NMPC:
         )
         # IPOPT keeps iterates inside the bounds up to its bound relaxation (~1e-8).
         return np.clip(action, -1.0, 1.0)
+
+    def _guess(self, guess: Guess, obs: np.ndarray) -> np.ndarray:
+        """The primal start ``"cold"`` (the cold start's guess) or ``"zero"`` for ``obs``."""
+        if guess == "zero":
+            return np.zeros(len(self._solvers.lbx))
+        return self._solvers.guess(obs)
+
+    def _attempt(
+        self,
+        name: str,
+        solver: ca.Function,
+        obs: np.ndarray,
+        guess: dict[str, Any],
+        attempts: list[Attempt],
+    ) -> dict[str, ca.DM]:
+        """One IPOPT call from ``guess``; appends its :class:`Attempt` and counts iterations."""
+        s = self._solvers
+        result = solver(p=obs, lbx=s.lbx, ubx=s.ubx, lbg=s.lbg, ubg=s.ubg, **guess)
+        info = solver.stats()
+        attempts.append(Attempt(name, info["return_status"], info["iter_count"]))
+        self.stats.iterations += info["iter_count"]
+        return result
 
     def __getstate__(self) -> dict[str, Any]:
         """Pickle the configuration only: CasADi solvers do not pickle, the child rebuilds."""
