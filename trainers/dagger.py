@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from stable_baselines3.common.base_class import BasePolicy
@@ -15,36 +17,67 @@ from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, Run
 
 
 class _Mixture:
-    """DAgger's pi_k: the expert's action with probability beta, else the learner's."""
+    """DAgger's pi_k: the expert's action with probability beta, else the learner's.
 
-    def __init__(self, expert: Policy, learner: BasePolicy, beta: float, seed: int):
+    ``expert_solves`` counts the expert's actions it played, so that the run's count of
+    expert solves includes them (issue 16 measured them at ~8% of DAgger's solves); a failed
+    solve raises through, for the rollout to end that episode as in ``simNominal``.
+    """
+
+    def __init__(self, expert: Policy, learner: BasePolicy, beta: float, seed: int) -> None:
         self.expert, self.learner, self.beta = expert, learner, beta
         self.rng = np.random.default_rng(seed)
+        self.expert_solves = 0
 
-    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+    def predict(
+        self,
+        obs: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
         if self.rng.uniform() < self.beta:
-            return self.expert.predict(obs, episode_start=episode_start)
+            played = self.expert.predict(obs, episode_start=episode_start)
+            self.expert_solves += 1
+            return played
         return self.learner.predict(obs, deterministic=True)
 
 
 def label_with_expert(run: Run, traces: Sequence[Trajectory]) -> Dataset:
-    """DAgger's labelling: the expert's action at every observation the traces visited."""
+    """DAgger's labelling: the expert's action at every observation the traces visited.
+
+    An observation whose solve fails (one of the problem's ``expert_failures``) gets no
+    label: as in ``simNominal`` it is left out, counted in the report, and the run goes on.
+    """
     from joblib import Parallel, delayed
 
-    obs = [t.observations for t in traces]
+    m, catch = run.problem.action_dim, run.problem.expert_failures
     labels = Parallel(n_jobs=run.config.n_jobs)(
-        delayed(_expert_actions)(run.expert, o) for o in obs
+        delayed(_expert_actions)(run.expert, t.observations, m, catch) for t in traces
     )
-    run._expert_solves += sum(len(o) for o in obs)
+    solved = np.concatenate([ok for _, ok in labels])
+    run._expert_solves += int(solved.sum())
+    run._expert_failures += int((~solved).sum())
     relabelled = [
-        Trajectory(t.times, t.states, t.observations, a, t.terminated)
-        for t, a in zip(traces, labels, strict=True)
+        dataclasses.replace(t, actions=actions)
+        for t, (actions, _) in zip(traces, labels, strict=True)
     ]
-    return run.to_dataset(relabelled)
+    # Left out after to_dataset, which gives each sample its time on the trace.
+    return run.to_dataset(relabelled).subset(solved)
 
 
-def _expert_actions(expert: Policy, observations: np.ndarray) -> np.ndarray:
-    return np.array([expert.predict(o)[0] for o in observations], dtype=np.float64)
+def _expert_actions(
+    expert: Policy, observations: np.ndarray, action_dim: int, catch: tuple[type[Exception], ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The expert's action at each observation (0 where its solve failed) and which solved."""
+    actions = np.zeros((len(observations), action_dim))
+    solved = np.ones(len(observations), dtype=bool)
+    for i, o in enumerate(observations):
+        try:
+            actions[i] = expert.predict(o)[0]
+        except catch:
+            solved[i] = False
+    return actions, solved
 
 
 def dagger(run: Run) -> str:
@@ -74,7 +107,10 @@ def dagger(run: Run) -> str:
             )
             run.starts = np.concatenate([run.starts, starts])
             mixture = _Mixture(run.expert, run.policy, beta, run.config.seed + run.iteration)
-            traces = rollout(mixture, run.problem, starts, batched=False)
+            catch = run.problem.expert_failures
+            traces = rollout(mixture, run.problem, starts, batched=False, catch=catch)
+            run._expert_solves += mixture.expert_solves
+            run._expert_failures += sum(t.failure is not None for t in traces)
             run._visit(traces)
             run.dataset = Dataset.concat(run.dataset, label_with_expert(run, traces))
         run.policy = run.train(run.dataset)

@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,14 +71,17 @@ SHOWN_TRAJECTORIES = 8
 class ExpertReference:
     """What a learner is judged against: the expert's traces from the judging starts.
 
-    :param starts: the judging starts, (N, 6).
+    :param starts: the judging starts whose traces are kept, (N, n).
     :param traces: the expert's closed-loop states from each, (T_i, n) every ``problem.dt``.
     :param front: their Pareto front (:func:`cegil_gym.stl.mining.mine_front` defaults).
+    :param failures: judging traces that a failure of the expert cut short (left out of
+        ``starts`` and ``traces`` unless all were).
     """
 
     starts: np.ndarray
     traces: list[np.ndarray]
     front: ParetoFront
+    failures: int = 0
 
 
 def judging_starts(x0: Box, eps: float, max_starts: int, seed: int = 0) -> np.ndarray:
@@ -99,16 +103,18 @@ def closed_loop_states(
     policy: Policy, problem: Problem, starts: np.ndarray, batched: bool = True, n_jobs: int = 1
 ) -> list[np.ndarray]:
     """States (T_i, n) of ``policy``'s closed loop from each start (batched: the network)."""
-    trajectories = rollout(
-        policy, problem, starts, batched=batched, n_jobs=n_jobs, catch=problem.expert_failures
-    )
-    return [t.states for t in trajectories]
+    return [t.states for t in rollout(policy, problem, starts, batched=batched, n_jobs=n_jobs)]
 
 
 def expert_reference(
     directory: Path, problem: Problem, config: Config, *, max_starts: int = 32, n_jobs: int = 2
 ) -> ExpertReference:
     """The expert's traces from the run's judging starts (cached in the run) and their front.
+
+    A trace that the expert's failure (one of the problem's ``expert_failures``) cut short
+    would bias the front (its robustness is that of a shorter trace), so such traces and their
+    starts are left out and counted in ``failures``, unless every trace failed: then all are
+    kept, a biased front rather than none.
 
     :param directory: the run directory; ``expert_traces.npz`` there is reused when it holds
         the same starts and plant, else (re)written.
@@ -120,12 +126,26 @@ def expert_reference(
     starts = judging_starts(problem.x0, config.eps, max_starts)
     path = Path(directory) / EXPERT_TRACES
     plant = _plant(problem)
-    traces = _load_traces(path, starts, plant)
-    if traces is None:
-        expert = problem.make_expert()
-        traces = closed_loop_states(expert, problem, starts, batched=False, n_jobs=n_jobs)
-        _save_traces(path, starts, plant, traces)
-    return ExpertReference(starts, traces, mine_front(problem.spec, traces, problem.dt))
+    cached = _load_traces(path, starts, plant)
+    if cached is None:
+        expert, catch = problem.make_expert(), problem.expert_failures
+        trajectories = rollout(expert, problem, starts, batched=False, n_jobs=n_jobs, catch=catch)
+        cached = (
+            [t.states for t in trajectories],
+            np.array([t.failure is not None for t in trajectories]),
+        )
+        _save_traces(path, starts, plant, *cached)
+    traces, failed = cached
+    if failed.any():
+        kept = ~failed if not failed.all() else np.ones_like(failed)
+        print(
+            f"the expert failed on {failed.sum()} of {len(starts)} judging starts; "
+            + ("those are left out of its front" if not failed.all() else "all are kept"),
+            file=sys.stderr,
+        )
+        starts, traces = starts[kept], [t for t, k in zip(traces, kept, strict=True) if k]
+    front = mine_front(problem.spec, traces, problem.dt)
+    return ExpertReference(starts, traces, front, failures=int(failed.sum()))
 
 
 def learner_front(policy: Policy, starts: np.ndarray, problem: Problem) -> ParetoFront:
@@ -138,25 +158,33 @@ def _plant(problem: Problem) -> str:
     return json.dumps([problem.id, problem.env_id, dict(problem.env_kwargs)], sort_keys=True)
 
 
-def _save_traces(path: Path, starts: np.ndarray, plant: str, traces: list[np.ndarray]) -> None:
+def _save_traces(
+    path: Path, starts: np.ndarray, plant: str, traces: list[np.ndarray], failed: np.ndarray
+) -> None:
     lengths = np.array([len(s) for s in traces])
     padded = np.full((len(traces), lengths.max(), traces[0].shape[1]), np.nan)
     for row, states in zip(padded, traces, strict=True):
         row[: len(states)] = states
     with atomic_write(path) as fh:
-        np.savez(fh, starts=starts, plant=np.array(plant), states=padded, lengths=lengths)
+        np.savez(
+            fh, starts=starts, plant=np.array(plant), states=padded, lengths=lengths, failed=failed
+        )
 
 
-def _load_traces(path: Path, starts: np.ndarray, plant: str) -> list[np.ndarray] | None:
-    """The cached traces if ``path`` holds them for these starts and plant, else None."""
+def _load_traces(
+    path: Path, starts: np.ndarray, plant: str
+) -> tuple[list[np.ndarray], np.ndarray] | None:
+    """The cached traces and which the expert's failure cut short, if ``path`` holds them for
+    these starts and plant (a cache from before ``failed`` was kept is stale), else None."""
     if not path.exists():
         return None
     with np.load(path, allow_pickle=False) as data:
-        if "plant" not in data or str(data["plant"]) != plant:
+        if "plant" not in data or str(data["plant"]) != plant or "failed" not in data:
             return None
         if not np.array_equal(data["starts"], starts):
             return None
-        return [row[:n] for row, n in zip(data["states"], data["lengths"], strict=True)]
+        traces = [row[:n] for row, n in zip(data["states"], data["lengths"], strict=True)]
+        return traces, data["failed"]
 
 
 # -- pictures -------------------------------------------------------------------------------

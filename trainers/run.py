@@ -75,7 +75,8 @@ class IterationReport:
         )
         return (
             f"iter {self.iteration} | data {self.dataset_size} | rmse train/val {rmse} | "
-            f"sims {self.simulations} | cex {self.counter_examples} | min rho {rho} | "
+            f"sims {self.simulations} | expert failures {self.expert_failures} | "
+            f"cex {self.counter_examples} | min rho {rho} | "
             f"validation {validated} | "
             f"coverage {100 * self.coverage_x0:.1f}% of X0, {self.visited_cells} cells | "
             f"sigma {sigma} | {self.status}"
@@ -275,12 +276,14 @@ class Run:
     def judge(self) -> tuple[float, dict[str, Any]]:
         """sigma(expert, N_k) and N_k's Pareto front, from the expert's judging starts.
 
-        The expert's traces and front are computed once per run (cached in the run dir).
+        The expert's traces and front are computed once per run (cached in the run dir); the
+        judging traces its failures cut short count in this iteration's ``expert_failures``.
         """
         if self._reference is None:
             self._reference = expert_reference(
                 self.dir, self.problem, self.config, n_jobs=self.config.n_jobs
             )
+            self._expert_failures += self._reference.failures
         front = learner_front(self.policy, self._reference.starts, self.problem)
         return similarity_from_fronts(self._reference.front, front), front.to_dict()
 
