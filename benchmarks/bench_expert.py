@@ -1,26 +1,68 @@
-"""Solve times of the NMPC expert and closed-loop traces per minute (SX/MX, with/without JIT).
+"""Solve times of the NMPC expert, closed-loop traces per minute (SX/MX, with/without JIT), and
+how often a cold solve fails at the states that imitation asks about, without and with the
+expert's ladder of retries.
 
 Run: ``python -m benchmarks.bench_expert``; writes the "Expert (NMPC)" section of BENCHMARKS.md.
-Targets on a 2-core machine: warm median <= 3 ms per step, one 15 s trace (38 steps) <= 0.2 s.
+Targets on a 2-core machine: warm median <= 3 ms per step, one 15 s trace (38 steps) <= 0.2 s;
+no failed cold solve with the ladder.
+
+The learners whose rollouts give the failure benchmark its states are trained here by the
+trainer itself at small settings (about a minute), so the figures rebuild on a clean machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import tempfile
 import time
+from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 from joblib import Parallel, delayed
 
-from benchmarks.common import load_note, write_section
+from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, write_section
 from cegil_gym import EPISODE_STEPS
-from cegil_gym.experts import FlyingRobotMPC
+from cegil_gym.experts import LADDER, Attempt, FlyingRobotMPC, Rung
+from cegil_gym.experts.nmpc import SUCCESS_STATUSES
+from cegil_gym.problems import make_problem
+from cegil_gym.rollout import rollout
 
 X0_LOW = np.array([3.8, 3.8, -2.5, -1.6, -1.6, -0.8])
 X0_HIGH = np.array([3.8, 3.8, 2.5, 1.6, 1.6, 0.8])
+BOX_HIGH = np.r_[3.8, 3.8, X0_HIGH[2:], 1.0, 1.0]
+"""Half-widths of the observation box centred on the origin that reaches X0: positions within
++-3.8, X0's angle and rates, any previous action."""
+LEARNERS = {
+    "early learner": ["--eps", "1.2", "--epochs", "10", "--k-max", "1", "--n-jobs", "1",
+                      "--validation", "0", "--certificate", "1000"],
+    "final learner": ["--eps", "0.6", "--budget", "200", "--epochs", "100",
+                      "--neigh-budget", "32", "--k-max", "3", "--n-jobs", "1",
+                      "--validation", "0", "--certificate", "1000"],
+}  # fmt: skip
+"""Trainer flags of the learners whose rollouts are solved: CEGIL's first network on the
+quick epsilon-net (5 s), and the last of a three-iteration run (45 s). They run the paper's
+loop (``--validation 0``), which the figures of BENCHMARKS.md were measured with; the small
+certificate, which does not change the learner, spares the trainer's report the 10,000
+starts it would draw without one (~5 s)."""
+QUICK_LEARNERS = {"early learner": LEARNERS["early learner"], "final learner": QUICK_TRAINER_FLAGS}
+"""``--quick``: the final learner of the quick two-iteration run instead."""
+CANDIDATES: tuple[Rung, ...] = (
+    Rung("restart", "last"),
+    Rung("zero guess", "zero"),
+    Rung("1000 iterations", "cold", (("max_iter", 1000),)),
+    Rung("adaptive mu", "cold", (("mu_strategy", "adaptive"),)),
+    Rung("cg-penalty line search", "cold", (("line_search_method", "cg-penalty"),)),
+    *LADDER,
+)
+"""Retries tried alone on the failed cold solves: another start (the last iterate, zero; the
+cold, coasting guess is the first attempt's), more iterations, IPOPT's other settings, the
+ladder's."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +102,174 @@ def run_trace(expert: FlyingRobotMPC, env: gym.Env, x0: np.ndarray) -> list[np.n
     return observations
 
 
+@dataclass(frozen=True)
+class ColdSolves:
+    """Cold solves of a sequence of observations, one entry per observation.
+
+    :param actions: the normalised actions, (n, 2).
+    :param ms: wall and CPU time of each solve, all its attempts, ms, shape (2, n).
+    :param iterations: IPOPT iterations of each solve, all its attempts, (n,).
+    :param attempts: each solve's attempts.
+    """
+
+    actions: np.ndarray
+    ms: np.ndarray
+    iterations: np.ndarray
+    attempts: list[tuple[Attempt, ...]]
+
+    @property
+    def failed(self) -> np.ndarray:
+        """Whether each solve's last attempt failed."""
+        return np.array([a[-1].status not in SUCCESS_STATUSES for a in self.attempts], dtype=bool)
+
+    @property
+    def retried(self) -> np.ndarray:
+        """Whether each solve went down the ladder."""
+        return np.array([len(a) > 1 for a in self.attempts], dtype=bool)
+
+    def rescues(self, part: slice = slice(None)) -> Counter:
+        """How many solves of ``part`` each rung rescued (the expert's ``stats.rescues``)."""
+        rescued = self.retried[part] & ~self.failed[part]
+        return Counter(a[-1].name for a, r in zip(self.attempts[part], rescued, strict=True) if r)
+
+    @staticmethod
+    def concat(parts: Sequence[ColdSolves]) -> ColdSolves:
+        """The solves of ``parts`` one after the other."""
+        return ColdSolves(
+            np.concatenate([p.actions for p in parts]),
+            np.concatenate([p.ms for p in parts], axis=1),
+            np.concatenate([p.iterations for p in parts]),
+            [a for p in parts for a in p.attempts],
+        )
+
+    def with_rows(self, rows: np.ndarray, other: ColdSolves) -> ColdSolves:
+        """A copy whose ``rows`` are ``other``'s solves of the same observations."""
+        actions, ms, iterations = self.actions.copy(), self.ms.copy(), self.iterations.copy()
+        actions[rows], ms[:, rows], iterations[rows] = other.actions, other.ms, other.iterations
+        attempts = list(self.attempts)
+        for row, a in zip(rows, other.attempts, strict=True):
+            attempts[row] = a
+        return ColdSolves(actions, ms, iterations, attempts)
+
+
+def solve_cold(expert: FlyingRobotMPC, observations: np.ndarray) -> ColdSolves:
+    """Each observation solved without a warm start (``episode_start``), in turn."""
+    n, iterations, attempts = len(observations), [], []
+    actions = np.empty((n, 2))
+    stats = expert.stats
+    start = (stats.solves, stats.retried, Counter(stats.rescues))
+    for row, obs in enumerate(observations):
+        before = stats.iterations
+        actions[row] = expert.predict(obs, episode_start=True)[0]
+        iterations.append(stats.iterations - before)
+        attempts += expert.last_attempts
+    times = [stats.solve_times[-n:], stats.solve_cpu_times[-n:]] if n else [[], []]
+    solves = ColdSolves(actions, 1e3 * np.array(times), np.array(iterations), attempts)
+    assert stats.solves - start[0] == n, "one solve per observation"
+    assert stats.retried - start[1] == solves.retried.sum(), "stats.retried"
+    assert Counter(stats.rescues) - start[2] == solves.rescues(), "stats.rescues"
+    return solves
+
+
+def cold_solves(expert: FlyingRobotMPC, observations: np.ndarray, n_jobs: int) -> ColdSolves:
+    """:func:`solve_cold` over ``n_jobs`` loky workers, in chunks, in order."""
+    chunks = np.array_split(observations, 8 * n_jobs)
+    with Parallel(n_jobs=n_jobs) as parallel:
+        return ColdSolves.concat(parallel(delayed(solve_cold)(expert, c) for c in chunks))
+
+
+def learner_observations(flags: list[str], n: int, folder: Path, seed: int) -> np.ndarray:
+    """``n`` observations of a learner's closed loops from uniform starts in X0.
+
+    The learner is trained by the trainer with ``flags``; the observations are drawn without
+    replacement from all the steps of twice as many rollouts as ``n`` needs at 38 steps each
+    (early learners leave the state box and end sooner).
+    """
+    from trainers import cegil_dagger
+    from trainers.policies import load_policy
+
+    cegil_dagger.main([*flags, "--output-dir", str(folder), "--no-progress"])
+    (policy,) = folder.glob("*/policy.pt")
+    x0 = starts(2 * math.ceil(n / EPISODE_STEPS), seed)
+    traces = rollout(load_policy(policy), make_problem("FlyingRobot-v0"), x0)
+    observations = np.concatenate([t.observations for t in traces])
+    rng = np.random.default_rng(seed)
+    return observations[rng.choice(len(observations), n, replace=False)]
+
+
+def failure_states(n: int, learners: dict[str, list[str]]) -> dict[str, np.ndarray]:
+    """The failure benchmark's observations: ``n / 4`` from each of the two ``learners`` (by
+    their trainer flags), ``n / 2`` in the box."""
+    with tempfile.TemporaryDirectory() as tmp:
+        states = {
+            name: learner_observations(flags, n // 4, Path(tmp) / str(seed), seed)
+            for seed, (name, flags) in enumerate(learners.items(), start=3)
+        }
+    box = np.random.default_rng(5).uniform(-BOX_HIGH, BOX_HIGH, size=(n // 2, len(BOX_HIGH)))
+    return {**states, "box around the origin and X0": box}
+
+
+def failure_tables(n: int, learners: dict[str, list[str]], n_jobs: int) -> tuple[str, str, int]:
+    """Cold solves at the failure benchmark's states without and with the ladder, and each
+    candidate rung alone on the solves that failed; (the two tables, failures with ladder).
+
+    One pass solves every state with the ladder. A solve that succeeds at its first attempt
+    is the same IPOPT call as without the ladder, so only the retried states are solved again
+    with ``ladder=()`` to give the figures without it.
+    """
+    states = failure_states(n, learners)
+    observations = np.concatenate(list(states.values()))
+    after = cold_solves(FlyingRobotMPC(on_failure="flag"), observations, n_jobs)
+    rows = np.flatnonzero(after.retried)
+    alone = solve_cold(FlyingRobotMPC(ladder=(), on_failure="flag"), observations[rows])
+    assert alone.failed.all(), "a retried state solved without the ladder"
+    before = after.with_rows(rows, alone)
+
+    table = [
+        "| states | solves | expert | failures | retried, rescued by | iterations median / p99 / "
+        "max | ms median / p99 / max (wall) | CPU ms median / p99 |",
+        "|---|---:|---|---:|---|---:|---:|---:|",
+    ]
+    bounds = np.cumsum([0, *(len(s) for s in states.values())])
+    sets = {name: slice(a, b) for name, a, b in zip(states, bounds[:-1], bounds[1:], strict=True)}
+    for name, part in {**sets, "all": slice(None)}.items():
+        for label, solves in (("no ladder", before), ("ladder", after)):
+            retried = solves.retried[part]
+            rescued = ", ".join(f"{k}: {v}" for k, v in solves.rescues(part).items())
+            count = len(solves.iterations[part])
+            failures = int(solves.failed[part].sum())
+            iters = np.percentile(solves.iterations[part], [50, 99, 100])
+            wall = np.percentile(solves.ms[0, part], [50, 99, 100])
+            cpu = np.percentile(solves.ms[1, part], [50, 99])
+            table.append(
+                f"| {name} | {count:,} | {label} | {failures} ({failures / count:.2%}) | "
+                f"{int(retried.sum())}{f' ({rescued})' if rescued else ''} | "
+                f"{' / '.join(f'{i:.0f}' for i in iters)} | "
+                f"{' / '.join(f'{t:.1f}' for t in wall)} | {' / '.join(f'{t:.1f}' for t in cpu)} |"
+            )
+            print(table[-1], flush=True)
+
+    tight = solve_cold(FlyingRobotMPC(tol=1e-10, max_iter=3000, ladder=()), observations[rows])
+    candidates = [
+        "| rung, alone | start | IPOPT options | rescued | its iterations median / max "
+        "| max abs action error |",
+        "|---|---|---|---:|---:|---:|",
+    ]
+    for rung in CANDIDATES:
+        solves = solve_cold(FlyingRobotMPC(ladder=(rung,), on_failure="flag"), observations[rows])
+        ok = ~solves.failed
+        its = [a[-1].iterations for a, good in zip(solves.attempts, ok, strict=True) if good]
+        error = np.abs(solves.actions - tight.actions)[ok]
+        options = ", ".join(f"{k} {v}" for k, v in rung.ipopt) or "the cold solver's"
+        kept = " (the ladder)" if rung in LADDER else ""
+        candidates.append(
+            f"| {rung.name}{kept} | {rung.guess} | {options} | {int(ok.sum())} / {len(rows)} | "
+            + (f"{np.median(its):.0f} / {max(its)} | {error.max():.1e} |" if its else "- | - |")
+        )
+        print(candidates[-1], flush=True)
+    return "\n".join(table), "\n".join(candidates), int(after.failed.sum())
+
+
 def measure(expert_kwargs: dict, n_traces: int) -> VariantResult:
     """Warm solves and trace times along closed loops, then cold solves of the same states."""
     start = time.perf_counter()
@@ -76,15 +286,13 @@ def measure(expert_kwargs: dict, n_traces: int) -> VariantResult:
     warm_iters = expert.stats.iterations / expert.stats.solves
     assert expert.stats.warm_solves == warm_times.shape[1], "warm start not taken in the env"
 
-    cold = FlyingRobotMPC(**expert_kwargs)
-    for obs in observations:
-        cold.predict(obs, episode_start=True)
+    cold = solve_cold(FlyingRobotMPC(**expert_kwargs), np.array(observations))
     return VariantResult(
         build_s=build_s,
-        cold_ms=1e3 * np.array([cold.stats.solve_times, cold.stats.solve_cpu_times]),
+        cold_ms=cold.ms,
         warm_ms=1e3 * warm_times,
         trace_s=np.array(trace_s),
-        iterations=(warm_iters, cold.stats.iterations / cold.stats.solves),
+        iterations=(warm_iters, float(cold.iterations.mean())),
     )
 
 
@@ -110,13 +318,17 @@ def traces_per_minute(expert: FlyingRobotMPC, n_jobs: int, n_traces: int) -> flo
     return 60 * done / (time.perf_counter() - start)
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--quick", action="store_true", help="fewer traces, no BENCHMARKS.md")
-    args = parser.parse_args()
+    parser.add_argument(
+        "--quick", action="store_true", help="fewer traces and states, no BENCHMARKS.md"
+    )
+    args = parser.parse_args(argv)
     n_traces = 3 if args.quick else 10
+    n_states = 200 if args.quick else 20_000
     variants = {
         "SX": {"expand": True},
+        "SX without ladder": {"expand": True, "ladder": ()},
         "SX + JIT": {"expand": True, "jit": True},
         "MX": {"expand": False},
         "MX + JIT": {"expand": False, "jit": True},
@@ -153,6 +365,9 @@ def main() -> None:
             rates.append(f"| {name} | {n_jobs} | {rate:,.0f} |")
             print(rates[-1], flush=True)
 
+    learners = QUICK_LEARNERS if args.quick else LEARNERS
+    failures, candidates, remaining = failure_tables(n_states, learners, n_jobs=2)
+
     body = (
         f"{n_traces} closed loops from seeded random starts in X0 through "
         '`gymnasium.make("FlyingRobot-v0")`, horizon 30, tol 1e-6. Warm: steps 2-38 of each '
@@ -166,8 +381,32 @@ def main() -> None:
         + f"\n\nTraces per minute ({4 * n_traces} traces, one joblib task each carrying the "
         "pickled expert; a worker builds its solvers once, in a warm-up round):\n\n"
         + "\n".join(rates)
+        + f"\n\nCold solves at the states that imitation asks about: {n_states // 4:,} "
+        "observations from the closed loops of each of two learners that the trainer trains "
+        "here (CEGIL's first network on the quick epsilon-net, `"
+        + " ".join(learners["early learner"])
+        + "`, and the last network of `"
+        + " ".join(learners["final learner"])
+        + f"`; rollouts from uniform starts in X0, observations drawn from all their steps), "
+        f"and {n_states // 2:,} uniform observations in the box centred on the origin that "
+        "reaches X0 (x1, x2 within +-3.8, X0's angle and rates, any previous action). Each is "
+        "solved cold (`episode_start=True`) by the trainer's expert (SX, max_iter 200) in 2 "
+        "loky workers, so wall times include sharing the cores. Ladder: the default "
+        f"`LADDER` ({', '.join(r.name for r in LADDER)}); a solve that succeeds at its first "
+        "attempt is the same IPOPT call without it, so the figures without the ladder are "
+        "that pass with the retried states solved again with `ladder=()`. Iterations and times "
+        "of a solve count all its attempts.\n\n"
+        + failures
+        + "\n\nEach rung alone after the failed first attempt, on those states; its iterations "
+        "over the rescued ones; the action error against a tol 1e-10 solve (max_iter 3000) "
+        "of the same state:\n\n"
+        + candidates
+        + "\n\nThe shifted plan is not a candidate: a cold solve has none (`episode_start` drops "
+        "it). The SX rows above with and without the ladder time the same solves: none of "
+        "those failed, so the ladder never ran there."
         + f"\n\nWarm median <= 3 ms (wall): {', '.join(meets_solve) or 'none'}. "
         f"Trace <= 0.2 s: {', '.join(meets_trace) or 'none'}. "
+        f"Failed cold solves with the ladder: {remaining} (target 0). "
         f"{load_note(load_before)} (wall times grow with it, CPU times less).\n\n"
         "Tried while tuning (warm solves, same loops): IPOPT's gradient scaling and MUMPS' "
         "scaling off saves ~0.3-0.5 ms per solve (kept); `mu_strategy adaptive` takes 2.5 "

@@ -15,6 +15,7 @@ from torch import nn
 import cegil_gym  # noqa: F401  (registers the env)
 from benchmarks import (
     bench_controller,
+    bench_expert,
     bench_falsify,
     bench_imitation,
     bench_learning,
@@ -74,6 +75,23 @@ def test_main_job_quick_mode_keeps_and_judges_the_run(
     assert "of 64 uniform starts of X0 violate" in out and "corners of X0: " in out
     (run_dir,) = tmp_path.iterdir()
     assert (run_dir / "policy.pt").exists() and (run_dir / "report.json").exists()
+    assert BENCHMARKS_MD.read_text() == before
+
+
+def test_expert_quick_mode_tables_the_failure_rate(capsys: pytest.CaptureFixture[str]) -> None:
+    """Solve times, then cold solves at two tiny learners' states and in a box, without and
+    with the ladder, and each candidate rung (~50 s; a machine without the JIT libraries
+    cached first compiles them, ~20-40 s each)."""
+    before = BENCHMARKS_MD.read_text()
+    bench_expert.main(["--quick"])
+    out = capsys.readouterr().out
+    assert "| states | solves | expert | failures | retried, rescued by " in out
+    lines = out.splitlines()
+    for states in ("early learner", "final learner", "box around the origin and X0", "all"):
+        for expert in ("no ladder", "ladder"):
+            assert any(line.startswith(f"| {states} | ") and f" | {expert} | " in line
+                       for line in lines), (states, expert)  # fmt: skip
+    assert any(line.startswith("| accept after 4 (the ladder) | cold |") for line in lines)
     assert BENCHMARKS_MD.read_text() == before
 
 
