@@ -247,6 +247,11 @@ def test_bad_rung_raises() -> None:
         FlyingRobotMPC(ladder=[Rung("shifted plan", "plan")])  # type: ignore[arg-type]
 
 
+def test_failure_without_attempts_raises() -> None:
+    with pytest.raises(ValueError, match="needs the attempts that failed"):
+        ExpertFailure(observation(), [])
+
+
 def test_solver_failure_flagged() -> None:
     expert = FlyingRobotMPC(tol=1e-12, max_iter=1, on_failure="flag")
     batch = np.stack([observation(1), observation(2)])

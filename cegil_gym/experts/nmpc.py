@@ -74,8 +74,9 @@ until max_iter, within 0.2% of the optimal cost. Accepting a trial step after 4 
 the same coasting guess, rescued every failure of the benchmark in 25-34 iterations, with the
 action of a tol 1e-10 solve (BENCHMARKS.md, "Expert (NMPC)"). Of the other rungs tried, the zero
 guess and adaptive mu rescue fewer, 1000 iterations takes ~370, and restarting from the last
-iterate fails at the state of ``tests/test_expert.py``. The ACC expert gets the same ladder: a
-solve that succeeds at its first attempt never reaches it."""
+iterate fails at the state of ``tests/test_expert.py``. The ACC expert gets the same ladder,
+which costs it nothing until a solve fails (measured: none of 2,000 cold solves at uniform
+states of its X0 and previous actions failed; 11 iterations median, 19 at most)."""
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,8 @@ class ExpertFailure(RuntimeError):
     def __init__(self, observation: np.ndarray, attempts: Sequence[Attempt]) -> None:
         self.observation = np.array(observation, dtype=float)
         self.attempts = tuple(attempts)
+        if not self.attempts:
+            raise ValueError("ExpertFailure needs the attempts that failed, got none")
         super().__init__(
             f"NMPC solve failed at observation {observation}: "
             + ", ".join(str(a) for a in self.attempts)
