@@ -5,7 +5,9 @@ by default the run's own certificate samples, seed and confidence, so it prints 
 trainer wrote) and from every corner of X0, in batches through the vector env. Prints the
 certificate (the Clopper-Pearson upper bound on the probability that a start drawn uniformly
 from X0 violates Phi(p_bar); not a guarantee for every start), the corners' verdict and the
-worst start. Exit code 0 if no start violates, 1 otherwise.
+worst start. Exit code 0 if no start violates, 1 otherwise. ``--policy`` judges another file
+of the run's policy: a ``.pt``, or an ``.onnx`` / ``.npz`` export of ``trainers.export``, so that
+the certificate is that of the deployed artefact itself.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cegil_gym.deploy import ExportedPolicy
 from cegil_gym.problems import Box, make_problem
 from trainers.certificate import HELD_OUT_SEED, Judgement, certify, judge
 from trainers.falsify import corners, from_unit
@@ -49,12 +52,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--confidence", type=float, help="1 - delta of the bound (default: the run's)"
     )
+    parser.add_argument(
+        "--policy", type=Path, help="a .pt, .onnx or .npz policy (default: RUN_DIR/policy.pt)"
+    )
     args = parser.parse_args(argv)
+    path = args.policy or args.run_dir / "policy.pt"
     try:
         config = json.loads((args.run_dir / "report.json").read_text())["config"]
-        policy = load_policy(args.run_dir / "policy.pt")
+        policy = load_policy(path) if path.suffix == ".pt" else ExportedPolicy.load(path)
     except (OSError, KeyError, ValueError) as e:
-        parser.error(f"{args.run_dir} is not a finished run directory: {e}")
+        parser.error(f"{args.run_dir} is not a finished run directory or {path} no policy: {e}")
     samples = (
         args.samples if args.samples is not None else config.get("certificate") or DEFAULT_SAMPLES
     )
