@@ -1,0 +1,198 @@
+"""The deployed controller: ONNX and NumPy exports of a run, checked against torch."""
+
+from __future__ import annotations
+
+import io
+import sys
+from contextlib import redirect_stdout
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import onnx
+import pytest
+import torch
+
+import cegil_gym  # noqa: F401  (registers the envs)
+from cegil_gym.deploy import OPSET, ExportedPolicy, Network
+from cegil_gym.problems import make_problem
+from trainers import evaluate, export
+from trainers.export import ExportCheckError, check_actions, check_closed_loop, network_of
+from trainers.policies import act, load_policy, make_policy
+
+STANDARD_OPS = {"Sub", "Div", "Gemm", "Relu", "Tanh", "Mul", "Add"}
+"""The operators of the paper's network's graph: scaling, ReLU MLP, tanh onto the box."""
+SUFFIX = {"onnx": ".onnx", "numpy": ".npz"}
+
+
+@pytest.fixture(scope="module")
+def exports(
+    tiny_run: tuple[Path, int], tmp_path_factory: pytest.TempPathFactory
+) -> dict[str, tuple[Path, str]]:
+    """Both exports of the tiny run through the CLI: format -> (file, what it printed)."""
+    run_dir, _ = tiny_run
+    directory = tmp_path_factory.mktemp("exports")
+    out = {}
+    for fmt, suffix in SUFFIX.items():
+        path = directory / f"policy{suffix}"
+        stdout = io.StringIO()
+        with redirect_stdout(stdout):
+            assert export.main([str(run_dir), "--format", fmt, "--output", str(path)]) == 0
+        out[fmt] = path, stdout.getvalue()
+    return out
+
+
+@pytest.mark.parametrize("fmt", SUFFIX)
+def test_export_passes_both_checks_and_acts_as_torch(
+    fmt: str, exports: dict[str, tuple[Path, str]], tiny_run: tuple[Path, int]
+) -> None:
+    path, printed = exports[fmt]
+    assert "actions: max |" in printed and "observations of dataset.npz" in printed
+    assert "closed loop: the same verdict on Phi(p_bar)" in printed
+    assert "from all 1,000 uniform starts of X0" in printed and f"wrote {path}" in printed
+    policy, exported = load_policy(tiny_run[0] / "policy.pt"), ExportedPolicy.load(path)
+    obs = np.random.default_rng(0).uniform(-4, 4, (50, 8))
+    action, state = exported.predict(obs, state="kept", deterministic=True)
+    assert action.shape == (50, 2) and action.dtype == np.float32 and state == "kept"
+    np.testing.assert_allclose(action, act(policy, obs), atol=1e-5)
+    single, _ = exported.predict(obs[0])
+    assert single.shape == (2,)
+    np.testing.assert_allclose(single, action[0], atol=1e-6)
+    with pytest.raises(ValueError, match=r"takes observations of shape \(8,\)"):
+        exported.predict(obs[:, :6])
+
+
+def test_onnx_graph_has_only_standard_operators_and_a_dynamic_batch(
+    exports: dict[str, tuple[Path, str]],
+) -> None:
+    model = onnx.load(exports["onnx"][0])
+    onnx.checker.check_model(model)
+    assert {node.op_type for node in model.graph.node} == STANDARD_OPS
+    assert [(o.domain, o.version) for o in model.opset_import] == [("", OPSET)]
+    (obs,), (action,) = model.graph.input, model.graph.output
+    assert (obs.name, action.name) == ("obs", "action")
+    batch, width = obs.type.tensor_type.shape.dim
+    assert batch.dim_param == "batch" and width.dim_value == 8
+    assert obs.type.tensor_type.elem_type == onnx.TensorProto.FLOAT
+    exported = ExportedPolicy.load(exports["onnx"][0])
+    for n in (1, 7):
+        assert exported.predict(np.zeros((n, 8)))[0].shape == (n, 2)
+
+
+def test_evaluate_certifies_the_exported_file(
+    exports: dict[str, tuple[Path, str]],
+    tiny_run: tuple[Path, int],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    run_dir, _ = tiny_run
+    printed = {}
+    for name, path in (("pt", run_dir / "policy.pt"), ("onnx", exports["onnx"][0])):
+        evaluate.main([str(run_dir), "--policy", str(path), "--samples", "64"])
+        printed[name] = capsys.readouterr().out
+    assert printed["onnx"].startswith("certificate: ") and "corners of X0: " in printed["onnx"]
+    assert verdicts(printed["onnx"]) == verdicts(printed["pt"])
+    with pytest.raises(SystemExit):
+        evaluate.main([str(run_dir), "--policy", str(run_dir / "report.json")])
+    assert "no policy" in capsys.readouterr().err
+
+
+def verdicts(printed: str) -> list[str]:
+    """The violation counts and the bound that evaluate printed, without the rho figures."""
+    certificate, _, at_corners = printed.splitlines()
+    return [certificate.split("; rho")[0], at_corners.split(";")[0]]
+
+
+def test_a_perturbed_weight_fails_the_checks_with_the_figure(
+    exports: dict[str, tuple[Path, str]], tiny_run: tuple[Path, int]
+) -> None:
+    run_dir, _ = tiny_run
+    policy, dataset_obs = (
+        load_policy(run_dir / "policy.pt"),
+        np.load(run_dir / "dataset.npz")["obs"],
+    )
+    with np.load(exports["numpy"][0]) as data:
+        arrays = dict(data)
+    arrays["bias_6"] = arrays["bias_6"] + np.float32(1e-3)  # the output layer, before tanh
+    corrupted = ExportedPolicy.from_network(Network.load(_npz(**arrays)), "the corrupted export")
+    with pytest.raises(ExportCheckError, match=r"the corrupted export differs from the torch "
+                       r"policy by \d\.\d{3}e-0[34] > 1e-05 at observation \d+ of"):  # fmt: skip
+        check_actions(policy, corrupted, dataset_obs)
+    arrays["bias_6"] = arrays["bias_6"] + np.float32(0.5)
+    wrong = ExportedPolicy.from_network(Network.load(_npz(**arrays)), "the wrong export")
+    with pytest.raises(ExportCheckError, match=r"in closed loop from start \d+ of 32 \(seed 7\), "
+                       r"x0 = \[.*\]: rho .* with the wrong export"):  # fmt: skip
+        check_closed_loop(policy, wrong, make_problem("FlyingRobot-v0"), samples=32, seed=7)
+
+
+@pytest.mark.parametrize(
+    ("name", "kwargs"),
+    [
+        ("imitation", {"net_arch": [16, 16]}),
+        ("td3", {"net_arch": [16]}),
+        ("ppo", {"net_arch": {"pi": [16], "vf": []}}),
+    ],
+)
+def test_sb3_policies_export_as_they_act(name: str, kwargs: dict) -> None:
+    env = gym.make("FlyingRobot-v0")
+    with torch.random.fork_rng():
+        torch.manual_seed(1)
+        policy = make_policy(name, env.observation_space, env.action_space, **kwargs)
+    obs = np.random.default_rng(0).uniform(-3, 3, (64, 8)).astype(np.float32)
+    if name == "imitation":
+        policy.normalizer.fit(torch.as_tensor(obs))
+    if name == "ppo":  # the Gaussian mean leaves the box: the export clips it as predict does
+        with torch.no_grad():
+            policy.action_net.bias.copy_(torch.tensor([1.5, 0.0]))
+    expected = act(policy, obs)
+    network = network_of(policy)
+    assert network.squash == (name != "ppo")
+    onnx_policy = ExportedPolicy.from_onnx(network.to_onnx())
+    for exported in (ExportedPolicy.from_network(network), onnx_policy):
+        assert check_actions(policy, exported, obs) <= 1e-6
+    np.testing.assert_allclose(network.forward(obs[0]), expected[0], atol=1e-6)
+    if name == "ppo":
+        assert (expected[:, 0] == 1.0).all()
+
+
+def test_a_policy_it_cannot_express_is_refused_by_name() -> None:
+    env = gym.make("FlyingRobot-v0")
+    sac = make_policy("stable_baselines3.sac.policies:SACPolicy", env.observation_space,
+                      env.action_space, net_arch=[8])  # fmt: skip
+    with pytest.raises(ValueError, match="cannot export a SACPolicy"):
+        network_of(sac)
+    with pytest.raises(ValueError, match="is not a cegil-gym network: no"):
+        Network.load(_npz(mean=np.zeros(8)))
+
+
+def _npz(**arrays: np.ndarray) -> io.BytesIO:
+    """An in-memory .npz file of ``arrays``, ready to read."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    buffer.seek(0)
+    return buffer
+
+
+@pytest.mark.parametrize("module", ["onnx", "onnxruntime"])
+def test_a_missing_extra_is_named(module: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    network = Network(np.zeros(2), np.ones(2), (np.eye(2),), (np.zeros(2),), (), True,
+                      -np.ones(2), np.ones(2))  # fmt: skip
+    model = network.to_onnx()
+    monkeypatch.setitem(sys.modules, module, None)  # `import module` now raises ImportError
+    build = network.to_onnx if module == "onnx" else lambda: ExportedPolicy.from_onnx(model)
+    with pytest.raises(ImportError, match=r'pip install "cegil-gym\[export\]"'):
+        build()
+
+
+def test_an_adaptive_cruise_run_exports(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A one-iteration ACC run (~7 s of CPU, 20 s wall on a loaded 2-core machine), exported."""
+    from trainers.cegil_dagger import main
+
+    main(["--problem", "AdaptiveCruise-v0", "--eps", "10,5.1,1,1,5,1", "--k-max", "1",
+          "--epochs", "5", "--budget", "24", "--validation", "16", "--certificate", "16",
+          "--n-jobs", "1", "--no-progress", "--output-dir", str(tmp_path)])  # fmt: skip
+    (run_dir,) = tmp_path.iterdir()
+    capsys.readouterr()
+    assert export.main([str(run_dir)]) == 0
+    assert "closed loop: the same verdict" in capsys.readouterr().out
+    exported = ExportedPolicy.load(run_dir / "policy.onnx")
+    assert exported.predict(np.zeros(7))[0].shape == (1,)

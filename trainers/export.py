@@ -1,0 +1,228 @@
+"""``python -m trainers.export RUN_DIR [--format onnx|numpy] [--output PATH]``: deploy a policy.
+
+Writes a run's ``policy.pt`` as an ONNX model (``--format onnx``, the default, ``policy.onnx``)
+or as NumPy arrays (``--format numpy``, ``policy.npz``), both run without torch by
+:class:`cegil_gym.deploy.ExportedPolicy`. The artefact is checked before it is written, byte for
+byte the file that is then written:
+
+1. on every observation of the run's ``dataset.npz``, its action against the torch policy's:
+   max |difference| <= 1e-5;
+2. in closed loop from 1,000 uniform starts of X0 (the certificate's seed): the same verdict on
+   Phi(p_bar) as the torch policy from every start, and rho within 1e-3.
+
+A failed check writes nothing, names the figure (and the start) and exits 1.
+``python -m trainers.evaluate RUN_DIR --policy PATH`` then certifies the written file itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
+from stable_baselines3.common.torch_layers import FlattenExtractor
+from stable_baselines3.td3.policies import TD3Policy
+from torch import nn
+
+from cegil_gym.deploy import OPSET, ExportedPolicy, Network
+from cegil_gym.problems import Problem, make_problem
+from trainers.certificate import HELD_OUT_SEED, judge, uniform_starts
+from trainers.dataset import Dataset
+from trainers.policies import ImitationPolicy, act, load_policy
+from trainers.storage import atomic_write
+
+FORMATS = {"onnx": ".onnx", "numpy": ".npz"}
+"""``--format`` -> the file suffix (which ``ExportedPolicy.load`` and evaluate dispatch on)."""
+ACTION_TOLERANCE = 1e-5
+"""Max |exported - torch| action on the dataset: float32 rounding of the same matmuls gives
+~1e-7 (measured on the tiny run: 1.8e-7)."""
+RHO_TOLERANCE = 1e-3
+"""Max |rho exported - rho torch| in closed loop."""
+CLOSED_LOOP_STARTS = 1000
+"""Uniform starts of X0 of the closed-loop check (~1 s for both policies)."""
+_ACTIVATION_NAMES = {nn.ReLU: "relu", nn.Tanh: "tanh"}
+
+
+class ExportCheckError(RuntimeError):
+    """The exported policy does not act as the torch policy it was made from."""
+
+
+def network_of(policy: BasePolicy) -> Network:
+    """The deployed action of an MLP policy as a :class:`Network` of its weights.
+
+    Handles the paper's :class:`ImitationPolicy` (scaling layer, squashed), TD3's actor
+    (squashed) and PPO's ``ActorCriticPolicy`` (the Gaussian mean, clipped), with flat
+    observations and ReLU or Tanh layers.
+
+    :raises ValueError: a class or a layer that a Network cannot express, naming it.
+    """
+    obs_dim = policy.observation_space.shape[0]
+    mean, std = np.zeros(obs_dim), np.ones(obs_dim)
+    if isinstance(policy, ImitationPolicy):
+        mean, std = policy.normalizer.mean.cpu().numpy(), policy.normalizer.std.cpu().numpy()
+        extractors, modules = [], list(policy.mlp)
+    elif isinstance(policy, TD3Policy):
+        extractors, modules = [policy.actor.features_extractor], list(policy.actor.mu)
+    elif isinstance(policy, ActorCriticPolicy):
+        extractors = [policy.pi_features_extractor]
+        modules = [*policy.mlp_extractor.policy_net, policy.action_net]
+    else:
+        raise ValueError(
+            f"cannot export a {type(policy).__name__}: trainers.export knows ImitationPolicy, "
+            "TD3Policy and ActorCriticPolicy"
+        )
+    if not all(isinstance(e, FlattenExtractor) for e in extractors):
+        raise ValueError(
+            f"cannot export {type(policy).__name__} with a features extractor "
+            f"{[type(e).__name__ for e in extractors]}: only FlattenExtractor"
+        )
+    weights, biases, activations = [], [], []
+    for i, module in enumerate(modules):
+        if isinstance(module, nn.Linear):
+            weights.append(module.weight.detach().cpu().numpy().T)
+            biases.append(module.bias.detach().cpu().numpy())
+        elif type(module) in _ACTIVATION_NAMES and len(activations) < len(weights):
+            activations.append(_ACTIVATION_NAMES[type(module)])
+        else:
+            raise ValueError(f"cannot export layer {i} of {type(policy).__name__}: {module}")
+    # create_mlp(squash_output=True) ends with a Tanh: the squash, not a hidden layer's.
+    squash = len(activations) == len(weights)
+    if squash != policy.squash_output or (squash and activations.pop() != "tanh"):
+        raise ValueError(
+            f"{type(policy).__name__}: squash_output={policy.squash_output} but its last layer "
+            f"is {modules[-1]}"
+        )
+    low, high = policy.action_space.low, policy.action_space.high
+    return Network(mean, std, tuple(weights), tuple(biases), tuple(activations), squash, low, high)
+
+
+def export_bytes(policy: BasePolicy, fmt: str) -> tuple[bytes, ExportedPolicy]:
+    """The file of ``policy`` in format ``fmt`` (a key of :data:`FORMATS`), and the adapter
+    that runs exactly those bytes."""
+    network = network_of(policy)
+    if fmt == "onnx":
+        data = network.to_onnx()
+        return data, ExportedPolicy.from_onnx(data, source="the ONNX export")
+    data = network.to_npz()
+    return data, ExportedPolicy.from_network(Network.load(io.BytesIO(data)), "the NumPy export")
+
+
+def check_actions(policy: BasePolicy, exported: ExportedPolicy, obs: np.ndarray) -> float:
+    """Max |exported - torch| action over ``obs`` (N, obs_dim).
+
+    :raises ExportCheckError: above :data:`ACTION_TOLERANCE`, with the figure and where.
+    """
+    difference = np.abs(exported.predict(obs)[0] - act(policy, obs)).max(axis=-1)
+    worst = int(np.argmax(difference))
+    if difference[worst] > ACTION_TOLERANCE:
+        raise ExportCheckError(
+            f"{exported.source} differs from the torch policy by {difference[worst]:.3e} "
+            f"> {ACTION_TOLERANCE:g} at observation {worst} of {len(obs)}: "
+            f"{np.array2string(obs[worst], precision=4)}"
+        )
+    return float(difference[worst])
+
+
+@dataclass(frozen=True)
+class ClosedLoopCheck:
+    """The closed-loop agreement of an export with its torch policy.
+
+    :param samples: uniform starts of X0 simulated by both.
+    :param seed: seed of the starts.
+    :param violations: starts whose closed loop violates Phi(p_bar) (the same for both).
+    :param max_rho_difference: max |rho exported - rho torch| over the starts.
+    """
+
+    samples: int
+    seed: int
+    violations: int
+    max_rho_difference: float
+
+
+def check_closed_loop(
+    policy: BasePolicy,
+    exported: ExportedPolicy,
+    problem: Problem,
+    samples: int = CLOSED_LOOP_STARTS,
+    seed: int = HELD_OUT_SEED,
+) -> ClosedLoopCheck:
+    """Both policies in closed loop from the same uniform starts of X0.
+
+    :raises ExportCheckError: a start where the verdicts differ or rho differs by more than
+        :data:`RHO_TOLERANCE`, naming it.
+    """
+    starts = uniform_starts(problem.x0, samples, np.random.default_rng(seed))
+    reference = judge(policy, problem, starts).robustness
+    robustness = judge(exported, problem, starts).robustness
+    # Equal infinities (a window past the trace's end) differ by 0, not NaN.
+    difference = np.where(robustness == reference, 0.0, np.abs(robustness - reference))
+    flipped = np.flatnonzero((robustness < 0) != (reference < 0))
+    bad = flipped[0] if flipped.size else int(np.argmax(difference))
+    if flipped.size or difference[bad] > RHO_TOLERANCE:
+        raise ExportCheckError(
+            f"in closed loop from start {bad} of {samples} (seed {seed}), x0 = "
+            f"{np.array2string(starts[bad], precision=4)}: rho {robustness[bad]:+.6f} with "
+            f"{exported.source}, {reference[bad]:+.6f} with the torch policy "
+            + (
+                f"(the verdict on Phi(p_bar) differs at {flipped.size} starts)"
+                if flipped.size
+                else f"(|difference| {difference[bad]:.3e} > {RHO_TOLERANCE:g})"
+            )
+        )
+    return ClosedLoopCheck(samples, seed, int((reference < 0).sum()), float(difference.max()))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m trainers.export",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("run_dir", type=Path, help="a run directory of trainers.cegil_dagger")
+    parser.add_argument("--format", choices=FORMATS, default="onnx", help="default: onnx")
+    parser.add_argument("--output", type=Path, help="default: RUN_DIR/policy.onnx or .npz")
+    args = parser.parse_args(argv)
+    output = args.output or args.run_dir / f"policy{FORMATS[args.format]}"
+    if output.suffix != FORMATS[args.format]:
+        parser.error(f"--format {args.format} writes a {FORMATS[args.format]} file, not {output}")
+    try:
+        config = json.loads((args.run_dir / "report.json").read_text())["config"]
+        policy = load_policy(args.run_dir / "policy.pt")
+        dataset = Dataset.load(args.run_dir / "dataset.npz")
+    except (OSError, KeyError, ValueError) as e:
+        parser.error(f"{args.run_dir} is not a finished run directory: {e}")
+    torch.set_num_threads(config["torch_threads"])  # as the run did (see trainers.evaluate)
+    problem = make_problem(config["problem"], **config["problem_kwargs"])
+    data, exported = export_bytes(policy, args.format)
+    what = f"ONNX (opset {OPSET})" if args.format == "onnx" else "NumPy"
+    try:
+        difference = check_actions(policy, exported, dataset.obs)
+        print(
+            f"actions: max |{what} - torch| = {difference:.2e} over the {len(dataset):,} "
+            f"observations of dataset.npz (tolerance {ACTION_TOLERANCE:g})"
+        )
+        loop = check_closed_loop(policy, exported, problem)
+    except ExportCheckError as e:
+        print(f"export failed, nothing written: {e}", file=sys.stderr)
+        return 1
+    print(
+        f"closed loop: the same verdict on Phi(p_bar) as the torch policy from all "
+        f"{loop.samples:,} uniform starts of X0 (seed {loop.seed}; {loop.violations} violate), "
+        f"max |rho difference| = {loop.max_rho_difference:.2e} "
+        f"(tolerance {RHO_TOLERANCE:g})"
+    )
+    with atomic_write(output) as fh:
+        fh.write(data)
+    print(f"wrote {output} ({what}, {len(data) / 1e6:.1f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
