@@ -37,10 +37,10 @@ ONNX_IR_VERSION = 8
 """The IR version that goes with opset 17 (onnx's own default would be newer, and runtimes
 older than the onnx package refuse a model with a newer IR)."""
 ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
-    "relu": lambda h: np.maximum(h, 0.0, out=h),
-    "tanh": lambda h: np.tanh(h, out=h),
+    "relu": lambda h: np.maximum(h, 0.0),
+    "tanh": np.tanh,
 }
-"""Hidden activations a :class:`Network` may use, by name (in place on a fresh array)."""
+"""Hidden activations a :class:`Network` may use, by name."""
 _ONNX_OPS = {"relu": "Relu", "tanh": "Tanh"}
 
 
@@ -136,19 +136,16 @@ class Network:
     def forward(self, obs: np.ndarray) -> np.ndarray:
         """Actions of observations (..., obs_dim) as float32 (..., act_dim), NumPy only.
 
-        Measured at batch 1 (6 x 256): 52 us with ``np.clip`` and out-of-place steps, less
-        with the in-place activations and no clip on a squashed output (benchmarks).
+        Give a single observation as (obs_dim,): a vector-matrix product is faster than a
+        (1, obs_dim) matrix product (measured on 2 loaded cores, 6 x 256: 42 against 52 us).
         """
         h = (np.asarray(obs, dtype=np.float32) - self.mean) / self.std
         for weight, bias, name in zip(self.weights, self.biases, self.activations, strict=False):
-            h = h @ weight
-            h += bias
-            h = ACTIVATIONS[name](h)
-        z = h @ self.weights[-1]
-        z += self.biases[-1]
+            h = ACTIVATIONS[name](h @ weight + bias)
+        z = h @ self.weights[-1] + self.biases[-1]
         if self.squash:
-            return self._center + self._half * np.tanh(z, out=z)
-        return np.clip(z, self.low, self.high, out=z)
+            return self._center + self._half * np.tanh(z)
+        return np.clip(z, self.low, self.high)
 
     def to_npz(self) -> bytes:
         """The arrays as the bytes of an ``.npz`` file (:meth:`load` reads it back)."""
@@ -251,7 +248,8 @@ def _float32(array: Any) -> np.ndarray:
 class ExportedPolicy:
     """A deployed controller behind stable-baselines3's ``predict`` (deterministic, stateless).
 
-    :param forward: float32 observations (B, obs_dim) -> actions (B, act_dim).
+    :param forward: float32 observations (obs_dim,) or (B, obs_dim) -> actions (act_dim,) or
+        (B, act_dim).
     :param obs_dim: the observation width it takes.
     :param source: what it runs, for messages (e.g. the file).
     """
@@ -288,7 +286,8 @@ class ExportedPolicy:
             )
 
         def forward(obs: np.ndarray) -> np.ndarray:
-            return session.run(["action"], {"obs": obs})[0]
+            action = session.run(["action"], {"obs": obs.reshape(-1, obs.shape[-1])})[0]
+            return action[0] if obs.ndim == 1 else action
 
         return cls(forward, int(obs_input.shape[1]), source or "ONNX model")
 
@@ -320,5 +319,4 @@ class ExportedPolicy:
                 f"{self.source} takes observations of shape ({self.obs_dim},) or "
                 f"(batch, {self.obs_dim}), got {obs.shape}"
             )
-        action = self.forward(obs.reshape(-1, self.obs_dim))
-        return (action[0] if obs.ndim == 1 else action), state
+        return self.forward(obs), state
