@@ -56,6 +56,7 @@ def test_export_passes_both_checks_and_acts_as_torch(
     assert action.shape == (50, 2) and action.dtype == np.float32 and state == "kept"
     np.testing.assert_allclose(action, act(policy, obs), atol=1e-5)
     single, _ = exported.predict(obs[0])
+    exported.predict(obs[1])  # the ONNX path reuses its buffers: `single` must stay a copy
     assert single.shape == (2,)
     np.testing.assert_allclose(single, action[0], atol=1e-6)
     with pytest.raises(ValueError, match=r"takes observations of shape \(8,\)"):
