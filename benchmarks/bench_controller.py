@@ -1,12 +1,14 @@
-"""Cost of one control step: the NMPC expert vs the imitation network at batch 1.
+"""Cost of one control step: the NMPC expert vs the imitation network, in torch and deployed.
 
 Run: ``python -m benchmarks.bench_controller [--quick] [--policy PATH]``; writes the
 "Controller cost" section of BENCHMARKS.md (not with ``--quick``). The expert's steps are warm
 solves along its own closed loops (the whole ``predict`` call); the learner's are the same
-observations, one at a time, through SB3's ``predict``, through ``trainers.policies.act`` and
-through plain NumPy matmuls. The learner is the paper's network (6 x 256 ReLU), untrained
-unless ``--policy`` names a saved one: its weights do not change its cost. Goal: the expert
-costs >= 100x the learner.
+observations, one at a time (batch 1) and 1,000 at a time, through SB3's ``predict``, through
+``trainers.policies.act`` and through ``predict`` of the two exports of ``trainers.export``
+(``cegil_gym.deploy.ExportedPolicy``: ONNX Runtime, NumPy). The learner is the paper's network
+(6 x 256 ReLU), untrained unless ``--policy`` names a saved one: its weights do not change its
+cost. Goals: a deployable path at <= 30 us per batch-1 step and >= 200x faster than the
+trainer's NMPC.
 """
 
 from __future__ import annotations
@@ -20,40 +22,21 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
-from torch import nn
 
 from benchmarks.bench_expert import run_trace, starts
 from benchmarks.common import load_note, median_time, write_section
+from cegil_gym.deploy import OPSET
 from cegil_gym.experts import FlyingRobotMPC
 from trainers import load_policy
-from trainers.policies import ImitationPolicy, act, make_policy
+from trainers.export import check_actions, export_bytes
+from trainers.policies import act, make_policy
 
-
-def numpy_forward(policy: ImitationPolicy) -> Callable[[np.ndarray], np.ndarray]:
-    """The deployed action of ``policy`` as NumPy matmuls, free of torch's per-op dispatch.
-
-    :return: a function of observations (..., obs_dim) -> float32 actions in the action box.
-    """
-    if policy.activation_fn is not nn.ReLU:
-        raise ValueError(f"numpy_forward needs ReLU hidden layers, got {policy.activation_fn}")
-    mean = policy.normalizer.mean.cpu().numpy()
-    std = policy.normalizer.std.cpu().numpy()
-    layers = [
-        (m.weight.detach().cpu().numpy().T.copy(), m.bias.detach().cpu().numpy())
-        for m in policy.mlp
-        if isinstance(m, nn.Linear)
-    ]
-    low, high = policy.action_space.low, policy.action_space.high
-
-    def forward(obs: np.ndarray) -> np.ndarray:
-        h = (np.asarray(obs, dtype=np.float32) - mean) / std
-        for weight, bias in layers[:-1]:
-            h = np.maximum(h @ weight + bias, 0.0)
-        weight, bias = layers[-1]
-        squashed = np.tanh(h @ weight + bias)
-        return np.clip(low + 0.5 * (squashed + 1.0) * (high - low), low, high)
-
-    return forward
+BATCH = 1000
+"""Observations per call of the batched rows."""
+TRAINER = "expert, NMPC SX (the trainer's)"
+"""The row of the expert that the trainer runs, the goals' reference."""
+GOAL_MS, GOAL_RATIO = 0.030, 200
+"""A deployable batch-1 step: at most 30 us, and at least 200x faster than the trainer's NMPC."""
 
 
 def expert_steps(expert: FlyingRobotMPC, n_traces: int) -> tuple[np.ndarray, np.ndarray]:
@@ -88,6 +71,23 @@ def learner_step(step: Callable[[np.ndarray], object], observations: np.ndarray)
     return median_time(one_pass, repeats=7) / len(observations)
 
 
+def batch_call(step: Callable[[np.ndarray], object], batch: np.ndarray) -> float:
+    """Median wall time (s) of one call of ``step`` on the whole ``batch``."""
+    return median_time(lambda: step(batch), repeats=7, number=5)
+
+
+def goals(batch1_ms: dict[str, float], trainer_ms: float) -> str:
+    """Which deployable path meets the goals (<= 30 us at batch 1, >= 200x the trainer's NMPC)."""
+    name, ms = min(batch1_ms.items(), key=lambda item: item[1])
+    met = ms <= GOAL_MS and trainer_ms / ms >= GOAL_RATIO
+    return (
+        f"Fastest deployable path at batch 1: {name.removeprefix('learner, ')}, "
+        f"{1e3 * ms:.1f} us per step, {trainer_ms / ms:,.0f}x faster than the trainer's NMPC: "
+        + ("it meets both goals" if met else "it misses a goal")
+        + f" (<= {1e3 * GOAL_MS:g} us, >= {GOAL_RATIO}x)"
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="tiny sizes, no BENCHMARKS.md")
@@ -110,31 +110,48 @@ def main(argv: Sequence[str] | None = None) -> None:
     else:
         policy = load_policy(args.policy)
     policy.set_training_mode(False)
-    forward = numpy_forward(policy)
-    mismatch = np.abs(forward(observations) - act(policy, observations)).max()
-    steps = {
-        "learner, SB3 predict": lambda obs: policy.predict(obs, deterministic=True),
-        "learner, trainers.policies.act": lambda obs: act(policy, obs),
-        "learner, NumPy matmuls": forward,
+    # Every learner on one thread, as the ONNX Runtime session. On torch's default two threads
+    # SB3's batch-1 predict took 4.0 ms at load 6.0, on one 0.30 ms at load 5.1 (measured).
+    torch.set_num_threads(1)
+    exports = {
+        f"learner, {name} export, predict": export_bytes(policy, fmt)[1]
+        for fmt, name in (("onnx", "ONNX Runtime"), ("numpy", "NumPy"))
     }
+    mismatch = max(check_actions(policy, e, observations) for e in exports.values())
+    steps = {
+        "learner, SB3 predict (torch)": lambda obs: policy.predict(obs, deterministic=True),
+        "learner, trainers.policies.act (torch)": lambda obs: act(policy, obs),
+        **{name: exported.predict for name, exported in exports.items()},
+    }
+    batch = np.resize(observations, (BATCH, observations.shape[1]))
     learner_ms = {name: 1e3 * learner_step(step, observations) for name, step in steps.items()}
+    batch_ms = {name: 1e3 * batch_call(step, batch) for name, step in steps.items()}
 
     lines = [
-        "| controller | median ms / step | "
+        "| controller | batch 1: median ms / step | "
         + " | ".join(f"{name.removeprefix('expert, ')} / this" for name in expert_ms)
-        + " |",
-        "|---|---:|" + "---:|" * len(expert_ms),
+        + f" | batch {BATCH:,}: ms / call | us / observation |",
+        "|---|---:|" + "---:|" * len(expert_ms) + "---:|---:|",
     ]
     for name, ms in {**expert_ms, **learner_ms}.items():
         ratios = " | ".join(f"{reference / ms:,.1f}x" for reference in expert_ms.values())
-        lines.append(f"| {name} | {ms:.4f} | {ratios} |")
+        batched = (
+            f"{batch_ms[name]:.3f} | {1e3 * batch_ms[name] / BATCH:.2f}"
+            if name in batch_ms
+            else "- | -"
+        )
+        lines.append(f"| {name} | {ms:.4f} | {ratios} | {batched} |")
     learner = f"`{args.policy.name}`" if args.policy else "the paper's network, 6 x 256 ReLU"
+    deployable = {name: learner_ms[name] for name in exports}
     body = (
         f"Expert: warm solves along {n_traces} closed loops from seeded random starts in X0 "
         f"(steps 2-38, {len(observations)} steps; wall time of the whole `predict` call, horizon "
-        f"30, JIT library from the disk cache). Learner: {learner}, one observation per call on "
-        f"the same observations, median of 7 passes. NumPy and `act` agree to {mismatch:.1e}. "
-        f"Goal: expert / learner >= 100x. {load_note(load_before)}.\n\n" + "\n".join(lines)
+        f"30, JIT library from the disk cache). Learner: {learner}, in torch and as its two "
+        f"exports (`python -m trainers.export`: ONNX opset {OPSET} on one ONNX Runtime thread, "
+        f"NumPy arrays), on the same observations: one per call (batch 1), median of 7 passes, "
+        f"and {BATCH:,} per call (the observations repeated), median of 7 x 5 calls. The exports "
+        f"and `act` agree to {mismatch:.1e}. {goals(deployable, expert_ms[TRAINER])}. "
+        f"{load_note(load_before)}.\n\n" + "\n".join(lines)
     )
     print(body)
     if not args.quick:

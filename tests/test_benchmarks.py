@@ -24,7 +24,7 @@ from benchmarks import (
 )
 from benchmarks.common import BENCHMARKS_MD
 from trainers.config import Config
-from trainers.policies import act, make_policy, save_policy
+from trainers.policies import make_policy, save_policy
 
 
 @pytest.fixture(scope="module")
@@ -50,18 +50,6 @@ def test_quick_mode_runs_without_writing(
     bench.main(["--quick", "--policy", str(tiny_policy)])
     assert row in capsys.readouterr().out
     assert (BENCHMARKS_MD.read_text() if BENCHMARKS_MD.exists() else None) == before
-
-
-def test_numpy_forward_matches_act() -> None:
-    env = gym.make("FlyingRobot-v0")
-    with torch.random.fork_rng():
-        torch.manual_seed(1)
-        policy = make_policy("imitation", env.observation_space, env.action_space)
-    obs = np.random.default_rng(0).uniform(-3, 3, (32, 8)).astype(np.float32)
-    policy.normalizer.fit(torch.as_tensor(obs))
-    forward = bench_controller.numpy_forward(policy)
-    np.testing.assert_allclose(forward(obs), act(policy, obs), atol=1e-5)
-    np.testing.assert_allclose(forward(obs[0]), act(policy, obs[0]), atol=1e-5)
 
 
 def test_main_job_quick_mode_keeps_and_judges_the_run(
