@@ -124,12 +124,34 @@ def test_bad_arguments_exit_2_with_a_message(tmp_path, capsys, args, message):
     assert message in capsys.readouterr().err
 
 
-def test_toml_config_and_unknown_keys(tmp_path, capsys):
+@pytest.mark.parametrize(
+    ("toml", "message"),
+    [
+        ("eps = 0.5\nepsilon = 2\n", "unknown setting 'epsilon'; did you mean 'eps'?"),
+        ('budget = "24"\n', "budget = '24' must be int, got str"),
+        ("epochs = 5.5\n", "epochs = 5.5 must be int, got float"),
+        ('progress = "no"\n', "progress = 'no' must be bool, got str"),
+        ("epochs = true\n", "epochs = True must be int, got bool"),
+        ('eps = [0.5, "a"]\n', "eps = [0.5, 'a'] must be int or float or list"),
+        ("eps = = 1\n", "not valid TOML"),
+    ],
+)
+def test_toml_values_are_checked_before_any_work(tmp_path, capsys, toml, message):
     bad = tmp_path / "bad.toml"
-    bad.write_text("eps = 0.5\nepsilon = 2\n")
-    with pytest.raises(SystemExit):
-        main(["--config", str(bad), "--output-dir", str(tmp_path)])
-    assert "unknown settings ['epsilon']" in capsys.readouterr().err
+    bad.write_text(toml)
+    with pytest.raises(SystemExit) as stop:
+        main(["--config", str(bad), "--output-dir", str(tmp_path / "runs")])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and f"{bad}: " in err and message in err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_toml_takes_the_flag_spelling(tmp_path):
+    good = tmp_path / "good.toml"
+    good.write_text("k-max = 3\nstate_eps = 0.2\neps = [0.5, 0.5, 1, 0.4, 0.4, 0.2]\n")
+    from trainers.config import load_toml
+
+    assert load_toml(good) == {"k_max": 3, "state_eps": 0.2, "eps": [0.5, 0.5, 1, 0.4, 0.4, 0.2]}
 
 
 def test_summary_lines_and_evaluation(tiny_run, capsys):
@@ -185,3 +207,15 @@ def test_a_run_logged_to_a_file_has_lines_and_no_progress_bars(tmp_path: Path) -
     ]
     assert "certificate: " in quiet and "(expert " in quiet
     assert "\r" in bars and len(bars) > len(quiet)
+
+
+@pytest.mark.parametrize(
+    ("policy", "message"),
+    [("sac", "unknown policy 'sac'"), ("mypol:Missing", "policy 'mypol:Missing' cannot be loaded")],
+)
+def test_a_bad_policy_fails_before_any_expert_time(tmp_path, capsys, policy, message) -> None:
+    with pytest.raises(SystemExit) as stop:
+        main([*TINY_RUN, "--policy", policy, "--output-dir", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and message in err and "'imitation', 'ppo', 'td3'" in err
+    assert not tmp_path.exists() or list(tmp_path.iterdir()) == []  # no run directory left

@@ -21,15 +21,15 @@ import dataclasses
 import json
 import sys
 import time
-import tomllib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from cegil_gym.problems import check_problem
 from trainers.cegil import cegil
-from trainers.config import Config, configure, parse_eps
+from trainers.config import Config, configure, load_toml, parse_eps
 from trainers.dagger import dagger
+from trainers.policies import make_policy
 from trainers.report import report
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Run
 
@@ -78,14 +78,8 @@ def _default(f: dataclasses.Field) -> Any:
 
 
 def _settings(args: argparse.Namespace) -> dict[str, Any]:
-    """Settings from ``--config`` then from flags; unknown TOML keys are an error."""
-    settings: dict[str, Any] = {}
-    if args.config is not None:
-        settings = tomllib.loads(args.config.read_text())
-        known = {f.name for f in dataclasses.fields(Config)}
-        unknown = sorted(set(settings) - known)
-        if unknown:
-            raise ValueError(f"{args.config}: unknown settings {unknown}; known: {sorted(known)}")
+    """Settings from ``--config`` (checked against :class:`Config`) then from flags."""
+    settings = load_toml(args.config) if args.config is not None else {}
     flags = {k: v for k, v in vars(args).items() if k not in ("config", "resume")}
     return {**settings, **flags}
 
@@ -101,11 +95,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             config, problem = configure(settings)
             check_problem(problem)
+            make_policy(config.policy, *problem.spaces)  # a bad --policy fails here, not later
             name = f"{problem.id}__{config.algorithm}__{config.seed}__{int(time.time())}"
             directory = Path(config.output_dir) / name
             directory.mkdir(parents=True, exist_ok=False)
             run = Run(config, directory, problem)
-    except (ValueError, TypeError, OSError, tomllib.TOMLDecodeError) as e:
+    except (ValueError, TypeError, OSError) as e:
         parser.error(str(e))
     print(f"run directory: {run.dir}", flush=True)
     started = time.perf_counter()

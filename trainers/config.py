@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
+import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -125,6 +129,52 @@ class Config:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+_TYPES: dict[str, tuple[type, ...]] = {
+    "str": (str,),
+    "int": (int,),
+    "float": (int, float),
+    "Eps": (int, float, list),
+    "bool": (bool,),
+    "bool | None": (bool,),
+    "dict[str, Any]": (dict,),
+}
+
+
+def load_toml(path: Path) -> dict[str, Any]:
+    """Settings from a TOML file, each key and value checked against :class:`Config`.
+
+    Keys may be spelled as the flags are (``k-max`` for ``k_max``).
+
+    :raises ValueError: naming the file, the key, the value and what was expected.
+    """
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{path}: not valid TOML: {e}") from e
+    fields = {f.name: f for f in dataclasses.fields(Config)}
+    settings = {}
+    for key, value in raw.items():
+        name = key.replace("-", "_")
+        if name not in fields:
+            close = difflib.get_close_matches(name, fields, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else f"; known: {sorted(fields)}"
+            raise ValueError(f"{path}: unknown setting {key!r}{hint}")
+        expected = _TYPES[str(fields[name].type)]
+        # bool is an int to Python, not to a user: epochs = true is a mistake.
+        wrong = not isinstance(value, expected) or (
+            isinstance(value, bool) and bool not in expected
+        )
+        if isinstance(value, list):
+            wrong = wrong or not all(isinstance(v, int | float) for v in value)
+        if wrong:
+            kinds = " or ".join(t.__name__ for t in expected)
+            raise ValueError(
+                f"{path}: {key} = {value!r} must be {kinds}, got {type(value).__name__}"
+            )
+        settings[name] = value
+    return settings
 
 
 def configure(settings: Mapping[str, Any]) -> tuple[Config, Problem]:

@@ -426,9 +426,13 @@ def _resolve_class(import_path: str) -> type[BasePolicy]:
             f"unknown policy {import_path!r}: expected one of {sorted(POLICY_ALIASES)} "
             "or an import path 'package.module:ClassName'"
         )
-    obj: Any = importlib.import_module(module_name)
-    for part in qualname.split("."):
-        obj = getattr(obj, part)
+    choices = f"choose one of {sorted(POLICY_ALIASES)} or 'package.module:ClassName'"
+    try:
+        obj: Any = importlib.import_module(module_name)
+        for part in qualname.split("."):
+            obj = getattr(obj, part)
+    except (ImportError, AttributeError) as e:
+        raise ValueError(f"policy {import_path!r} cannot be loaded ({e}); {choices}") from e
     if not (isinstance(obj, type) and issubclass(obj, BasePolicy)):
         raise TypeError(f"{import_path!r} is not a stable_baselines3 BasePolicy subclass")
     return obj
