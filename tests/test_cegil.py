@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +18,7 @@ from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import Trajectory
 from trainers import load_policy
 from trainers.cegil import _departure_order, fix_and_merge, get_new_data
-from trainers.cegil_dagger import EXIT_CODES, main
+from trainers.cegil_dagger import EXIT_CODES, EXIT_INTERRUPTED, main
 from trainers.config import Config
 from trainers.dataset import Dataset
 from trainers.evaluate import main as evaluate_main
@@ -219,3 +221,57 @@ def test_a_bad_policy_fails_before_any_expert_time(tmp_path, capsys, policy, mes
     err = capsys.readouterr().err
     assert stop.value.code == 2 and message in err and "'imitation', 'ppo', 'td3'" in err
     assert not tmp_path.exists() or list(tmp_path.iterdir()) == []  # no run directory left
+
+
+def _trainer(flags: list[str]) -> subprocess.Popen:
+    command = [sys.executable, "-m", "trainers.cegil_dagger", *flags]
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_ctrl_c_exits_130_keeps_the_data_and_resume_completes(tmp_path: Path) -> None:
+    """SIGINT (Ctrl-C) in iteration 2, in the expert's solves or the training after them: exit
+    130, iteration 1 intact, no solve counted as failed, and --resume ends as an uninterrupted
+    run does. The solver used to swallow the signal and count a failed solve instead."""
+    flags = [*TINY_RUN, "--epochs", "300", "--patience", "300"]  # iteration 2 lasts seconds
+    whole = tmp_path / "whole"
+    assert main([*flags, "--output-dir", str(whole)]) == EXIT_CODES[NEW_DATA]
+    (expected,) = whole.iterdir()
+
+    process = _trainer([*flags, "--output-dir", str(tmp_path / "cut")])
+    for line in process.stdout:
+        if line.startswith("iter 1 "):
+            break
+    time.sleep(0.5)  # into iteration 2: falsification, then 4 expert traces, then training
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == EXIT_INTERRUPTED, err
+    assert "iteration 1 is the last finished one" in err and "--resume" in err
+    (cut,) = (tmp_path / "cut").iterdir()
+    rows = json.loads((cut / "report.json").read_text())["iterations"]
+    assert [r["iteration"] for r in rows] == [1] and rows[0]["expert_failures"] == 0
+
+    assert main(["--resume", str(cut), "--no-progress"]) == EXIT_CODES[NEW_DATA]
+    done = json.loads((cut / "report.json").read_text())["iterations"]
+    want = json.loads((expected / "report.json").read_text())["iterations"]
+    assert [r["status"] for r in done] == [r["status"] for r in want]
+    assert sum(r["expert_failures"] for r in done) == 0
+    np.testing.assert_array_equal(
+        Dataset.load(cut / "dataset.npz").obs, Dataset.load(expected / "dataset.npz").obs
+    )
+
+
+def test_ctrl_c_before_the_first_iteration_leaves_nothing_to_resume(tmp_path: Path) -> None:
+    process = _trainer([*TINY_RUN, "--output-dir", str(tmp_path)])
+    for line in process.stdout:
+        if line.startswith("run directory: "):
+            break
+    time.sleep(1.0)  # in the epsilon-net's expert traces
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == EXIT_INTERRUPTED, err
+    assert "nothing was saved" in err and list(tmp_path.iterdir()) == []
+    run = tmp_path / "FlyingRobot-v0__cegil__0__0"
+    run.mkdir()
+    with pytest.raises(SystemExit) as stop:
+        main(["--resume", str(run)])
+    assert stop.value.code == 2

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -109,14 +110,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         certificate = run.certificate
         if certificate is None and run.config.certificate and run.policy is not None:
             certificate = run.certify()
+        elapsed = time.perf_counter() - started
+        report(run.dir, n_jobs=run.config.n_jobs)
     except KeyboardInterrupt:
-        print(
-            f"\ninterrupted; the last finished iteration is saved: --resume {run.dir}",
-            file=sys.stderr,
-        )
-        return EXIT_INTERRUPTED
-    elapsed = time.perf_counter() - started
-    report(run.dir, n_jobs=run.config.n_jobs)
+        return _interrupted(run, resumed=args.resume is not None)
     print(
         f"{status} ({run.iteration} iterations, {elapsed:.0f} s; policy: "
         f"{run.dir / 'policy.pt'}; report: {run.dir / 'report.md'})",
@@ -125,6 +122,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     if certificate is not None:
         print(f"certificate: {certificate.summary()}", flush=True)
     return EXIT_CODES[status]
+
+
+def _interrupted(run: Run, resumed: bool) -> int:
+    """Say what Ctrl-C left: the last finished iteration, or nothing (then no directory)."""
+    if run.history:
+        print(
+            f"\ninterrupted; iteration {run.history[-1].iteration} is the last finished one, "
+            f"saved in {run.dir}: continue with --resume {run.dir}",
+            file=sys.stderr,
+        )
+    elif resumed:
+        print(f"\ninterrupted; {run.dir} is as it was", file=sys.stderr)
+    else:
+        shutil.rmtree(run.dir, ignore_errors=True)
+        print(
+            "\ninterrupted before the first iteration finished; nothing was saved and the run "
+            "directory is removed: start the run again",
+            file=sys.stderr,
+        )
+    return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -295,6 +295,11 @@ class Run:
     @classmethod
     def resume(cls, directory: Path, overrides: dict[str, Any]) -> Run:
         """Reload a run from its last checkpoint; ``overrides`` (e.g. k_max) replace settings."""
+        if not (directory / "checkpoint.json").exists():
+            raise ValueError(
+                f"{directory} holds no finished iteration to resume (no checkpoint.json); "
+                "start a new run instead"
+            )
         report = json.loads((directory / "report.json").read_text())
         run = cls(Config(**{**report["config"], **overrides}), directory)
         checkpoint = json.loads((directory / "checkpoint.json").read_text())

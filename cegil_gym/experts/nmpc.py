@@ -12,10 +12,13 @@ from __future__ import annotations
 
 import hashlib
 import os
+import signal
 import subprocess
 import tempfile
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -46,6 +49,35 @@ _NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_
 """The oracle's derived functions that IPOPT evaluates (what ``generate_dependencies`` emits)."""
 _JIT_CFLAGS = ("-O1", "-fPIC", "-shared")
 """-O1 compiles the ~3 MB of generated C in ~20 s and runs as fast as -O2 (which takes ~50 s)."""
+
+
+@contextmanager
+def _interrupts_kept() -> Iterator[None]:
+    """Ctrl-C during a solve ends the run, not only the solve.
+
+    CasADi catches the KeyboardInterrupt that Python's SIGINT handler raises inside IPOPT's
+    callbacks and returns a failed solve (its log says "KeyboardInterruptException"), which the
+    ladder then retried: the interrupt was lost and the run's data changed. Here the handler
+    also remembers the signal, and the end of the solve raises KeyboardInterrupt again. Only
+    the main thread can set handlers; an ignored SIGINT (a joblib worker's) stays ignored.
+    """
+    previous = signal.getsignal(signal.SIGINT)
+    if threading.current_thread() is not threading.main_thread() or not callable(previous):
+        yield
+        return
+    caught: list[int] = []
+
+    def remember(signum: int, frame: Any) -> None:
+        caught.append(signum)
+        previous(signum, frame)
+
+    signal.signal(signal.SIGINT, remember)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
 
 
 @dataclass(frozen=True)
@@ -458,7 +490,8 @@ class NMPC:
     ) -> dict[str, ca.DM]:
         """One IPOPT call from ``guess``; appends its :class:`Attempt` and counts iterations."""
         s = self._solvers
-        result = solver(p=obs, lbx=s.lbx, ubx=s.ubx, lbg=s.lbg, ubg=s.ubg, **guess)
+        with _interrupts_kept():
+            result = solver(p=obs, lbx=s.lbx, ubx=s.ubx, lbg=s.lbg, ubg=s.ubg, **guess)
         info = solver.stats()
         attempts.append(Attempt(name, info["return_status"], info["iter_count"]))
         self.stats.iterations += info["iter_count"]
