@@ -5,7 +5,9 @@ writes the "Reliability across seeds" section of BENCHMARKS.md. Each seed runs
 ``python -m trainers.cegil_dagger --seed S`` as a user runs it (a subprocess, defaults
 otherwise); its final policy is then judged on ``FRESH_SAMPLES`` uniform starts of X0 drawn
 with ``FRESH_SEED``, a set that neither the run's falsifier, its validation nor its
-certificate used, beside the run's own certificate from ``report.json``.
+certificate used, beside the run's own certificate from ``report.json``. With
+``--output-dir``, a seed whose run there went to the end is judged, not run again (its wall
+time is then the sum of its iterations').
 """
 
 from __future__ import annotations
@@ -33,12 +35,25 @@ FRESH_SEED = 20261215
 FRESH_SAMPLES = 10_000
 
 
+def finished_run(output: Path, seed: int) -> Path | None:
+    """A run of ``seed`` in ``output`` that went to the end (it has its certificate), if any:
+    an interrupted benchmark goes on from the seeds it has not finished."""
+    for run_dir in sorted(output.glob(f"*__cegil__{seed}__*")):
+        report = run_dir / "report.json"
+        if report.exists() and json.loads(report.read_text()).get("certificate"):
+            return run_dir
+    return None
+
+
 def judge_run(run_dir: Path, code: int, wall: float, samples: int) -> dict[str, Any]:
     """One row: the run's status and cost, its certificate, and the fresh starts' verdict."""
     report = json.loads((run_dir / "report.json").read_text())
     rows, config = report["iterations"], report["config"]
     torch.set_num_threads(config["torch_threads"])
-    problem = make_problem(config["problem"], **config["problem_kwargs"])
+    # Runs made before the problem API name the env and its dynamics instead.
+    problem_id = config.get("problem", config.get("env_id"))
+    kwargs = config.get("problem_kwargs", {"dynamics": config.get("dynamics", "differential")})
+    problem = make_problem(problem_id, **kwargs)
     fresh, _ = certify(load_policy(run_dir / "policy.pt"), problem, samples, seed=FRESH_SEED)
     return {
         "seed": config["seed"],
@@ -86,8 +101,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     with contextlib.ExitStack() as stack:
         output = args.output_dir or Path(stack.enter_context(tempfile.TemporaryDirectory()))
         for seed in args.seeds:
-            flags = [*(QUICK_TRAINER_FLAGS if args.quick else []), "--seed", str(seed)]
-            run_dir, code, wall = run_trainer(flags, output)
+            run_dir = finished_run(output, seed)
+            if run_dir is None:
+                flags = [*(QUICK_TRAINER_FLAGS if args.quick else []), "--seed", str(seed)]
+                run_dir, code, wall = run_trainer(flags, output)
+            else:  # its iterations' wall time: the subprocess's was not kept
+                report = json.loads((run_dir / "report.json").read_text())
+                code = EXIT_CODES[report["iterations"][-1]["status"]]
+                wall = sum(r["wall_time"] for r in report["iterations"])
             rows.append(judge_run(run_dir, code, wall, samples))
             print(table(rows[-1:]).splitlines()[-1], flush=True)
     body = table(rows)

@@ -94,6 +94,9 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     for seed in (0, 1):
         assert any(line.startswith(f"| {seed} | ") for line in out.splitlines())
     assert "64 fresh starts (min rho)" in out and "seeds ended" in out
+    bench_seeds.main(["--quick", "--seeds", "0", "1", "--output-dir", str(tmp_path)])
+    assert len(list(tmp_path.iterdir())) == 2  # finished runs are judged, not run again
+    assert capsys.readouterr().out.count("| 0 | ") == 2
     assert BENCHMARKS_MD.read_text() == before
 
 
