@@ -414,9 +414,17 @@ def report(
 
     last = run["iterations"][-1]
     trained = next(r for r in reversed(run["iterations"]) if r["train_rmse"] is not None)
+    box = float(np.prod(reference.front.high - reference.front.low))
+    ceiling = box / reference.front.false_volume
     numbers = {
         "status": f"{last['status']} (after {last['iteration']} iterations)",
+        "learner": f"{config.policy} ({config.algorithm}; eps {config.eps}, k_max {config.k_max}, "
+        f"falsification budget {config.budget}, validation {config.validation:,} starts)",
         "sigma(C, N), whole box": f"{sigma:.4f}",
+        "what sigma means": "vol False(N) / vol False(C), the volume of the parameter "
+        "valuations the learner N violates over the expert C's: 1 is the expert's, larger is "
+        f"worse; {ceiling:.3f} is the ceiling for this spec (every valuation false), so a new "
+        "network sitting there satisfies nothing yet",
         f"sigma on the slice {', '.join(held) or 'none'} = p_bar": f"{sigma_slice:.4f}",
         "vol False(C) / vol False(N)": f"{reference.front.false_volume:.2f} / "
         f"{front.false_volume:.2f}",
