@@ -83,3 +83,15 @@ def test_judging_starts_are_a_fixed_subset_of_the_epsilon_net() -> None:
 def test_report_rejects_an_unfinished_directory(tmp_path: Path) -> None:
     with pytest.raises(SystemExit):
         main([str(tmp_path)])
+
+
+def test_fronts_legend_stays_readable_after_many_iterations(run_dir: Path, tmp_path: Path) -> None:
+    from trainers.report import _labelled, plot_fronts
+
+    run = json.loads((run_dir / "report.json").read_text())
+    front = ParetoFront.from_dict(next(r["front"] for r in run["iterations"] if r.get("front")))
+    history = [(k, front, 1.0 + 0.01 * abs(k - 12)) for k in range(1, 31)]
+    assert _labelled(history) == {1, 12, 30}  # the first, the best (lowest sigma), the last
+    spec = make_problem("FlyingRobot-v0").spec
+    plot_fronts(tmp_path / "fronts.png", spec, front, front, 1.0, history)
+    assert (tmp_path / "fronts.png").read_bytes().startswith(PNG_SIGNATURE)

@@ -250,8 +250,18 @@ def plot_fronts(
     for (iteration, front, s), colour in zip(history, colours, strict=True):
         false = cut(front).is_false(grid)
         ax.contour(xs, ys, false, levels=[0.5], colors=[colour], linewidths=1.0, alpha=0.7)
-        label = f"N_{iteration}" + ("" if s is None else f" ($\\sigma$ = {s:.3f})")
-        handles.append(Line2D([], [], color=colour, lw=1.0, alpha=0.7, label=label))
+        if iteration in _labelled(history):
+            label = f"N_{iteration}" + ("" if s is None else f" ($\\sigma$ = {s:.3f})")
+            handles.append(Line2D([], [], color=colour, lw=1.0, alpha=0.7, label=label))
+    if len(history) > 1:  # the iteration of every other contour, read off its colour
+        from matplotlib import colormaps
+        from matplotlib.cm import ScalarMappable
+        from matplotlib.colors import ListedColormap, Normalize
+
+        ks = [k for k, _, _ in history]
+        drawn = ListedColormap(colormaps["viridis"](np.linspace(0.0, 0.85, 256)))  # _colours'
+        scale = ScalarMappable(Normalize(min(ks), max(ks)), drawn)
+        fig.colorbar(scale, ax=ax, label="iteration k", shrink=0.8)
     learner_false = cuts[1].is_false(grid)
     ax.contourf(xs, ys, learner_false, levels=[0.5, 1.5], colors="none", hatches=["//"])
     ax.contour(xs, ys, learner_false, levels=[0.5], colors=["k"], linewidths=2.0)
@@ -269,6 +279,16 @@ def plot_fronts(
     ax.legend(handles=handles, loc="upper right", fontsize="small")
     fig.savefig(path, dpi=120)
     return sigma_slice
+
+
+def _labelled(history: Sequence[tuple[int, ParetoFront, float | None]]) -> set[int]:
+    """The iterations the legend names: the first, the best (lowest sigma) and the last, so
+    that it stays readable after any number of iterations."""
+    if not history:
+        return set()
+    judged = [(s, k) for k, _, s in history if s is not None]
+    best = {min(judged)[1]} if judged else set()
+    return {history[0][0], history[-1][0], *best}
 
 
 def _colours(n: int) -> list[tuple[float, ...]]:
