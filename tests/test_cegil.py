@@ -107,8 +107,11 @@ def test_dagger_baseline_runs(tmp_path):
     )
     rows = json.loads((run_dir(tmp_path) / "report.json").read_text())["iterations"]
     assert code == EXIT_CODES[rows[-1]["status"]]
-    if len(rows) == 2:
-        assert rows[1]["expert_solves"] >= 3 * 1  # every visited state labelled
+    assert [r["iteration"] for r in rows] == [1, 2]  # the untrained learner is falsified
+    labelled = rows[1]["dataset_size"] - rows[0]["dataset_size"]
+    assert labelled > 0  # every visited observation of the 3 rollouts, no grid filter
+    # ...plus the solves of the mixture's expert half (beta = 0.5 at k = 2), counted too
+    assert rows[1]["expert_solves"] > labelled
 
 
 @pytest.mark.parametrize(
