@@ -7,13 +7,14 @@ Two paths produce the same :class:`Trajectory` objects:
   batches cheaply (the network);
 * ``batched=False``: one episode at a time through the single env, so that a stateful solver
   keeps its warm start along the trajectory (the expert); ``n_jobs > 1`` spreads the episodes
-  over worker processes with joblib.
+  over worker processes with joblib, ``executor`` over those of a Dask cluster
+  (:mod:`cegil_gym.executors`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import sys
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -22,11 +23,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
+from cegil_gym.executors import Executor, JoblibExecutor
 from cegil_gym.problems import Problem, check_points
 from cegil_gym.stl.mining import trace_signals
-
-WORKER_RETRIES = 2
-"""How often the chunks of a dead worker process are run again before the rollout fails."""
 
 
 class Policy(Protocol):
@@ -196,6 +195,7 @@ def rollout(
     params: Mapping[str, float] | None = None,
     batched: bool = True,
     n_jobs: int = 1,
+    executor: Executor | None = None,
     progress: bool = False,
     catch: tuple[type[Exception], ...] = (),
 ) -> list[Trajectory]:
@@ -211,7 +211,9 @@ def rollout(
     :param batched: one ``predict`` on the whole batch per step (vector env), else one
         episode at a time (single env, warm starts kept along each episode). An env
         registered without a ``vector_entry_point`` is always run one episode at a time.
-    :param n_jobs: worker processes for the unbatched path (joblib).
+    :param n_jobs: worker processes for the unbatched path (joblib), without ``executor``.
+    :param executor: where the unbatched path's chunks run instead, e.g. a Dask cluster
+        (:func:`cegil_gym.executors.connect`).
     :param progress: show a progress bar (unbatched path).
     :param catch: exceptions of ``predict`` that end an episode early instead of the whole
         rollout (unbatched path), e.g. the expert's ``ExpertFailure``; the trajectory keeps
@@ -233,10 +235,11 @@ def rollout(
         return []
     if batched and has_vector_env(problem):
         trajectories = _episodes_batched(policy, problem, states, prevs, steps)
-    elif n_jobs == 1:
+    elif executor is None and n_jobs == 1:
         trajectories = _episodes_single(policy, problem, states, prevs, steps, progress, catch)
     else:
-        trajectories = _parallel(policy, problem, states, prevs, steps, n_jobs, progress, catch)
+        executor = executor or JoblibExecutor(n_jobs)
+        trajectories = _parallel(policy, problem, states, prevs, steps, executor, progress, catch)
     return with_robustness(trajectories, problem, params) if robustness else trajectories
 
 
@@ -246,49 +249,26 @@ def _parallel(
     states: np.ndarray,
     prevs: np.ndarray,
     steps: int,
-    n_jobs: int,
+    executor: Executor,
     progress: bool,
     catch: tuple[type[Exception], ...],
 ) -> list[Trajectory]:
-    """The unbatched path on joblib's worker processes, chunk by chunk, in order.
+    """The unbatched path on an executor's worker processes, chunk by chunk, in order.
 
-    A worker process that dies (killed, out of memory) breaks joblib's pool; the chunks not
-    yet returned are run again on a fresh pool, up to ``WORKER_RETRIES`` times. Each trace
-    depends only on its start and previous action, so a re-run chunk gives the same traces.
+    Each trace depends only on its start and previous action, so the chunks give the serial
+    path's traces whatever the chunking, the worker, or a re-run after a worker died.
     """
-    from joblib import Parallel, delayed
-    from joblib.externals.loky.process_executor import BrokenProcessPool
-
-    chunks = np.array_split(np.arange(len(states)), min(len(states), 4 * max(n_jobs, 1)))
-    bar = None
+    tasks = min(math.ceil(len(states) / executor.task_size), 4 * executor.workers)
+    chunks = np.array_split(np.arange(len(states)), tasks)
+    results = executor.map(
+        _episodes_single,
+        [(policy, problem, states[c], prevs[c], steps, False, catch) for c in chunks],
+    )
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=len(chunks), desc="nominal traces", unit="chunk")
-    done: list[list[Trajectory]] = []
-    for attempt in range(WORKER_RETRIES + 1):
-        jobs = (
-            delayed(_episodes_single)(policy, problem, states[c], prevs[c], steps, False, catch)
-            for c in chunks[len(done) :]
-        )
-        try:
-            for result in Parallel(n_jobs=n_jobs, return_as="generator")(jobs):
-                done.append(result)
-                if bar is not None:
-                    bar.update()
-            break
-        except BrokenProcessPool as e:
-            if attempt == WORKER_RETRIES:
-                raise
-            print(
-                f"a worker process died ({type(e).__name__}); running the "
-                f"{len(chunks) - len(done)} unfinished chunks again",
-                file=sys.stderr,
-                flush=True,
-            )
-    if bar is not None:
-        bar.close()
-    return [t for chunk in done for t in chunk]
+        results = tqdm(results, total=len(chunks), desc="nominal traces", unit="chunk")
+    return [t for chunk in results for t in chunk]
 
 
 def with_robustness(

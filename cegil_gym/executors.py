@@ -1,0 +1,205 @@
+"""Where the expert's closed loops run: joblib's worker processes here, or a Dask cluster.
+
+An :class:`Executor` runs a function over tasks on worker processes and yields the results in
+task order; :func:`cegil_gym.rollout.rollout` hands it chunks of starts (``executor=``), DAgger's
+labelling hands it traces. Both kinds run again the tasks of a worker process that dies, and
+since each expert trace depends only on its start and previous action (its first solve is
+cold), a re-run task, or a task run on another machine, gives the same traces bit for bit::
+
+    with connect("tcp://host:8786") as executor:  # or "local:4": 4 processes on this machine
+        traces = rollout(expert, problem, starts, batched=False, executor=executor)
+
+A task carries the pickled expert; an NMPC expert pickles as its configuration and a process
+builds its solvers once (:meth:`cegil_gym.experts.nmpc.NMPC.__setstate__`), so a worker builds
+each expert once, not once per task, and no warm start travels with it.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+import threading
+import uuid
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol, TypeVar
+
+if TYPE_CHECKING:
+    from distributed import Client
+
+T = TypeVar("T")
+WORKER_RETRIES = 2
+"""How often the tasks of a dead joblib worker process are run again before the map fails
+(Dask's own limit is the scheduler's ``distributed.scheduler.allowed-failures``, 3)."""
+CONNECT_TIMEOUT = 5.0
+"""Seconds to wait for a Dask scheduler at start-up before giving up."""
+LOCAL_WORKERS = 2
+"""Worker processes of ``--scheduler local``."""
+_LOCAL = re.compile(r"local(?::(.*))?")
+
+
+class Executor(Protocol):
+    """Worker processes that run tasks and give back their results in order."""
+
+    @property
+    def workers(self) -> int:
+        """How many tasks run at once."""
+
+    @property
+    def task_size(self) -> int:
+        """Fewest traces a task should hold, so that scheduling stays a small share of it."""
+
+    def map(self, fn: Callable[..., T], tasks: Sequence[tuple[Any, ...]]) -> Iterator[T]:
+        """``fn(*task)`` of each task on the workers, yielded in task order."""
+
+
+@dataclass(frozen=True)
+class JoblibExecutor:
+    """``n_jobs`` loky worker processes on this machine (joblib)."""
+
+    n_jobs: int
+    task_size: ClassVar[int] = 1
+
+    @property
+    def workers(self) -> int:
+        return max(self.n_jobs, 1)  # joblib's -1 (every core) counts as one, as it always did
+
+    def map(self, fn: Callable[..., T], tasks: Sequence[tuple[Any, ...]]) -> Iterator[T]:
+        """A worker process that dies (killed, out of memory) breaks joblib's pool; the tasks
+        not yet returned run again on a fresh pool, up to ``WORKER_RETRIES`` times."""
+        from joblib import Parallel, delayed
+        from joblib.externals.loky.process_executor import BrokenProcessPool
+
+        done = 0
+        for attempt in range(WORKER_RETRIES + 1):
+            jobs = (delayed(fn)(*task) for task in tasks[done:])
+            try:
+                for result in Parallel(n_jobs=self.n_jobs, return_as="generator")(jobs):
+                    done += 1
+                    yield result
+                return
+            except BrokenProcessPool as e:
+                if attempt == WORKER_RETRIES:
+                    raise
+                print(
+                    f"a worker process died ({type(e).__name__}); running the "
+                    f"{len(tasks) - done} unfinished tasks again",
+                    file=sys.stderr,
+                    flush=True,
+                )
+
+
+class DaskExecutor:
+    """The worker processes of a Dask cluster, through a connected ``distributed.Client``.
+
+    When a worker dies, the scheduler gives its tasks to the others (up to its
+    ``allowed-failures``); a KeyboardInterrupt while waiting cancels the tasks not yet done.
+    """
+
+    task_size: ClassVar[int] = 2
+    """Measured (``benchmarks/bench_dask.py``): a task costs ~6 ms of scheduling and transfer
+    on a LocalCluster, a trace ~150-250 ms; two traces a task keep that under 2%, and 4 tasks
+    per worker still balance the load."""
+
+    def __init__(self, client: Client) -> None:
+        self.client = client
+
+    @property
+    def workers(self) -> int:
+        return max(1, len(self.client.nthreads()))
+
+    def map(self, fn: Callable[..., T], tasks: Sequence[tuple[Any, ...]]) -> Iterator[T]:
+        futures = [
+            self.client.submit(_one_at_a_time, fn, *task, key=f"{fn.__name__}-{uuid.uuid4().hex}")
+            for task in tasks
+        ]
+        try:
+            for future in futures:
+                yield future.result()
+        finally:
+            self.client.cancel(futures)
+
+
+_SOLVER_LOCK = threading.Lock()
+
+
+def _one_at_a_time(fn: Callable[..., T], *args: Any) -> T:
+    """``fn(*args)``, one call at a time in a worker process: unpickled experts share their
+    solvers (IPOPT with MUMPS is not thread-safe), and a Dask worker may run several threads."""
+    with _SOLVER_LOCK:
+        return fn(*args)
+
+
+def local_workers(scheduler: str) -> int | None:
+    """N of ``local`` (the default, :data:`LOCAL_WORKERS`) or ``local:N``; None for an address.
+
+    :raises ValueError: ``local:N`` with N not a whole number >= 1.
+    """
+    match = _LOCAL.fullmatch(scheduler)
+    if match is None:
+        return None
+    count = match.group(1)
+    if count is None:
+        return LOCAL_WORKERS
+    if not (re.fullmatch("[0-9]+", count) and int(count) >= 1):
+        raise ValueError(f"scheduler 'local:N' needs N >= 1 worker processes, got {scheduler!r}")
+    return int(count)
+
+
+@contextmanager
+def connect(scheduler: str | None, timeout: float = CONNECT_TIMEOUT) -> Iterator[Executor | None]:
+    """A :class:`DaskExecutor` on the cluster at ``scheduler``, closed on exit; None for None.
+
+    :param scheduler: an address (``tcp://host:8786``), or ``local`` / ``local:N`` for a
+        LocalCluster of N single-threaded worker processes on this machine, started here and
+        closed on exit.
+    :param timeout: seconds to wait for the scheduler.
+    :raises ImportError: Dask is not installed (naming the extra that installs it).
+    :raises ConnectionError: no scheduler answers at ``scheduler`` within ``timeout``.
+    """
+    if scheduler is None:
+        yield None
+        return
+    workers = local_workers(scheduler)
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as e:
+        raise ImportError(
+            f"--scheduler {scheduler} needs Dask: pip install 'cegil-gym[dask]' ({e})"
+        ) from e
+    with ExitStack() as stack:
+        if workers is None:
+            address: Any = scheduler
+        else:
+            # Any free port for the dashboard: two runs on one machine must not collide.
+            address = stack.enter_context(
+                LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=":0")
+            )
+        try:
+            client = stack.enter_context(Client(address, timeout=timeout))
+        except OSError as e:  # distributed's "Timed out trying to connect" (TimeoutError too)
+            raise ConnectionError(
+                f"no Dask scheduler answers at {scheduler} (waited {timeout:g} s): {e}"
+            ) from e
+        _describe(client, scheduler)
+        yield DaskExecutor(client)
+
+
+def _describe(client: Client, scheduler: str) -> None:
+    """One line on the cluster; a warning when it has no workers yet, or threaded ones."""
+    nthreads = client.nthreads()
+    print(f"the expert runs on the Dask cluster at {client.scheduler.address}: "
+          f"{len(nthreads)} worker processes", flush=True)  # fmt: skip
+    if not nthreads:
+        print(f"the Dask scheduler at {scheduler} has no workers yet; tasks wait for one",
+              file=sys.stderr, flush=True)  # fmt: skip
+    threaded = sorted(w for w, n in nthreads.items() if n > 1)
+    if threaded:
+        print(
+            f"Dask workers {', '.join(threaded)} run several threads but solve one task at a "
+            "time (the expert's solvers are not thread-safe): start them with "
+            "`dask worker ADDRESS --nworkers N --nthreads 1`",
+            file=sys.stderr,
+            flush=True,
+        )
