@@ -9,6 +9,10 @@ Each iteration is checkpointed atomically in the run directory and a run resumes
 violation probability from fresh held-out uniform starts (:mod:`trainers.certificate`), in
 ``report.json`` and the last line.
 
+With ``--scheduler tcp://host:8786`` (or ``local[:N]``) the expert's simulations run on a Dask
+cluster (:mod:`cegil_gym.executors`), with the same results; a scheduler that does not answer
+is an error (exit 2) before any work.
+
 Exit codes: 0 "No counter-example found.", 3 "Counter-examples do not add new data.",
 4 k_max reached with "New data available for training.", 2 bad arguments, 130 interrupted
 (resume with ``--resume``).
@@ -23,9 +27,11 @@ import sys
 import time
 import tomllib
 from collections.abc import Sequence
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
+from cegil_gym.executors import connect
 from cegil_gym.problems import check_problem
 from trainers.cegil import cegil
 from trainers.config import Config, configure, parse_eps
@@ -94,19 +100,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the trainer; returns the exit code (see the module docstring)."""
     parser = _parser()
     args = parser.parse_args(argv)
-    try:
-        settings = _settings(args)
-        if args.resume is not None:
-            run = Run.resume(args.resume, settings)
-        else:
-            config, problem = configure(settings)
-            check_problem(problem)
-            name = f"{problem.id}__{config.algorithm}__{config.seed}__{int(time.time())}"
-            directory = Path(config.output_dir) / name
-            directory.mkdir(parents=True, exist_ok=False)
-            run = Run(config, directory, problem)
-    except (ValueError, TypeError, OSError, tomllib.TOMLDecodeError) as e:
-        parser.error(str(e))
+    with ExitStack() as cluster:  # a --scheduler's client (and LocalCluster) closes on the way out
+        try:
+            settings = _settings(args)
+            if args.resume is not None:
+                run = Run.resume(args.resume, settings)
+                run.executor = cluster.enter_context(connect(run.config.scheduler))
+            else:
+                config, problem = configure(settings)
+                check_problem(problem)
+                executor = cluster.enter_context(connect(config.scheduler))  # before the run dir
+                name = f"{problem.id}__{config.algorithm}__{config.seed}__{int(time.time())}"
+                directory = Path(config.output_dir) / name
+                directory.mkdir(parents=True, exist_ok=False)
+                run = Run(config, directory, problem)
+                run.executor = executor
+        except (ValueError, TypeError, OSError, ImportError, tomllib.TOMLDecodeError) as e:
+            parser.error(str(e))
+        return _train(run)
+
+
+def _train(run: Run) -> int:
+    """The loop, the certificate and the report of ``run``; the exit code."""
     print(f"run directory: {run.dir}", flush=True)
     started = time.perf_counter()
     try:
@@ -121,7 +136,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         return EXIT_INTERRUPTED
     elapsed = time.perf_counter() - started
-    report(run.dir, n_jobs=run.config.n_jobs)
+    report(run.dir, n_jobs=run.config.n_jobs, executor=run.executor)
     print(
         f"{status} ({run.iteration} iterations, {elapsed:.0f} s; policy: "
         f"{run.dir / 'policy.pt'}; report: {run.dir / 'report.md'})",

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 import cegil_gym  # noqa: F401  (registers the problems)
+from cegil_gym.executors import local_workers
 from cegil_gym.problems import Problem, list_problems, make_problem
 from trainers.falsify import METHODS
 
@@ -88,6 +89,14 @@ class Config:
         default=0.5, metadata={"help": "dagger: expert share of the mixture, decays as beta^k"}
     )
     n_jobs: int = field(default=2, metadata={"help": "worker processes for the expert"})
+    scheduler: str | None = field(
+        default=None,
+        metadata={
+            "help": "run the expert's simulations on the Dask cluster at this address "
+            "(tcp://host:8786), or 'local[:N]': N worker processes started for the run "
+            "(default 2); 'none': joblib's n_jobs, e.g. to resume a run without its cluster"
+        },
+    )
     torch_threads: int = field(default=1, metadata={"help": "torch threads for training"})
     seed: int = field(default=0, metadata={"help": "seed of everything random"})
     output_dir: str = field(default="runs", metadata={"help": "where run directories go"})
@@ -102,6 +111,10 @@ class Config:
                 f"unknown problem {self.problem!r}; registered: {', '.join(list_problems())}, "
                 "or give package.module:factory"
             )
+        if self.scheduler == "none":  # TOML has no null; --resume may leave a saved cluster
+            self.scheduler = None
+        if self.scheduler is not None:
+            local_workers(self.scheduler)  # a bad local:N fails here, with the other settings
         if self.algorithm not in ("cegil", "dagger"):
             raise ValueError(f"algorithm must be 'cegil' or 'dagger', got {self.algorithm!r}")
         if self.method not in METHODS:

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 from stable_baselines3.common.base_class import BasePolicy
 
+from cegil_gym.executors import JoblibExecutor
 from cegil_gym.rollout import Policy, Trajectory, rollout
 from trainers.dataset import Dataset
 from trainers.grid import get_init_samples
@@ -29,12 +30,9 @@ class _Mixture:
 
 def label_with_expert(run: Run, traces: Sequence[Trajectory]) -> Dataset:
     """DAgger's labelling: the expert's action at every observation the traces visited."""
-    from joblib import Parallel, delayed
-
     obs = [t.observations for t in traces]
-    labels = Parallel(n_jobs=run.config.n_jobs)(
-        delayed(_expert_actions)(run.expert, o) for o in obs
-    )
+    executor = run.executor or JoblibExecutor(run.config.n_jobs)
+    labels = list(executor.map(_expert_actions, [(run.expert, o) for o in obs]))
     run._expert_solves += sum(len(o) for o in obs)
     relabelled = [
         Trajectory(t.times, t.states, t.observations, a, t.terminated)

@@ -29,6 +29,7 @@ import argparse
 import dataclasses
 import json
 from collections.abc import Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -36,6 +37,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from cegil_gym.executors import Executor, connect
 from cegil_gym.problems import Box, Problem, make_problem
 from cegil_gym.rollout import Policy, rollout
 from cegil_gym.specs import PSTLSpec
@@ -96,17 +98,29 @@ def judging_starts(x0: Box, eps: float, max_starts: int, seed: int = 0) -> np.nd
 
 
 def closed_loop_states(
-    policy: Policy, problem: Problem, starts: np.ndarray, batched: bool = True, n_jobs: int = 1
+    policy: Policy,
+    problem: Problem,
+    starts: np.ndarray,
+    batched: bool = True,
+    n_jobs: int = 1,
+    executor: Executor | None = None,
 ) -> list[np.ndarray]:
     """States (T_i, n) of ``policy``'s closed loop from each start (batched: the network)."""
     trajectories = rollout(
-        policy, problem, starts, batched=batched, n_jobs=n_jobs, catch=problem.expert_failures
-    )
+        policy, problem, starts, batched=batched, n_jobs=n_jobs, executor=executor,
+        catch=problem.expert_failures,
+    )  # fmt: skip
     return [t.states for t in trajectories]
 
 
 def expert_reference(
-    directory: Path, problem: Problem, config: Config, *, max_starts: int = 32, n_jobs: int = 2
+    directory: Path,
+    problem: Problem,
+    config: Config,
+    *,
+    max_starts: int = 32,
+    n_jobs: int = 2,
+    executor: Executor | None = None,
 ) -> ExpertReference:
     """The expert's traces from the run's judging starts (cached in the run) and their front.
 
@@ -116,6 +130,7 @@ def expert_reference(
     :param config: the run's settings (eps).
     :param max_starts: most judging starts.
     :param n_jobs: worker processes for the expert.
+    :param executor: where the expert runs instead (a Dask cluster, ``--scheduler``).
     """
     starts = judging_starts(problem.x0, config.eps, max_starts)
     path = Path(directory) / EXPERT_TRACES
@@ -123,7 +138,9 @@ def expert_reference(
     traces = _load_traces(path, starts, plant)
     if traces is None:
         expert = problem.make_expert()
-        traces = closed_loop_states(expert, problem, starts, batched=False, n_jobs=n_jobs)
+        traces = closed_loop_states(
+            expert, problem, starts, batched=False, n_jobs=n_jobs, executor=executor
+        )
         _save_traces(path, starts, plant, traces)
     return ExpertReference(starts, traces, mine_front(problem.spec, traces, problem.dt))
 
@@ -350,6 +367,7 @@ def report(
     max_starts: int = 32,
     samples: int = 10_000,
     n_jobs: int = 2,
+    executor: Executor | None = None,
 ) -> dict[str, str]:
     """Judge the run in ``directory``, write its pictures and ``report.md``; the key numbers.
 
@@ -357,12 +375,15 @@ def report(
     :param max_starts: most judging starts (expert traces, cached).
     :param samples: held-out uniform starts of the certificate, when the run has none.
     :param n_jobs: worker processes for the expert.
+    :param executor: where the expert runs instead (a Dask cluster, ``--scheduler``).
     """
     run = json.loads((directory / "report.json").read_text())
     config = Config(**run["config"])
     problem = make_problem(config.problem, **config.problem_kwargs)
     policy = load_policy(directory / "policy.pt")
-    reference = expert_reference(directory, problem, config, max_starts=max_starts, n_jobs=n_jobs)
+    reference = expert_reference(
+        directory, problem, config, max_starts=max_starts, n_jobs=n_jobs, executor=executor
+    )
     check_monotone(problem.spec, reference.traces, problem.dt)
     learner_traces = closed_loop_states(policy, problem, reference.starts)
     front = mine_front(problem.spec, learner_traces, problem.dt)
@@ -439,6 +460,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--samples", type=int, default=10_000, help="certificate starts, if the run has none"
     )
     parser.add_argument("--n-jobs", type=int, default=2, help="worker processes, expert")
+    parser.add_argument(
+        "--scheduler",
+        help="run the expert on the Dask cluster at this address, or 'local[:N]' (see "
+        "python -m trainers.cegil_dagger --help)",
+    )
     args = parser.parse_args(argv)
     if not (args.run_dir / "report.json").exists() or not (args.run_dir / "policy.pt").exists():
         parser.error(f"{args.run_dir} is not a finished run directory (report.json, policy.pt)")
@@ -446,12 +472,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(
         json.loads((args.run_dir / "report.json").read_text())["config"]["torch_threads"]
     )
-    numbers = report(
-        args.run_dir,
-        max_starts=args.max_starts,
-        samples=args.samples,
-        n_jobs=args.n_jobs,
-    )
+    with ExitStack() as stack:
+        try:
+            executor = stack.enter_context(connect(args.scheduler))
+        except (ImportError, OSError, ValueError) as e:
+            parser.error(str(e))
+        numbers = report(
+            args.run_dir,
+            max_starts=args.max_starts,
+            samples=args.samples,
+            n_jobs=args.n_jobs,
+            executor=executor,
+        )
     for key, value in numbers.items():
         print(f"{key}: {value}")
     print(f"wrote {args.run_dir / 'report.md'}")

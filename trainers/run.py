@@ -25,6 +25,7 @@ import torch
 from stable_baselines3.common.base_class import BasePolicy
 from stable_baselines3.common.logger import Logger, configure
 
+from cegil_gym.executors import Executor
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.rollout import Trajectory, rollout
 from cegil_gym.stl.mining import similarity_from_fronts
@@ -113,6 +114,9 @@ class Run:
         self.grid = StateGrid(self.problem.state_box, config.state_eps)
         self.observation_space, self.action_space = self.problem.spaces
         self.expert = self.problem.make_expert()
+        # Where the expert's simulations run: the cluster of config.scheduler, which the
+        # command line connects to (cegil_gym.executors.connect); None: joblib with n_jobs.
+        self.executor: Executor | None = None
         self.dataset = Dataset.empty(self.observation_space.shape[0], self.action_space.shape[0])
         self.policy: BasePolicy | None = None
         self.iteration = 0
@@ -148,6 +152,7 @@ class Run:
             previous_actions=previous_actions,
             batched=False,
             n_jobs=self.config.n_jobs,
+            executor=self.executor,
             progress=self.progress,
             catch=self.problem.expert_failures,
         )
@@ -317,8 +322,9 @@ class Run:
         """
         if self._reference is None:
             self._reference = expert_reference(
-                self.dir, self.problem, self.config, n_jobs=self.config.n_jobs
-            )
+                self.dir, self.problem, self.config, n_jobs=self.config.n_jobs,
+                executor=self.executor,
+            )  # fmt: skip
         front = learner_front(self.policy, self._reference.starts, self.problem)
         return similarity_from_fronts(self._reference.front, front), front.to_dict()
 
