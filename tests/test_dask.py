@@ -1,0 +1,211 @@
+"""The expert on a Dask cluster: the serial run's dataset bit for bit, a killed worker loses
+nothing, and start-up errors (no scheduler, no Dask) and Ctrl-C behave."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import shutil
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cegil_gym.case_studies import flying_robot
+from cegil_gym.executors import DaskExecutor, connect, local_workers
+from cegil_gym.experts import FlyingRobotMPC
+from cegil_gym.problems import Problem
+from cegil_gym.rollout import rollout
+from tests.conftest import TINY_RUN
+from trainers.cegil import get_new_data
+from trainers.cegil_dagger import EXIT_INTERRUPTED
+from trainers.cegil_dagger import main as trainer_main
+from trainers.config import Config
+from trainers.dagger import label_with_expert
+from trainers.dataset import Dataset
+from trainers.report import EXPERT_TRACES
+from trainers.report import main as report_main
+from trainers.run import Run
+
+pytest.importorskip("distributed")
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _workers_import_this_checkout() -> Iterator[None]:
+    """Worker processes inherit the environment: make them import this checkout's code."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("PYTHONPATH", os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+        yield
+
+
+@pytest.fixture(scope="module")
+def cluster(_workers_import_this_checkout: None) -> Iterator[DaskExecutor]:
+    """A LocalCluster of two worker processes for the module."""
+    with connect("local:2") as executor:
+        yield executor
+
+
+def _same_dataset(got: Dataset, want: Dataset) -> None:
+    for name in ("obs", "actions", "traj_id", "time"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+
+
+def test_scheduler_settings() -> None:
+    assert (local_workers("local"), local_workers("local:3")) == (2, 3)
+    assert local_workers("tcp://10.0.0.1:8786") is None
+    assert local_workers("localhost:8786") is None  # an address, not local:N
+    for bad in ("local:0", "local:two", "local:"):
+        with pytest.raises(ValueError, match="needs N >= 1 worker processes"):
+            Config(scheduler=bad)
+    assert Config(scheduler="none").scheduler is None  # --resume without the saved cluster
+
+
+def test_a_cluster_run_gives_the_serial_dataset(tiny_run, tmp_path: Path) -> None:
+    """The tiny run (--n-jobs 1) again with --scheduler local:2: the same dataset, bit for bit."""
+    serial, code = tiny_run
+    assert (
+        trainer_main([*TINY_RUN, "--scheduler", "local:2", "--output-dir", str(tmp_path)]) == code
+    )
+    (on_cluster,) = tmp_path.iterdir()
+    _same_dataset(Dataset.load(on_cluster / "dataset.npz"), Dataset.load(serial / "dataset.npz"))
+    # the expert's reference traces of sigma, simulated on the cluster too
+    with np.load(on_cluster / EXPERT_TRACES) as got, np.load(serial / EXPERT_TRACES) as want:
+        np.testing.assert_array_equal(got["states"], want["states"])
+
+
+def _solvers_of(expert: FlyingRobotMPC) -> tuple[int, int]:
+    return os.getpid(), id(expert._solvers)
+
+
+def test_each_worker_builds_the_expert_once(cluster: DaskExecutor) -> None:
+    tasks = [(FlyingRobotMPC(),)] * 8
+    seen = list(cluster.map(_solvers_of, tasks)) + list(cluster.map(_solvers_of, tasks))
+    solvers: dict[int, set[int]] = {}
+    for pid, solver in seen:
+        solvers.setdefault(pid, set()).add(solver)
+    assert os.getpid() not in solvers  # every task ran in a worker process
+    assert all(len(ids) == 1 for ids in solvers.values()), solvers  # one build per process
+
+
+def test_dagger_labels_on_the_cluster(cluster: DaskExecutor, tmp_path: Path) -> None:
+    run = Run(Config(n_jobs=1, progress=False, output_dir=str(tmp_path)), tmp_path)
+    starts = np.random.default_rng(0).uniform(run.problem.x0.low, run.problem.x0.high, (3, 6))
+    traces = rollout(run.expert, run.problem, starts, batched=False, steps=6)
+    serial = label_with_expert(run, traces)
+    run.executor = cluster
+    _same_dataset(label_with_expert(run, traces), serial)
+
+
+def test_report_runs_the_expert_at_a_scheduler_address(
+    tiny_run, cluster: DaskExecutor, tmp_path: Path
+) -> None:
+    """``python -m trainers.report RUN --scheduler tcp://...`` re-simulates the expert's
+    reference traces (their cache removed) on a running cluster: the same traces."""
+    run_dir = Path(shutil.copytree(tiny_run[0], tmp_path / "run"))
+    (run_dir / EXPERT_TRACES).unlink()
+    address = cluster.client.scheduler.address
+    assert report_main([str(run_dir), "--scheduler", address, "--max-starts", "32"]) == 0
+    with np.load(run_dir / EXPERT_TRACES) as got, np.load(tiny_run[0] / EXPERT_TRACES) as want:
+        np.testing.assert_array_equal(got["states"], want["states"])
+
+
+class _DiesOnce:
+    """The NMPC, except that its first solve in a worker process kills that process (kill -9),
+    once per ``marker``: the first worker to create the marker file dies."""
+
+    def __init__(self, marker: Path) -> None:
+        self.expert, self.marker, self.parent = FlyingRobotMPC(), marker, os.getpid()
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        if os.getpid() != self.parent:
+            try:
+                os.close(os.open(self.marker, os.O_CREAT | os.O_EXCL))
+                os.kill(os.getpid(), signal.SIGKILL)
+            except FileExistsError:
+                pass
+        return self.expert.predict(obs, state, episode_start, deterministic)
+
+
+def _first_iteration(run: Run) -> Dataset:
+    run.iteration = 1
+    data, _ = get_new_data(run)  # simNominal from the epsilon-net, gridFilter
+    return data
+
+
+def test_a_killed_worker_loses_nothing(cluster: DaskExecutor, tmp_path: Path) -> None:
+    eps = [1.0, 1.0, 1.2, 1.2, 1.6, 1.0]  # 3 x 2 x 1 x 1 = 6 starts over X0's free sides
+    config = Config(eps=eps, n_jobs=1, progress=False, output_dir=str(tmp_path))
+    serial = Run(config, tmp_path / "serial")
+    want = _first_iteration(serial)
+    run = Run(config, tmp_path / "cluster")
+    run.executor, run.expert = cluster, _DiesOnce(tmp_path / "killed")
+    got = _first_iteration(run)
+    assert (tmp_path / "killed").exists()  # a worker died mid-iteration
+    _same_dataset(got, want)
+    assert run._expert_solves == serial._expert_solves  # nothing lost, nothing counted twice
+
+
+def test_an_unreachable_scheduler_fails_at_start_up(tmp_path: Path, capsys) -> None:
+    with socket.socket() as s:  # a port that nothing listens on
+        s.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    with pytest.raises(SystemExit) as exit_:
+        trainer_main([*TINY_RUN, "--scheduler", address, "--output-dir", str(tmp_path)])
+    assert exit_.value.code == 2
+    assert f"no Dask scheduler answers at {address}" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # no run directory, no work
+
+
+def test_no_dask_names_the_extra(monkeypatch, tmp_path: Path, capsys) -> None:
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed fails
+    with pytest.raises(ImportError, match=r"pip install 'cegil-gym\[dask\]'"), connect("local"):
+        pass
+    with pytest.raises(SystemExit) as exit_:
+        trainer_main([*TINY_RUN, "--scheduler", "local", "--output-dir", str(tmp_path)])
+    assert exit_.value.code == 2 and "cegil-gym[dask]" in capsys.readouterr().err
+
+
+class _SlowInWorkers:
+    """The NMPC, 0.2 s slower per solve in a worker process, which writes its pid to
+    ``marker`` first: the trainer is then surely waiting on the cluster."""
+
+    def __init__(self, marker: str, **env_kwargs: object) -> None:
+        self.expert, self.marker, self.parent = FlyingRobotMPC(**env_kwargs), marker, os.getpid()
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        if os.getpid() != self.parent:
+            Path(self.marker).write_text(str(os.getpid()))
+            time.sleep(0.2)
+        return self.expert.predict(obs, state, episode_start, deterministic)
+
+
+def slow_robot(marker: str) -> Problem:
+    """``--problem tests.test_dask:slow_robot``: the flying robot with :class:`_SlowInWorkers`."""
+    return dataclasses.replace(flying_robot(), expert=functools.partial(_SlowInWorkers, marker))
+
+
+def test_ctrl_c_during_a_gather_stops_and_closes_the_cluster(tmp_path: Path, capsys) -> None:
+    marker = tmp_path / "worker.pid"
+
+    def interrupt_once_a_worker_solves() -> None:
+        while not marker.exists():
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    threading.Thread(target=interrupt_once_a_worker_solves, daemon=True).start()
+    problem = ["--problem", "tests.test_dask:slow_robot", "--problem-kwargs",
+               f'{{"marker": "{marker}"}}']  # fmt: skip
+    runs = tmp_path / "runs"
+    code = trainer_main([*TINY_RUN, *problem, "--scheduler", "local:2", "--output-dir", str(runs)])
+    assert code == EXIT_INTERRUPTED and "interrupted" in capsys.readouterr().err
+    worker = int(marker.read_text())
+    with pytest.raises(ProcessLookupError):  # the LocalCluster's worker processes are gone
+        os.kill(worker, 0)
