@@ -12,6 +12,10 @@ cold), a re-run task, or a task run on another machine, gives the same traces bi
 A task carries the pickled expert; an NMPC expert pickles as its configuration and a process
 builds its solvers once (:meth:`cegil_gym.experts.nmpc.NMPC.__setstate__`), so a worker builds
 each expert once, not once per task, and no warm start travels with it.
+
+Dask's nanny sets ``MALLOC_TRIM_THRESHOLD_=65536`` in its workers, which made the expert 15-25%
+slower; a LocalCluster started here unsets it, workers started by hand need a Dask config file
+with ``distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null``.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ CONNECT_TIMEOUT = 5.0
 """Seconds to wait for a Dask scheduler at start-up before giving up."""
 LOCAL_WORKERS = 2
 """Worker processes of ``--scheduler local``."""
+PRE_SPAWN_ENVIRON = "distributed.nanny.pre-spawn-environ"
 _LOCAL = re.compile(r"local(?::(.*))?")
 
 
@@ -98,9 +103,9 @@ class DaskExecutor:
     """
 
     task_size: ClassVar[int] = 2
-    """Measured (``benchmarks/bench_dask.py``): a task costs ~6 ms of scheduling and transfer
-    on a LocalCluster, a trace ~150-250 ms; two traces a task keep that under 2%, and 4 tasks
-    per worker still balance the load."""
+    """Measured (``benchmarks/bench_dask.py``): on a LocalCluster a no-op task carrying a
+    chunk's arguments costs ~11-17 ms one at a time and ~5-6 ms queued, a trace ~160-230 ms;
+    two traces a task keep that under 4%, and 4 tasks per worker still balance the load."""
 
     def __init__(self, client: Client) -> None:
         self.client = client
@@ -163,6 +168,7 @@ def connect(scheduler: str | None, timeout: float = CONNECT_TIMEOUT) -> Iterator
         return
     workers = local_workers(scheduler)
     try:
+        import dask
         from distributed import Client, LocalCluster
     except ImportError as e:
         raise ImportError(
@@ -172,10 +178,13 @@ def connect(scheduler: str | None, timeout: float = CONNECT_TIMEOUT) -> Iterator
         if workers is None:
             address: Any = scheduler
         else:
-            # Any free port for the dashboard: two runs on one machine must not collide.
-            address = stack.enter_context(
-                LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=":0")
-            )
+            # The nanny's MALLOC_TRIM_THRESHOLD_ made the solves 15-25% slower in CPU time than
+            # in joblib's workers (measured); None unsets it. The dashboard on any free port:
+            # two runs on one machine must not collide.
+            with dask.config.set({f"{PRE_SPAWN_ENVIRON}.MALLOC_TRIM_THRESHOLD_": None}):
+                address = stack.enter_context(
+                    LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=":0")
+                )
         try:
             client = stack.enter_context(Client(address, timeout=timeout))
         except OSError as e:  # distributed's "Timed out trying to connect" (TimeoutError too)

@@ -117,6 +117,12 @@ def test_report_runs_the_expert_at_a_scheduler_address(
         np.testing.assert_array_equal(got["states"], want["states"])
 
 
+def test_local_workers_keep_mallocs_default(cluster: DaskExecutor) -> None:
+    """The nanny's MALLOC_TRIM_THRESHOLD_ slowed the expert by 15-25%: unset."""
+    trim = cluster.client.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_")
+    assert set(trim.values()) == {None}
+
+
 class _DiesOnce:
     """The NMPC, except that its first solve in a worker process kills that process (kill -9),
     once per ``marker``: the first worker to create the marker file dies."""
