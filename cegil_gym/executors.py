@@ -40,7 +40,7 @@ CONNECT_TIMEOUT = 5.0
 """Seconds to wait for a Dask scheduler at start-up before giving up."""
 LOCAL_WORKERS = 2
 """Worker processes of ``--scheduler local``."""
-PRE_SPAWN_ENVIRON = "distributed.nanny.pre-spawn-environ"
+_PRE_SPAWN_ENVIRON = "distributed.nanny.pre-spawn-environ"
 _LOCAL = re.compile(r"local(?::(.*))?")
 
 
@@ -181,7 +181,7 @@ def connect(scheduler: str | None, timeout: float = CONNECT_TIMEOUT) -> Iterator
             # The nanny's MALLOC_TRIM_THRESHOLD_ made the solves 15-25% slower in CPU time than
             # in joblib's workers (measured); None unsets it. The dashboard on any free port:
             # two runs on one machine must not collide.
-            with dask.config.set({f"{PRE_SPAWN_ENVIRON}.MALLOC_TRIM_THRESHOLD_": None}):
+            with dask.config.set({f"{_PRE_SPAWN_ENVIRON}.MALLOC_TRIM_THRESHOLD_": None}):
                 address = stack.enter_context(
                     LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=":0")
                 )
