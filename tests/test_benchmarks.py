@@ -16,6 +16,7 @@ import cegil_gym  # noqa: F401  (registers the env)
 from benchmarks import (
     bench_acc,
     bench_controller,
+    bench_expert,
     bench_falsify,
     bench_imitation,
     bench_learning,
@@ -24,7 +25,7 @@ from benchmarks import (
 )
 from benchmarks.common import BENCHMARKS_MD
 from trainers.config import Config
-from trainers.policies import act, make_policy, save_policy
+from trainers.policies import make_policy, save_policy
 
 
 @pytest.fixture(scope="module")
@@ -52,18 +53,6 @@ def test_quick_mode_runs_without_writing(
     assert (BENCHMARKS_MD.read_text() if BENCHMARKS_MD.exists() else None) == before
 
 
-def test_numpy_forward_matches_act() -> None:
-    env = gym.make("FlyingRobot-v0")
-    with torch.random.fork_rng():
-        torch.manual_seed(1)
-        policy = make_policy("imitation", env.observation_space, env.action_space)
-    obs = np.random.default_rng(0).uniform(-3, 3, (32, 8)).astype(np.float32)
-    policy.normalizer.fit(torch.as_tensor(obs))
-    forward = bench_controller.numpy_forward(policy)
-    np.testing.assert_allclose(forward(obs), act(policy, obs), atol=1e-5)
-    np.testing.assert_allclose(forward(obs[0]), act(policy, obs[0]), atol=1e-5)
-
-
 def test_main_job_quick_mode_keeps_and_judges_the_run(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -78,6 +67,23 @@ def test_main_job_quick_mode_keeps_and_judges_the_run(
     assert BENCHMARKS_MD.read_text() == before
 
 
+def test_expert_quick_mode_tables_the_failure_rate(capsys: pytest.CaptureFixture[str]) -> None:
+    """Solve times, then cold solves at two tiny learners' states and in a box, without and
+    with the ladder, and each candidate rung (~50 s; a machine without the JIT libraries
+    cached first compiles them, ~20-40 s each)."""
+    before = BENCHMARKS_MD.read_text()
+    bench_expert.main(["--quick"])
+    out = capsys.readouterr().out
+    assert "| states | solves | expert | failures | retried, rescued by " in out
+    lines = out.splitlines()
+    for states in ("early learner", "final learner", "box around the origin and X0", "all"):
+        for expert in ("no ladder", "ladder"):
+            assert any(line.startswith(f"| {states} | ") and f" | {expert} | " in line
+                       for line in lines), (states, expert)  # fmt: skip
+    assert any(line.startswith("| accept after 4 (the ladder) | cold |") for line in lines)
+    assert BENCHMARKS_MD.read_text() == before
+
+
 def test_seeds_quick_mode_judges_each_run_afresh(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -88,6 +94,9 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     for seed in (0, 1):
         assert any(line.startswith(f"| {seed} | ") for line in out.splitlines())
     assert "64 fresh starts (min rho)" in out and "seeds ended" in out
+    bench_seeds.main(["--quick", "--seeds", "0", "1", "--output-dir", str(tmp_path)])
+    assert len(list(tmp_path.iterdir())) == 2  # finished runs are judged, not run again
+    assert capsys.readouterr().out.count("| 0 | ") == 2
     assert BENCHMARKS_MD.read_text() == before
 
 

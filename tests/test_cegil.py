@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +18,7 @@ from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import Trajectory
 from trainers import load_policy
 from trainers.cegil import _departure_order, fix_and_merge, get_new_data
-from trainers.cegil_dagger import EXIT_CODES, main
+from trainers.cegil_dagger import EXIT_CODES, EXIT_INTERRUPTED, main
 from trainers.config import Config
 from trainers.dataset import Dataset
 from trainers.evaluate import main as evaluate_main
@@ -124,12 +126,34 @@ def test_bad_arguments_exit_2_with_a_message(tmp_path, capsys, args, message):
     assert message in capsys.readouterr().err
 
 
-def test_toml_config_and_unknown_keys(tmp_path, capsys):
+@pytest.mark.parametrize(
+    ("toml", "message"),
+    [
+        ("eps = 0.5\nepsilon = 2\n", "unknown setting 'epsilon'; did you mean 'eps'?"),
+        ('budget = "24"\n', "budget = '24' must be int, got str"),
+        ("epochs = 5.5\n", "epochs = 5.5 must be int, got float"),
+        ('progress = "no"\n', "progress = 'no' must be bool, got str"),
+        ("epochs = true\n", "epochs = True must be int, got bool"),
+        ('eps = [0.5, "a"]\n', "eps = [0.5, 'a'] must be int or float or list"),
+        ("eps = = 1\n", "not valid TOML"),
+    ],
+)
+def test_toml_values_are_checked_before_any_work(tmp_path, capsys, toml, message):
     bad = tmp_path / "bad.toml"
-    bad.write_text("eps = 0.5\nepsilon = 2\n")
-    with pytest.raises(SystemExit):
-        main(["--config", str(bad), "--output-dir", str(tmp_path)])
-    assert "unknown settings ['epsilon']" in capsys.readouterr().err
+    bad.write_text(toml)
+    with pytest.raises(SystemExit) as stop:
+        main(["--config", str(bad), "--output-dir", str(tmp_path / "runs")])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and f"{bad}: " in err and message in err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_toml_takes_the_flag_spelling(tmp_path):
+    good = tmp_path / "good.toml"
+    good.write_text("k-max = 3\nstate_eps = 0.2\neps = [0.5, 0.5, 1, 0.4, 0.4, 0.2]\n")
+    from trainers.config import load_toml
+
+    assert load_toml(good) == {"k_max": 3, "state_eps": 0.2, "eps": [0.5, 0.5, 1, 0.4, 0.4, 0.2]}
 
 
 def test_summary_lines_and_evaluation(tiny_run, capsys):
@@ -185,3 +209,69 @@ def test_a_run_logged_to_a_file_has_lines_and_no_progress_bars(tmp_path: Path) -
     ]
     assert "certificate: " in quiet and "(expert " in quiet
     assert "\r" in bars and len(bars) > len(quiet)
+
+
+@pytest.mark.parametrize(
+    ("policy", "message"),
+    [("sac", "unknown policy 'sac'"), ("mypol:Missing", "policy 'mypol:Missing' cannot be loaded")],
+)
+def test_a_bad_policy_fails_before_any_expert_time(tmp_path, capsys, policy, message) -> None:
+    with pytest.raises(SystemExit) as stop:
+        main([*TINY_RUN, "--policy", policy, "--output-dir", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and message in err and "'imitation', 'ppo', 'td3'" in err
+    assert not tmp_path.exists() or list(tmp_path.iterdir()) == []  # no run directory left
+
+
+def _trainer(flags: list[str]) -> subprocess.Popen:
+    command = [sys.executable, "-m", "trainers.cegil_dagger", *flags]
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_ctrl_c_exits_130_keeps_the_data_and_resume_completes(tmp_path: Path) -> None:
+    """SIGINT (Ctrl-C) in iteration 2, in the expert's solves or the training after them: exit
+    130, iteration 1 intact, no solve counted as failed, and --resume ends as an uninterrupted
+    run does. The solver used to swallow the signal and count a failed solve instead."""
+    flags = [*TINY_RUN, "--epochs", "300", "--patience", "300"]  # iteration 2 lasts seconds
+    whole = tmp_path / "whole"
+    assert main([*flags, "--output-dir", str(whole)]) == EXIT_CODES[NEW_DATA]
+    (expected,) = whole.iterdir()
+
+    process = _trainer([*flags, "--output-dir", str(tmp_path / "cut")])
+    for line in process.stdout:
+        if line.startswith("iter 1 "):
+            break
+    time.sleep(0.5)  # into iteration 2: falsification, then 4 expert traces, then training
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == EXIT_INTERRUPTED, err
+    assert "iteration 1 is the last finished one" in err and "--resume" in err
+    (cut,) = (tmp_path / "cut").iterdir()
+    rows = json.loads((cut / "report.json").read_text())["iterations"]
+    assert [r["iteration"] for r in rows] == [1] and rows[0]["expert_failures"] == 0
+
+    assert main(["--resume", str(cut), "--no-progress"]) == EXIT_CODES[NEW_DATA]
+    done = json.loads((cut / "report.json").read_text())["iterations"]
+    want = json.loads((expected / "report.json").read_text())["iterations"]
+    assert [r["status"] for r in done] == [r["status"] for r in want]
+    assert sum(r["expert_failures"] for r in done) == 0
+    np.testing.assert_array_equal(
+        Dataset.load(cut / "dataset.npz").obs, Dataset.load(expected / "dataset.npz").obs
+    )
+
+
+def test_ctrl_c_before_the_first_iteration_leaves_nothing_to_resume(tmp_path: Path) -> None:
+    process = _trainer([*TINY_RUN, "--output-dir", str(tmp_path)])
+    for line in process.stdout:
+        if line.startswith("run directory: "):
+            break
+    time.sleep(1.0)  # in the epsilon-net's expert traces
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == EXIT_INTERRUPTED, err
+    assert "nothing was saved" in err and list(tmp_path.iterdir()) == []
+    run = tmp_path / "FlyingRobot-v0__cegil__0__0"
+    run.mkdir()
+    with pytest.raises(SystemExit) as stop:
+        main(["--resume", str(run)])
+    assert stop.value.code == 2

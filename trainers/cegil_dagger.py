@@ -23,9 +23,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shutil
 import sys
 import time
-import tomllib
 from collections.abc import Sequence
 from contextlib import ExitStack
 from pathlib import Path
@@ -34,8 +34,9 @@ from typing import Any
 from cegil_gym.executors import connect
 from cegil_gym.problems import check_problem
 from trainers.cegil import cegil
-from trainers.config import Config, configure, parse_eps
+from trainers.config import Config, configure, load_toml, parse_eps
 from trainers.dagger import dagger
+from trainers.policies import make_policy
 from trainers.report import report
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Run
 
@@ -84,14 +85,8 @@ def _default(f: dataclasses.Field) -> Any:
 
 
 def _settings(args: argparse.Namespace) -> dict[str, Any]:
-    """Settings from ``--config`` then from flags; unknown TOML keys are an error."""
-    settings: dict[str, Any] = {}
-    if args.config is not None:
-        settings = tomllib.loads(args.config.read_text())
-        known = {f.name for f in dataclasses.fields(Config)}
-        unknown = sorted(set(settings) - known)
-        if unknown:
-            raise ValueError(f"{args.config}: unknown settings {unknown}; known: {sorted(known)}")
+    """Settings from ``--config`` (checked against :class:`Config`) then from flags."""
+    settings = load_toml(args.config) if args.config is not None else {}
     flags = {k: v for k, v in vars(args).items() if k not in ("config", "resume")}
     return {**settings, **flags}
 
@@ -109,18 +104,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             else:
                 config, problem = configure(settings)
                 check_problem(problem)
+                make_policy(config.policy, *problem.spaces)  # a bad --policy fails here, not later
                 executor = cluster.enter_context(connect(config.scheduler))  # before the run dir
                 name = f"{problem.id}__{config.algorithm}__{config.seed}__{int(time.time())}"
                 directory = Path(config.output_dir) / name
                 directory.mkdir(parents=True, exist_ok=False)
                 run = Run(config, directory, problem)
                 run.executor = executor
-        except (ValueError, TypeError, OSError, ImportError, tomllib.TOMLDecodeError) as e:
+        except (ValueError, TypeError, OSError, ImportError) as e:
             parser.error(str(e))
-        return _train(run)
+        return _train(run, resumed=args.resume is not None)
 
 
-def _train(run: Run) -> int:
+def _train(run: Run, resumed: bool) -> int:
     """The loop, the certificate and the report of ``run``; the exit code."""
     print(f"run directory: {run.dir}", flush=True)
     started = time.perf_counter()
@@ -129,14 +125,10 @@ def _train(run: Run) -> int:
         certificate = run.certificate
         if certificate is None and run.config.certificate and run.policy is not None:
             certificate = run.certify()
+        elapsed = time.perf_counter() - started
+        report(run.dir, n_jobs=run.config.n_jobs, executor=run.executor)
     except KeyboardInterrupt:
-        print(
-            f"\ninterrupted; the last finished iteration is saved: --resume {run.dir}",
-            file=sys.stderr,
-        )
-        return EXIT_INTERRUPTED
-    elapsed = time.perf_counter() - started
-    report(run.dir, n_jobs=run.config.n_jobs, executor=run.executor)
+        return _interrupted(run, resumed)
     print(
         f"{status} ({run.iteration} iterations, {elapsed:.0f} s; policy: "
         f"{run.dir / 'policy.pt'}; report: {run.dir / 'report.md'})",
@@ -145,6 +137,26 @@ def _train(run: Run) -> int:
     if certificate is not None:
         print(f"certificate: {certificate.summary()}", flush=True)
     return EXIT_CODES[status]
+
+
+def _interrupted(run: Run, resumed: bool) -> int:
+    """Say what Ctrl-C left: the last finished iteration, or nothing (then no directory)."""
+    if run.history:
+        print(
+            f"\ninterrupted; iteration {run.history[-1].iteration} is the last finished one, "
+            f"saved in {run.dir}: continue with --resume {run.dir}",
+            file=sys.stderr,
+        )
+    elif resumed:
+        print(f"\ninterrupted; {run.dir} is as it was", file=sys.stderr)
+    else:
+        shutil.rmtree(run.dir, ignore_errors=True)
+        print(
+            "\ninterrupted before the first iteration finished; nothing was saved and the run "
+            "directory is removed: start the run again",
+            file=sys.stderr,
+        )
+    return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":
