@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.base_class import BasePolicy
 
+from cegil_gym.executors import JoblibExecutor
 from cegil_gym.rollout import Policy, Trajectory, rollout
 from trainers.dataset import Dataset
 from trainers.grid import get_init_samples
@@ -49,11 +50,10 @@ def label_with_expert(run: Run, traces: Sequence[Trajectory]) -> Dataset:
     An observation whose solve fails (one of the problem's ``expert_failures``) gets no
     label: as in ``simNominal`` it is left out, counted in the report, and the run goes on.
     """
-    from joblib import Parallel, delayed
-
     m, catch = run.problem.action_dim, run.problem.expert_failures
-    labels = Parallel(n_jobs=run.config.n_jobs)(
-        delayed(_expert_actions)(run.expert, t.observations, m, catch) for t in traces
+    executor = run.executor or JoblibExecutor(run.config.n_jobs)
+    labels = list(
+        executor.map(_expert_actions, [(run.expert, t.observations, m, catch) for t in traces])
     )
     solved = np.concatenate([ok for _, ok in labels])
     run._expert_solves += int(solved.sum())
