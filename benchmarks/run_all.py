@@ -18,10 +18,13 @@ BENCHMARKS = (
     "bench_env",
     "bench_stl",
     "bench_expert",
+    "bench_dask",
     "bench_falsify",
     "bench_controller",
+    "bench_acc",
     "bench_learning",
     "bench_main_job",
+    "bench_seeds",
 )
 """Every benchmark module, in the order they run; missing ones are skipped."""
 ROOT = Path(__file__).resolve().parent
