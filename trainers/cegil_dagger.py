@@ -129,6 +129,10 @@ def _train(run: Run, resumed: bool) -> int:
         report(run.dir, n_jobs=run.config.n_jobs, executor=run.executor)
     except KeyboardInterrupt:
         return _interrupted(run, resumed)
+    except SystemError as e:
+        if not _from_interrupt(e):
+            raise
+        return _interrupted(run, resumed)
     print(
         f"{status} ({run.iteration} iterations, {elapsed:.0f} s; policy: "
         f"{run.dir / 'policy.pt'}; report: {run.dir / 'report.md'})",
@@ -137,6 +141,16 @@ def _train(run: Run, resumed: bool) -> int:
     if certificate is not None:
         print(f"certificate: {certificate.summary()}", flush=True)
     return EXIT_CODES[status]
+
+
+def _from_interrupt(error: BaseException | None) -> bool:
+    """Whether ``error`` comes from Ctrl-C: a KeyboardInterrupt raised while C code (CasADi's
+    array conversion, measured in CI) called back into Python surfaces as a SystemError."""
+    while error is not None:
+        if isinstance(error, KeyboardInterrupt):
+            return True
+        error = error.__cause__ or error.__context__
+    return False
 
 
 def _interrupted(run: Run, resumed: bool) -> int:
