@@ -53,7 +53,7 @@ class Config:
     fine_eps: Eps = field(
         default=0.1, metadata={"help": "half side of the finer grid of the coverage measure"}
     )
-    k_max: int = field(default=10, metadata={"help": "most iterations of Algorithm 1"})
+    k_max: int = field(default=15, metadata={"help": "most iterations of Algorithm 1"})
     budget: int = field(default=2000, metadata={"help": "falsification budget, simulations"})
     method: str = field(
         default="global-nelder-mead", metadata={"help": f"falsifier: {', '.join(METHODS)}"}
