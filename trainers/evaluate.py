@@ -23,10 +23,9 @@ import torch
 from cegil_gym.deploy import ExportedPolicy
 from cegil_gym.problems import Box, make_problem
 from trainers.certificate import HELD_OUT_SEED, Judgement, certify, judge
+from trainers.config import Config
 from trainers.falsify import corners, from_unit
 from trainers.policies import load_policy
-
-DEFAULT_SAMPLES = 100_000
 
 
 def corner_starts(x0: Box) -> np.ndarray:
@@ -62,10 +61,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         policy = load_policy(path) if path.suffix == ".pt" else ExportedPolicy.load(path)
     except (OSError, KeyError, ValueError) as e:
         parser.error(f"{args.run_dir} is not a finished run directory or {path} no policy: {e}")
-    samples = (
-        args.samples if args.samples is not None else config.get("certificate") or DEFAULT_SAMPLES
+    samples = args.samples
+    if samples is None:
+        samples = config.get("certificate") or Config.certificate
+    confidence = (
+        args.confidence
+        if args.confidence is not None
+        else config.get("confidence", Config.confidence)
     )
-    confidence = args.confidence if args.confidence is not None else config.get("confidence", 0.95)
     if samples < 1 or not 0 < confidence < 1:
         parser.error(f"need --samples >= 1 and 0 < --confidence < 1, got {samples}, {confidence}")
     # As the run did: more OpenMP threads than free cores made batched rollouts ~20x slower.

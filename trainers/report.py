@@ -101,11 +101,10 @@ def judging_starts(x0: Box, eps: float, max_starts: int, seed: int = 0) -> np.nd
     return starts[np.sort(keep)]
 
 
-def closed_loop_states(
-    policy: Policy, problem: Problem, starts: np.ndarray, batched: bool = True, n_jobs: int = 1
-) -> list[np.ndarray]:
-    """States (T_i, n) of ``policy``'s closed loop from each start (batched: the network)."""
-    return [t.states for t in rollout(policy, problem, starts, batched=batched, n_jobs=n_jobs)]
+def closed_loop_states(policy: Policy, problem: Problem, starts: np.ndarray) -> list[np.ndarray]:
+    """States (T_i, n) of a learner's closed loop from each start, batched (the expert's
+    reference traces go through :func:`expert_reference`, one episode at a time)."""
+    return [t.states for t in rollout(policy, problem, starts)]
 
 
 def expert_reference(
