@@ -25,10 +25,10 @@ import torch
 
 from benchmarks.bench_expert import run_trace, starts
 from benchmarks.common import load_note, median_time, write_section
-from cegil_gym.deploy import OPSET
+from cegil_gym.deploy import OPSET, Network
 from cegil_gym.experts import FlyingRobotMPC
 from trainers import load_policy
-from trainers.export import check_actions, export_bytes
+from trainers.export import check_actions, export_bytes, network_of
 from trainers.policies import act, make_policy
 
 BATCH = 1000
@@ -76,15 +76,30 @@ def batch_call(step: Callable[[np.ndarray], object], batch: np.ndarray) -> float
     return median_time(lambda: step(batch), repeats=7, number=5)
 
 
-def goals(batch1_ms: dict[str, float], trainer_ms: float) -> str:
-    """Which deployable path meets the goals (<= 30 us at batch 1, >= 200x the trainer's NMPC)."""
+def products_step(network: Network) -> Callable[[np.ndarray], object]:
+    """One batch-1 step of only the network's matrix products (float32, NumPy): no scaling,
+    bias, activation or call overhead, the arithmetic floor of any float32 path."""
+
+    def step(obs: np.ndarray) -> None:
+        h = obs.astype(np.float32)
+        for weight in network.weights:
+            h = h @ weight
+
+    return step
+
+
+def goals(batch1_ms: dict[str, float], trainer_ms: float, floor_ms: float) -> str:
+    """Which deployable path meets the goals (<= 30 us at batch 1, >= 200x the trainer's NMPC),
+    and how the ratio goal compares with the floor of the network's products."""
     name, ms = min(batch1_ms.items(), key=lambda item: item[1])
     met = ms <= GOAL_MS and trainer_ms / ms >= GOAL_RATIO
     return (
         f"Fastest deployable path at batch 1: {name.removeprefix('learner, ')}, "
         f"{1e3 * ms:.1f} us per step, {trainer_ms / ms:,.0f}x faster than the trainer's NMPC: "
         + ("it meets both goals" if met else "it misses a goal")
-        + f" (<= {1e3 * GOAL_MS:g} us, >= {GOAL_RATIO}x)"
+        + f" (<= {1e3 * GOAL_MS:g} us, >= {GOAL_RATIO}x). {GOAL_RATIO}x the NMPC is "
+        f"{1e3 * trainer_ms / GOAL_RATIO:.1f} us; the network's matrix products alone take "
+        f"{1e3 * floor_ms:.1f} us"
     )
 
 
@@ -123,8 +138,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         "learner, trainers.policies.act (torch)": lambda obs: act(policy, obs),
         **{name: exported.predict for name, exported in exports.items()},
     }
+    floor = "learner, its matrix products alone (NumPy float32, the floor)"
     batch = np.resize(observations, (BATCH, observations.shape[1]))
     learner_ms = {name: 1e3 * learner_step(step, observations) for name, step in steps.items()}
+    learner_ms[floor] = 1e3 * learner_step(products_step(network_of(policy)), observations)
     batch_ms = {name: 1e3 * batch_call(step, batch) for name, step in steps.items()}
 
     lines = [
@@ -143,6 +160,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         lines.append(f"| {name} | {ms:.4f} | {ratios} | {batched} |")
     learner = f"`{args.policy.name}`" if args.policy else "the paper's network, 6 x 256 ReLU"
     deployable = {name: learner_ms[name] for name in exports}
+    verdict = goals(deployable, expert_ms[TRAINER], learner_ms[floor])
     body = (
         f"Expert: warm solves along {n_traces} closed loops from seeded random starts in X0 "
         f"(steps 2-38, {len(observations)} steps; wall time of the whole `predict` call, horizon "
@@ -150,7 +168,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"exports (`python -m trainers.export`: ONNX opset {OPSET} on one ONNX Runtime thread, "
         f"NumPy arrays), on the same observations: one per call (batch 1), median of 7 passes, "
         f"and {BATCH:,} per call (the observations repeated), median of 7 x 5 calls. The exports "
-        f"and `act` agree to {mismatch:.1e}. {goals(deployable, expert_ms[TRAINER])}. "
+        f"and `act` agree to {mismatch:.1e}. {verdict}. "
         f"{load_note(load_before)}.\n\n" + "\n".join(lines)
     )
     print(body)
