@@ -83,6 +83,10 @@ class Config:
     batch_size: int = field(default=256, metadata={"help": "training minibatch size"})
     lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
     patience: int = field(default=60, metadata={"help": "early-stopping patience, epochs"})
+    warm_patience: int = field(
+        default=60,
+        metadata={"help": "early-stopping patience when continuing the previous network"},
+    )
     warm_start: bool = field(
         default=True, metadata={"help": "continue training the previous network each iteration"}
     )
@@ -136,6 +140,8 @@ class Config:
             "budget",
             "neigh_budget",
             "epochs",
+            "patience",
+            "warm_patience",
             "batch_size",
             "n_jobs",
             "torch_threads",

@@ -68,9 +68,14 @@ class IterationReport:
     validation_samples: int = 0
     validation_violations: int | None = None
     phases: dict[str, float] = dataclasses.field(default_factory=dict)
+    epochs: int | None = None
 
     def summary(self) -> str:
-        rmse = "-" if self.train_rmse is None else f"{self.train_rmse:.4f}/{self.val_rmse:.4f}"
+        rmse = (
+            "-"
+            if self.train_rmse is None
+            else f"{self.train_rmse:.4f}/{self.val_rmse:.4f} ({self.epochs} epochs)"
+        )
         rho = "-" if self.min_robustness is None else f"{self.min_robustness:+.3f}"
         sigma = "-" if self.sigma is None else f"{self.sigma:.3f}"
         validated = (
@@ -250,8 +255,8 @@ class Run:
         )
         self._fit = fit_policy(
             policy, data, epochs=self.config.epochs, batch_size=self.config.batch_size,
-            lr=self.config.lr, patience=self.config.patience, seed=self.config.seed,
-            progress=self.progress, prepare=not warm,
+            lr=self.config.lr, seed=self.config.seed, progress=self.progress, prepare=not warm,
+            patience=self.config.warm_patience if warm else self.config.patience,
         )  # fmt: skip
         return policy
 
@@ -368,6 +373,7 @@ class Run:
             dataset_size=len(self.dataset),
             train_rmse=self._fit.train_rmse if trained else None,
             val_rmse=self._fit.val_rmse if trained else None,
+            epochs=self._fit.epochs_run if trained else None,
             simulations=falsified.simulations if falsified else 0,
             counter_examples=len(falsified.counter_examples) if falsified else 0,
             min_robustness=falsified.min_robustness if falsified else None,
