@@ -33,7 +33,7 @@ from trainers.policies import act, make_policy
 
 BATCH = 1000
 """Observations per call of the batched rows."""
-TRAINER = "expert, NMPC SX (the trainer's)"
+TRAINER = "expert, NMPC (the trainer's default)"
 """The row of the expert that the trainer runs, the goals' reference."""
 GOAL_MS, GOAL_RATIO = 0.030, 200
 """A deployable batch-1 step: at most 30 us, and at least 200x faster than the trainer's NMPC."""
@@ -110,9 +110,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     n_traces = 1 if args.quick else 10
     load_before = os.getloadavg()[0]
-    experts: dict[str, dict] = {"SX (the trainer's)": {}}
-    if not args.quick:  # a JIT library compiles for ~20-40 s when it is not cached
-        experts["SX + JIT"] = {"jit": True}
+    experts: dict[str, dict] = {"(the trainer's default)": {}}
+    if not args.quick:
+        experts["SX, interpreted"] = {"jit": False, "expand": True}
     expert_ms = {}
     for name, kwargs in experts.items():
         times, observations = expert_steps(FlyingRobotMPC(**kwargs), n_traces)

@@ -8,6 +8,13 @@ no failed cold solve with the ladder.
 
 The learners whose rollouts give the failure benchmark its states are trained here by the
 trainer itself at small settings (about a minute), so the figures rebuild on a clean machine.
+
+One-off observations while tuning the solver options, 2026-12-13 (warm solves along the same
+loops, not re-measured by this command): IPOPT's gradient scaling and MUMPS' scaling off saved
+~0.3-0.5 ms per solve (kept); ``mu_strategy adaptive`` took 2.5 instead of 3.4 iterations but
+each cost more, no gain (dropped); without the dual warm start IPOPT needed ~15 iterations
+(~17 ms); gcc -O2 ran as fast as -O1 but compiled in ~50 s instead of ~18 s (-O1 kept), -O0
+halved the gain.
 """
 
 from __future__ import annotations
@@ -318,6 +325,13 @@ def traces_per_minute(expert: FlyingRobotMPC, n_jobs: int, n_traces: int) -> flo
     return 60 * done / (time.perf_counter() - start)
 
 
+def trainer_expert() -> str:
+    """What the trainer's expert (``FlyingRobotMPC()``) runs on this machine."""
+    config = FlyingRobotMPC()._config
+    compiled = "MX + JIT" if config["jit"] else "SX, interpreted: no gcc"
+    return f"{compiled}, max_iter {config['max_iter']}"
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument(
@@ -327,11 +341,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     n_traces = 3 if args.quick else 10
     n_states = 200 if args.quick else 20_000
     variants = {
-        "SX": {"expand": True},
-        "SX without ladder": {"expand": True, "ladder": ()},
+        "SX": {"expand": True, "jit": False},
+        "SX without ladder": {"expand": True, "jit": False, "ladder": ()},
         "SX + JIT": {"expand": True, "jit": True},
-        "MX": {"expand": False},
-        "MX + JIT": {"expand": False, "jit": True},
+        "MX": {"expand": False, "jit": False},
+        "MX + JIT (the default where gcc is)": {"expand": False, "jit": True},
     }
     load_before = os.getloadavg()[0]
     table = [
@@ -358,7 +372,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(table[-1], flush=True)
 
     rates = ["| variant | n_jobs | traces/min |", "|---|---:|---:|"]
-    for name in ("SX", "SX + JIT"):
+    for name in ("SX", "MX + JIT (the default where gcc is)"):
         expert = FlyingRobotMPC(**variants[name])
         for n_jobs in (1, 2):
             rate = traces_per_minute(expert, n_jobs, 4 * n_traces)
@@ -375,7 +389,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "states solved again without a warm start (IPOPT defaults, coasting guess). Solve times "
         "are wall / CPU time of the solver call (`stats.solve_times`, `stats.solve_cpu_times`); "
         "a trace is the wall time of the whole 38-step loop (solves, env steps, Python). JIT "
-        "libraries come from the disk cache (a first build compiles for ~20-40 s). Targets: "
+        "libraries come from the disk cache (build s: loading it). Targets: "
         "warm median <= 3 ms, trace <= 0.2 s.\n\n"
         + "\n".join(table)
         + f"\n\nTraces per minute ({4 * n_traces} traces, one joblib task each carrying the "
@@ -390,7 +404,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         + f"`; rollouts from uniform starts in X0, observations drawn from all their steps), "
         f"and {n_states // 2:,} uniform observations in the box centred on the origin that "
         "reaches X0 (x1, x2 within +-3.8, X0's angle and rates, any previous action). Each is "
-        "solved cold (`episode_start=True`) by the trainer's expert (SX, max_iter 200) in 2 "
+        f"solved cold (`episode_start=True`) by the trainer's expert ({trainer_expert()}) in 2 "
         "loky workers, so wall times include sharing the cores. Ladder: the default "
         f"`LADDER` ({', '.join(r.name for r in LADDER)}); a solve that succeeds at its first "
         "attempt is the same IPOPT call without it, so the figures without the ladder are "
@@ -407,12 +421,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         + f"\n\nWarm median <= 3 ms (wall): {', '.join(meets_solve) or 'none'}. "
         f"Trace <= 0.2 s: {', '.join(meets_trace) or 'none'}. "
         f"Failed cold solves with the ladder: {remaining} (target 0). "
-        f"{load_note(load_before)} (wall times grow with it, CPU times less).\n\n"
-        "Tried while tuning (warm solves, same loops): IPOPT's gradient scaling and MUMPS' "
-        "scaling off saves ~0.3-0.5 ms per solve (kept); `mu_strategy adaptive` takes 2.5 "
-        "instead of 3.4 iterations but each costs more, no gain (dropped); without dual warm "
-        "start IPOPT needs ~15 iterations (~17 ms); gcc -O2 runs as fast as -O1 but compiles "
-        "in ~50 s instead of ~18 s (-O1 kept), -O0 halves the gain."
+        f"{load_note(load_before)} (wall times grow with it, CPU times less)."
     )
     print(body)
     if not args.quick:

@@ -4,7 +4,9 @@ pickling."""
 from __future__ import annotations
 
 import itertools
+import os
 import pickle
+import subprocess
 
 import gymnasium as gym
 import numpy as np
@@ -20,6 +22,7 @@ from cegil_gym.experts import (
     ExpertFailure,
     FlyingRobotMPC,
     Rung,
+    jit_available,
 )
 from cegil_gym.specs import flying_robot_requirement
 from cegil_gym.stl import robustness
@@ -289,12 +292,34 @@ def test_pickle_round_trip(expert: FlyingRobotMPC) -> None:
     assert pickle.loads(pickle.dumps(expert))._solvers is clone._solvers
 
 
+def test_jit_by_default_where_gcc_is(expert: FlyingRobotMPC) -> None:
+    """The default expert compiles where gcc is on PATH; the decision is pickled with it, so a
+    worker loads the same library instead of deciding again."""
+    assert expert._config["jit"] is jit_available()
+    assert pickle.loads(pickle.dumps(expert))._config["jit"] is jit_available()
+
+
+def test_jit_falls_back_when_the_compiler_fails(tmp_path, monkeypatch) -> None:
+    """A gcc that fails (here a script exiting 1) leaves an interpreted expert and a warning
+    that says so; an explicit ``jit=True`` raises instead."""
+    fake = tmp_path / "bin" / "gcc"
+    fake.parent.mkdir()
+    fake.write_text("#!/bin/sh\necho 'gcc: broken' >&2\nexit 1\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{fake.parent}{os.pathsep}{os.environ['PATH']}")
+    with pytest.warns(UserWarning, match="expert runs interpreted.*gcc: broken"):
+        expert = FlyingRobotMPC(horizon=3, cache_dir=tmp_path / "cache")
+    assert expert._config["jit"] is False
+    assert np.isfinite(expert.predict(observation())[0]).all()
+    with pytest.raises(subprocess.CalledProcessError):
+        FlyingRobotMPC(horizon=3, jit=True, cache_dir=tmp_path / "cache")
+
+
 @pytest.mark.slow
-def test_jit_matches_interpreted(tmp_path, expert: FlyingRobotMPC) -> None:
+def test_jit_matches_interpreted(tmp_path) -> None:
     """JIT compiles once (~20 s) into the cache and loads it the second time."""
     obs = observation()
-    expert.reset()
-    action, _ = expert.predict(obs)
+    action, _ = FlyingRobotMPC(jit=False).predict(obs)
     compiled = FlyingRobotMPC(jit=True, cache_dir=tmp_path)
     libraries = list(tmp_path.glob("*.so"))
     assert len(libraries) == 1

@@ -2,7 +2,15 @@
 
 from cegil_gym.experts.adaptive_cruise_mpc import AdaptiveCruiseMPC
 from cegil_gym.experts.mpc import FlyingRobotMPC
-from cegil_gym.experts.nmpc import LADDER, NMPC, Attempt, ExpertFailure, Rung, SolveStats
+from cegil_gym.experts.nmpc import (
+    LADDER,
+    NMPC,
+    Attempt,
+    ExpertFailure,
+    Rung,
+    SolveStats,
+    jit_available,
+)
 
 __all__ = [
     "LADDER",
@@ -13,4 +21,5 @@ __all__ = [
     "FlyingRobotMPC",
     "Rung",
     "SolveStats",
+    "jit_available",
 ]

@@ -60,7 +60,8 @@ class AdaptiveCruiseMPC(NMPC):
     :param ladder: the retries of a failed solve, in order (``()``: none), as
         :class:`~cegil_gym.experts.nmpc.NMPC`; a rung's ``"cold"`` guess holds a_prev.
     :param on_failure: ``"raise"`` or ``"flag"``, as :class:`~cegil_gym.experts.nmpc.NMPC`.
-    :param jit: compile the NLP's functions to C with gcc, cached under ``cache_dir``.
+    :param jit: compile the NLP's functions to C with gcc, cached under ``cache_dir``; None
+        (the default): compile where gcc is on PATH, else interpreted.
     :param cache_dir: where the JIT libraries live; default ``$XDG_CACHE_HOME/cegil_gym/nmpc``.
     """
 
@@ -79,7 +80,7 @@ class AdaptiveCruiseMPC(NMPC):
         max_iter: int = 200,
         ladder: Sequence[Rung] = LADDER,
         on_failure: OnFailure = "raise",
-        jit: bool = False,
+        jit: bool | None = None,
         cache_dir: str | Path | None = None,
     ) -> None:
         self._configure(
@@ -99,7 +100,7 @@ class AdaptiveCruiseMPC(NMPC):
                 "cache_dir": None if cache_dir is None else str(cache_dir),
             }
         )
-        self._solvers = self._build_solvers(**self._solver_config())
+        self._solvers = self._build()
 
     def _check_config(self, config: dict[str, Any]) -> None:
         for name in ("t_gap", "d_default", "margin", "slack_weight"):

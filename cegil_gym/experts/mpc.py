@@ -76,10 +76,12 @@ class FlyingRobotMPC(NMPC):
         row (a non-finite iterate raises in both modes, there is no action to return).
     :param jit: compile the NLP's functions to C with gcc; the shared library is cached under
         ``cache_dir``, keyed by a hash of the generated code, so only the first run compiles.
+        None (the default): compile where gcc is on PATH, else interpreted. Compiled, a warm
+        solve takes ~27% less time (``benchmarks/bench_expert.py``).
     :param cache_dir: where the JIT libraries live; default ``$XDG_CACHE_HOME/cegil_gym/nmpc``.
     :param expand: build the NLP in SX (True) or as an MX graph calling the SX RK4 period
-        (False). Interpreted, SX is ~2.5x faster; with ``jit`` both run alike, and MX's smaller
-        C code compiles in ~11 s instead of ~20-40 s and rebuilds faster in a worker.
+        (False); None (the default): MX when compiled, SX when interpreted. Interpreted, SX is
+        ~2.5x faster; compiled, both run alike, and MX's smaller C code compiles ~3x faster.
     """
 
     obs_names = OBS_NAMES
@@ -94,9 +96,9 @@ class FlyingRobotMPC(NMPC):
         max_iter: int = 200,
         ladder: Sequence[Rung] = LADDER,
         on_failure: OnFailure = "raise",
-        jit: bool = False,
+        jit: bool | None = None,
         cache_dir: str | Path | None = None,
-        expand: bool = True,
+        expand: bool | None = None,
     ) -> None:
         self._configure(
             {
@@ -113,7 +115,7 @@ class FlyingRobotMPC(NMPC):
                 "expand": expand,
             }
         )
-        self._solvers = self._build_solvers(**self._solver_config())
+        self._solvers = self._build()
 
     def _check_config(self, config: dict[str, Any]) -> None:
         dyn.check_dynamics(config["dynamics"])
@@ -134,9 +136,10 @@ class FlyingRobotMPC(NMPC):
         max_iter: int,
         jit: bool,
         cache_dir: str | None,
-        expand: bool,
+        expand: bool | None,
     ) -> NLPSolvers:
         """IPOPT on the NMPC's NLP: states free, thrusts within +-U_MAX."""
+        expand = not jit if expand is None else expand
         nlp = _build_nlp(horizon, state_weights, rate_weight, dynamics, expand)
         period = dyn.casadi_period(dynamics, dyn.TS, NLP_SUBSTEPS)
         coast = hold_trajectory(period, horizon)

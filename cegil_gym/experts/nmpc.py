@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import signal
 import subprocess
 import tempfile
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -378,6 +380,29 @@ class NMPC:
     def _check_config(self, config: dict[str, Any]) -> None:
         """Raise ``ValueError`` on a subclass's bad arguments (called by :meth:`_configure`)."""
 
+    def _build(self) -> NLPSolvers:
+        """The constructor's solvers, deciding ``jit=None`` (auto) once, here.
+
+        Auto compiles where a C compiler is on PATH (:func:`jit_available`) and falls back to
+        the interpreted solver, with a warning, when the compiler fails. The decision goes into
+        the configuration, so the copies unpickled in workers load the library that this
+        build cached instead of deciding (or compiling) again.
+        """
+        if self._config["jit"] is None:
+            self._config["jit"] = jit_available()
+            if self._config["jit"]:
+                try:
+                    return self._build_solvers(**self._solver_config())
+                except (OSError, subprocess.CalledProcessError) as e:
+                    detail = getattr(e, "stderr", b"") or str(e)
+                    warnings.warn(
+                        f"{type(self).__name__}: compiling the NLP failed, so the expert runs "
+                        f"interpreted (slower): {detail!s:.300}",
+                        stacklevel=3,
+                    )
+                    self._config["jit"] = False
+        return self._build_solvers(**self._solver_config())
+
     def _solver_config(self) -> dict[str, Any]:
         """The constructor arguments that shape the solvers (``on_failure`` and ``ladder`` do
         not: a rung's solver is built at its first use)."""
@@ -529,6 +554,11 @@ def check_observation(observation: np.ndarray, names: tuple[str, ...]) -> np.nda
         where = f" in row {row}" if obs.ndim == 2 else ""
         raise ValueError(f"observation {names[col]} is not finite ({rows[row, col]}){where}")
     return obs
+
+
+def jit_available() -> bool:
+    """Whether the JIT's C compiler (gcc) is on PATH: the experts' ``jit=None`` compiles then."""
+    return shutil.which("gcc") is not None
 
 
 def _default_cache() -> Path:
