@@ -4,10 +4,10 @@ Runs CEGIL (Algorithms 1-3 of Dang et al., :mod:`trainers.cegil`) or, with
 ``--algorithm dagger``, the DAgger baseline (:mod:`trainers.dagger`) on a problem of the
 registry (:mod:`cegil_gym.problems`; ``--problem package.module:factory`` for a user's own),
 with the settings of :class:`trainers.config.Config` from flags and ``--config FILE.toml``.
-Each iteration is checkpointed atomically in the run directory and a run resumes with
-``--resume DIR``. The final network gets a certificate: the Clopper-Pearson bound on its
-violation probability from fresh held-out uniform starts (:mod:`trainers.certificate`), in
-``report.json`` and the last line.
+Each iteration is checkpointed all or nothing in the run directory (a Ctrl-C at any moment
+leaves one whole iteration) and a run resumes with ``--resume DIR``. The final network gets a
+certificate: the Clopper-Pearson bound on its violation probability from fresh held-out
+uniform starts (:mod:`trainers.certificate`), in ``report.json`` and the last line.
 
 With ``--scheduler tcp://host:8786`` (or ``local[:N]``) the expert's simulations run on a Dask
 cluster (:mod:`cegil_gym.executors`), with the same results; a scheduler that does not answer
@@ -155,9 +155,10 @@ def _from_interrupt(error: BaseException | None) -> bool:
 
 def _interrupted(run: Run, resumed: bool) -> int:
     """Say what Ctrl-C left: the last finished iteration, or nothing (then no directory)."""
-    if run.history:
+    saved = run.saved_iteration()
+    if saved is not None:
         print(
-            f"\ninterrupted; iteration {run.history[-1].iteration} is the last finished one, "
+            f"\ninterrupted; iteration {saved} is the last finished one, "
             f"saved in {run.dir}: continue with --resume {run.dir}",
             file=sys.stderr,
         )

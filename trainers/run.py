@@ -36,7 +36,7 @@ from trainers.falsify import FalsificationResult, falsify
 from trainers.grid import StateGrid, coverage
 from trainers.policies import fit_policy, load_policy, make_policy, save_policy
 from trainers.report import CERTIFICATE_RHO, ExpertReference, expert_reference, learner_front
-from trainers.storage import atomic_write, write_json
+from trainers.storage import CHECKPOINT, atomic_write, commit, load_checkpoint, stage, write_json
 
 NEW_DATA = "New data available for training."
 NO_COUNTER_EXAMPLE = "No counter-example found."
@@ -272,42 +272,64 @@ class Run:
             self._phases[phase] = self._phases.get(phase, 0.0) + elapsed
 
     def save(self) -> None:
-        """Write dataset, policy, report and checkpoint, each atomically; checkpoint last."""
+        """Checkpoint the run all or nothing (:func:`trainers.storage.commit`): dataset, policy,
+        state and report, then ``checkpoint.json`` with their SHA-256."""
         with self.timed("writing"):
-            self.dataset.save(self.dir / "dataset.npz")
+            digests = {
+                "dataset.npz": stage(self.dir, "dataset.npz", self.dataset.save),
+                "state.npz": stage(self.dir, "state.npz", self._save_state),
+            }
             if self.policy is not None:
-                save_policy(self.policy, self.dir / "policy.pt")
-            with atomic_write(self.dir / "state.npz") as fh:
-                np.savez(fh, starts=self.starts, visited=self.visited)
+                write = functools.partial(save_policy, self.policy)
+                digests["policy.pt"] = stage(self.dir, "policy.pt", write)
         if self.history and not self.history[-1].phases:
             self.history[-1].phases = dict(self._phases)
+        digests["report.json"] = stage(self.dir, "report.json", self._save_report)
+        commit(self.dir, digests, {"iteration": self.iteration, "status": self.status})
+
+    @property
+    def status(self) -> str | None:
+        """The last iteration's status, None before the first."""
+        return self.history[-1].status if self.history else None
+
+    def saved_iteration(self) -> int | None:
+        """The iteration of the last checkpoint committed to disk, None before the first: what
+        ``--resume`` goes on from, whatever this process has done since."""
+        path = self.dir / CHECKPOINT
+        return json.loads(path.read_text())["iteration"] if path.exists() else None
+
+    def _save_state(self, path: Path) -> None:
+        with atomic_write(path) as fh:
+            np.savez(fh, starts=self.starts, visited=self.visited)
+
+    def _save_report(self, path: Path) -> None:
         write_json(
-            self.dir / "report.json",
+            path,
             {
                 "config": dataclasses.asdict(self.config),
                 "iterations": [dataclasses.asdict(r) for r in self.history],
                 "certificate": self.certificate.to_dict() if self.certificate else None,
             },
         )
-        write_json(
-            self.dir / "checkpoint.json",
-            {
-                "iteration": self.iteration,
-                "status": self.history[-1].status if self.history else None,
-            },
-        )
 
     @classmethod
     def resume(cls, directory: Path, overrides: dict[str, Any]) -> Run:
-        """Reload a run from its last checkpoint; ``overrides`` (e.g. k_max) replace settings."""
-        if not (directory / "checkpoint.json").exists():
+        """Reload a run from its last checkpoint; ``overrides`` (e.g. k_max) replace settings.
+
+        Its files are those ``checkpoint.json`` records, checked by SHA-256
+        (:func:`trainers.storage.load_checkpoint`; a checkpoint written before it held hashes
+        is loaded unchecked).
+
+        :raises ValueError: no checkpoint, or a file that is not the checkpoint's.
+        """
+        if not (directory / CHECKPOINT).exists():
             raise ValueError(
-                f"{directory} holds no finished iteration to resume (no checkpoint.json); "
+                f"{directory} holds no finished iteration to resume (no {CHECKPOINT}); "
                 "start a new run instead"
             )
+        checkpoint = load_checkpoint(directory)
         report = json.loads((directory / "report.json").read_text())
         run = cls(Config(**{**report["config"], **overrides}), directory)
-        checkpoint = json.loads((directory / "checkpoint.json").read_text())
         run.iteration = checkpoint["iteration"]
         run.history = [IterationReport(**r) for r in report["iterations"]]
         for row in run.history:  # SB3's CSV logger starts a new file: write the rows back

@@ -1,0 +1,119 @@
+"""Checkpoints are all or nothing: a kill anywhere in ``Run.save`` leaves one whole iteration."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from trainers.cegil_dagger import EXIT_INTERRUPTED, _interrupted
+from trainers.run import Run
+from trainers.storage import CHECKPOINT
+
+
+def _copy(tiny_run: tuple[Path, int], tmp_path: Path, name: str = "run") -> Path:
+    return Path(shutil.copytree(tiny_run[0], tmp_path / name))
+
+
+def _snapshot(run: Run) -> dict[str, Any]:
+    """What a resume reloads, in comparable form."""
+    return {
+        "iteration": run.iteration,
+        "history": [r.iteration for r in run.history],
+        "dataset": run.dataset.obs.tolist(),
+        "starts": run.starts.tolist(),
+        "weights": [p.detach().sum().item() for p in run.policy.parameters()],
+    }
+
+
+def _next_iteration(run: Run) -> None:
+    """Change every part of the checkpoint, as the next iteration would."""
+    run.iteration += 1
+    run.history.append(dataclasses.replace(run.history[-1], iteration=run.iteration))
+    run.dataset = run.dataset.subset(np.arange(len(run.dataset) // 2))
+    run.starts = run.starts[:1]
+    with torch.no_grad():
+        for p in run.policy.parameters():
+            p.add_(1.0)
+
+
+class _Killed(BaseException):
+    """The kill: not an Exception, so no handler of the code under test catches it."""
+
+
+def test_a_kill_anywhere_in_save_leaves_one_whole_iteration(
+    tiny_run: tuple[Path, int], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Killed before each of its file moves in turn, save leaves either the old iteration or
+    the new one, each whole, never the new dataset beside the old policy and report."""
+    run = Run.resume(_copy(tiny_run, tmp_path), {})
+    old = _snapshot(run)
+    _next_iteration(run)
+    new = _snapshot(run)
+    replace, resumed = os.replace, []
+    for kill_at in range(100):
+        run.dir = _copy(tiny_run, tmp_path, f"kill{kill_at}")
+        moves = itertools.count()
+
+        def killed(*args: Any, moves: Iterator[int] = moves, kill_at: int = kill_at) -> None:
+            if next(moves) == kill_at:
+                raise _Killed
+            replace(*args)
+
+        monkeypatch.setattr(os, "replace", killed)
+        try:
+            run.save()
+            finished = True
+        except _Killed:
+            finished = False
+        monkeypatch.setattr(os, "replace", replace)
+        resumed.append(_snapshot(Run.resume(run.dir, {})))
+        assert resumed[-1] in (old, new), f"killed before move {kill_at}: a mixed checkpoint"
+        if finished:
+            break
+    assert resumed[0] == old and resumed[-1] == new
+    assert kill_at >= 5  # dataset, state, policy, report, then the commit and the moves
+
+
+def test_a_file_of_another_iteration_is_refused_by_name(
+    tiny_run: tuple[Path, int], tmp_path: Path
+) -> None:
+    directory = _copy(tiny_run, tmp_path)
+    run = Run.resume(directory, {})
+    run.dataset.subset(np.arange(3)).save(directory / "dataset.npz")  # not the checkpoint's
+    with pytest.raises(ValueError, match=r"dataset\.npz differs from the file .* two iterations"):
+        Run.resume(directory, {})
+
+
+def test_a_checkpoint_from_before_the_hashes_still_resumes(
+    tiny_run: tuple[Path, int], tmp_path: Path
+) -> None:
+    directory = _copy(tiny_run, tmp_path)
+    record = json.loads((directory / CHECKPOINT).read_text())
+    old = {"iteration": record["iteration"], "status": record["status"]}
+    (directory / CHECKPOINT).write_text(json.dumps(old))
+    run = Run.resume(directory, {})
+    assert run.iteration == record["iteration"] and len(run.dataset) > 0
+    run.save()  # the next checkpoint has its hashes
+    assert "files" in json.loads((directory / CHECKPOINT).read_text())
+
+
+def test_ctrl_c_before_the_first_commit_says_nothing_was_saved(
+    tiny_run: tuple[Path, int], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Iteration 1 recorded but its checkpoint not committed: there is nothing to resume."""
+    run = Run.resume(_copy(tiny_run, tmp_path), {})
+    run.dir = tmp_path / "new"
+    run.dir.mkdir()
+    run.history = run.history[:1]
+    assert _interrupted(run, resumed=False) == EXIT_INTERRUPTED
+    assert "nothing was saved" in capsys.readouterr().err and not run.dir.exists()
