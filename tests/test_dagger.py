@@ -6,6 +6,8 @@ import contextlib
 import dataclasses
 import io
 import json
+import shutil
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -137,3 +139,34 @@ def test_cached_reference_keeps_what_was_left_out(failing_run: _DaggerRun) -> No
     assert len(failing_run.experts) == 2  # no new expert: the traces came from the cache
     np.testing.assert_array_equal(cached.starts, run._reference.starts)
     assert cached.failures == run._reference.failures
+
+
+def test_a_resumed_dagger_run_draws_the_starts_of_an_uninterrupted_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Three iterations in one go, or cut after the second's checkpoint and resumed: the same
+    starts and data (the third iteration's starts used to be drawn again as the second's)."""
+    monkeypatch.setattr(Run, "judge", lambda self: (1.0, None))  # sigma is not under test
+    save = Run.save
+
+    def save_then_cut(run: Run) -> None:  # the directory as a kill after iteration 2 leaves it
+        save(run)
+        if run.iteration == 2:
+            shutil.copytree(run.dir, tmp_path / "cut")
+
+    monkeypatch.setattr(Run, "save", save_then_cut)
+    flags = [*QUICK_TRAINER_FLAGS, "--no-progress", "--algorithm", "dagger", "--k-max", "3",
+             "--dagger-rollouts", "1", "--epochs", "3", "--eps", "2.5"]  # fmt: skip
+    config, problem = configure(
+        {**_settings(_parser().parse_args(flags)), "output_dir": str(tmp_path)}
+    )
+    whole = Run(config, tmp_path / "whole", problem)
+    dagger(whole)
+    resumed = Run.resume(tmp_path / "cut", {})
+    assert resumed.iteration == 2
+    dagger(resumed)
+    assert [r.iteration for r in resumed.history] == [r.iteration for r in whole.history]
+    assert resumed.iteration == 3
+    np.testing.assert_array_equal(resumed.starts, whole.starts)
+    np.testing.assert_array_equal(resumed.dataset.obs, whole.dataset.obs)
+    np.testing.assert_array_equal(resumed.dataset.actions, whole.dataset.actions)

@@ -12,9 +12,10 @@ from stable_baselines3.common.base_class import BasePolicy
 
 from cegil_gym.executors import JoblibExecutor
 from cegil_gym.rollout import Policy, Trajectory, rollout
+from trainers.certificate import uniform_starts
 from trainers.dataset import Dataset
 from trainers.grid import get_init_samples
-from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, Run
+from trainers.run import DAGGER_STREAM, NEW_DATA, NO_COUNTER_EXAMPLE, Run
 
 
 class _Mixture:
@@ -90,7 +91,6 @@ def dagger(run: Run) -> str:
     same falsification as CEGIL, only to report a status and stop on success.
     """
     status = run.history[-1].status if run.history else NEW_DATA
-    rng = np.random.default_rng(run.config.seed)
     while status == NEW_DATA and run.iteration < run.config.k_max:
         run.iteration += 1
         started = time.perf_counter()
@@ -100,11 +100,9 @@ def dagger(run: Run) -> str:
             run.dataset = run.to_dataset(run.sim_nominal(starts))
         else:
             beta = run.config.dagger_beta ** (run.iteration - 1)
-            starts = rng.uniform(
-                run.problem.x0.low,
-                run.problem.x0.high,
-                (run.config.dagger_rollouts, run.problem.state_dim),
-            )
+            # A stream per iteration: a resumed run draws the starts an uninterrupted one draws.
+            rng = np.random.default_rng((run.config.seed, run.iteration, DAGGER_STREAM))
+            starts = uniform_starts(run.problem.x0, run.config.dagger_rollouts, rng)
             run.starts = np.concatenate([run.starts, starts])
             mixture = _Mixture(run.expert, run.policy, beta, run.config.seed + run.iteration)
             catch = run.problem.expert_failures

@@ -44,6 +44,8 @@ NO_NEW_DATA = "Counter-examples do not add new data."
 T = TypeVar("T")
 VALIDATION_STREAM = 1
 """Third word of the validation starts' seed, (seed, k, VALIDATION_STREAM)."""
+DAGGER_STREAM = 2
+"""Third word of the seed of DAgger's rollout starts in iteration k, (seed, k, DAGGER_STREAM)."""
 
 
 @dataclass
