@@ -278,3 +278,29 @@ def test_ctrl_c_before_the_first_iteration_leaves_nothing_to_resume(tmp_path: Pa
     with pytest.raises(SystemExit) as stop:
         main(["--resume", str(run)])
     assert stop.value.code == 2
+
+
+def _ended(tiny_run: tuple[Path, int], tmp_path: Path, status: str) -> Path:
+    """A copy of the tiny run whose last iteration ended the loop with ``status``."""
+    directory = Path(shutil.copytree(tiny_run[0], tmp_path / "ended"))
+    run = Run.resume(directory, {})
+    run.history[-1].status = status
+    run.save()
+    return directory
+
+
+def _not_called(*args: object, **kwargs: object) -> None:
+    raise AssertionError("a run with nothing to continue was reported again")
+
+
+@pytest.mark.parametrize("status", [NO_COUNTER_EXAMPLE, NO_NEW_DATA])
+def test_resuming_a_run_that_ended_says_there_is_nothing_to_continue(
+    tiny_run, tmp_path, capsys, monkeypatch, status
+) -> None:
+    directory = _ended(tiny_run, tmp_path, status)
+    checkpoint = (directory / "checkpoint.json").read_text()
+    monkeypatch.setattr("trainers.cegil_dagger.report", _not_called)
+    assert main(["--resume", str(directory), "--k-max", "12", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert f'the run already ended at iteration 2 with "{status}": there is nothing to ' in out
+    assert (directory / "checkpoint.json").read_text() == checkpoint

@@ -15,7 +15,8 @@ is an error (exit 2) before any work.
 
 Exit codes: 0 "No counter-example found.", 3 "Counter-examples do not add new data.",
 4 k_max reached with "New data available for training.", 2 bad arguments, 130 interrupted
-(resume with ``--resume``).
+(resume with ``--resume``); ``--resume`` of a run that already ended with one of the first two
+statuses says so and exits 0 (a run stopped by k_max goes on with a larger ``--k-max``).
 """
 
 from __future__ import annotations
@@ -51,8 +52,9 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m trainers.cegil_dagger",
         description="Counter-example guided imitation learning of the NMPC expert (Dang et al.).",
-        epilog="Exit codes: 0 no counter-example found; 3 counter-examples add no new data; "
-        "4 k_max reached with new data; 2 bad arguments; 130 interrupted (use --resume).",
+        epilog="Exit codes: 0 no counter-example found (or --resume of a run that already "
+        "ended); 3 counter-examples add no new data; 4 k_max reached with new data; 2 bad "
+        "arguments; 130 interrupted (use --resume).",
     )
     parser.add_argument("--config", type=Path, help="TOML file of settings (flags override it)")
     parser.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR")
@@ -119,12 +121,18 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _train(run: Run, resumed: bool) -> int:
     """The loop, the certificate and the report of ``run``; the exit code."""
     print(f"run directory: {run.dir}", flush=True)
+    if resumed and run.status != NEW_DATA and not run.needs_certificate():
+        print(
+            f"the run already ended at iteration {run.history[-1].iteration} with "
+            f'"{run.status}": there is nothing to continue',
+            flush=True,
+        )
+        return 0
     started = time.perf_counter()
     try:
         status = (cegil if run.config.algorithm == "cegil" else dagger)(run)
-        certificate = run.certificate
-        if certificate is None and run.config.certificate and run.policy is not None:
-            certificate = run.certify()
+        if run.needs_certificate():
+            run.certify()
         elapsed = time.perf_counter() - started
         report(run.dir, n_jobs=run.config.n_jobs, executor=run.executor)
     except KeyboardInterrupt:
@@ -138,8 +146,8 @@ def _train(run: Run, resumed: bool) -> int:
         f"{run.dir / 'policy.pt'}; report: {run.dir / 'report.md'})",
         flush=True,
     )
-    if certificate is not None:
-        print(f"certificate: {certificate.summary()}", flush=True)
+    if run.certificate is not None:
+        print(f"certificate: {run.certificate.summary()}", flush=True)
     return EXIT_CODES[status]
 
 

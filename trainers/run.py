@@ -300,6 +300,10 @@ class Run:
         path = self.dir / CHECKPOINT
         return json.loads(path.read_text())["iteration"] if path.exists() else None
 
+    def needs_certificate(self) -> bool:
+        """Whether the run's final network still lacks the certificate its settings ask for."""
+        return self.certificate is None and self.config.certificate > 0 and self.policy is not None
+
     def _save_state(self, path: Path) -> None:
         with atomic_write(path) as fh:
             np.savez(fh, starts=self.starts, visited=self.visited)
