@@ -304,3 +304,43 @@ def test_resuming_a_run_that_ended_says_there_is_nothing_to_continue(
     out = capsys.readouterr().out
     assert f'the run already ended at iteration 2 with "{status}": there is nothing to ' in out
     assert (directory / "checkpoint.json").read_text() == checkpoint
+
+
+@pytest.mark.parametrize(
+    "interrupt",
+    [KeyboardInterrupt(), SystemError("CasADi's callback")],
+    ids=["KeyboardInterrupt", "SystemError"],
+)
+def test_ctrl_c_in_the_report_exits_130_and_says_the_run_is_saved(
+    tiny_run, tmp_path, capsys, monkeypatch, interrupt
+) -> None:
+    """The loop and the certificate are done: say so, and how to write the report."""
+    directory = Path(shutil.copytree(tiny_run[0], tmp_path / "run"))
+    checkpoint = (directory / "checkpoint.json").read_text()
+
+    def report(*args: object, **kwargs: object) -> None:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as e:
+            raise interrupt from e
+
+    monkeypatch.setattr("trainers.cegil_dagger.report", report)
+    assert main(["--resume", str(directory), "--no-progress"]) == EXIT_INTERRUPTED
+    err = capsys.readouterr().err
+    assert "interrupted in the report; the run ended at iteration 2 with " in err
+    assert f"python -m trainers.report {directory}" in err and "--resume" not in err
+    assert (directory / "checkpoint.json").read_text() == checkpoint
+    assert Run.resume(directory, {}).iteration == 2
+
+
+def test_ctrl_c_in_the_tear_down_after_the_last_line_is_ignored(tiny_run, tmp_path) -> None:
+    """A SIGINT as the interpreter exits (measured: in torch's exit handlers) after the run."""
+    directory = _ended(tiny_run, tmp_path, NO_COUNTER_EXAMPLE)
+    script = (
+        "import atexit, os, runpy, signal, sys, trainers.run\n"
+        "atexit.register(os.kill, os.getpid(), signal.SIGINT)  # before torch's exit handlers\n"
+        f"sys.argv = ['cegil_dagger', '--resume', {str(directory)!r}]\n"
+        "runpy.run_module('trainers.cegil_dagger', run_name='__main__')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert done.returncode == 0 and "KeyboardInterrupt" not in done.stderr, done.stderr

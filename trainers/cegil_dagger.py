@@ -25,10 +25,11 @@ import argparse
 import dataclasses
 import json
 import shutil
+import signal
 import sys
 import time
-from collections.abc import Sequence
-from contextlib import ExitStack
+from collections.abc import Iterator, Sequence
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -130,17 +131,18 @@ def _train(run: Run, resumed: bool) -> int:
         return 0
     started = time.perf_counter()
     try:
-        status = (cegil if run.config.algorithm == "cegil" else dagger)(run)
-        if run.needs_certificate():
-            run.certify()
-        elapsed = time.perf_counter() - started
-        report(run.dir, n_jobs=run.config.n_jobs, executor=run.executor)
+        with _interrupts():
+            status = (cegil if run.config.algorithm == "cegil" else dagger)(run)
+            if run.needs_certificate():
+                run.certify()
     except KeyboardInterrupt:
         return _interrupted(run, resumed)
-    except SystemError as e:
-        if not _from_interrupt(e):
-            raise
-        return _interrupted(run, resumed)
+    elapsed = time.perf_counter() - started
+    try:
+        with _interrupts():
+            report(run.dir, n_jobs=run.config.n_jobs, executor=run.executor)
+    except KeyboardInterrupt:
+        return _interrupted_report(run)
     print(
         f"{status} ({run.iteration} iterations, {elapsed:.0f} s; policy: "
         f"{run.dir / 'policy.pt'}; report: {run.dir / 'report.md'})",
@@ -149,6 +151,17 @@ def _train(run: Run, resumed: bool) -> int:
     if run.certificate is not None:
         print(f"certificate: {run.certificate.summary()}", flush=True)
     return EXIT_CODES[status]
+
+
+@contextmanager
+def _interrupts() -> Iterator[None]:
+    """Ctrl-C as a KeyboardInterrupt, also where C code turned it into a SystemError."""
+    try:
+        yield
+    except SystemError as e:
+        if not _from_interrupt(e):
+            raise
+        raise KeyboardInterrupt from e
 
 
 def _from_interrupt(error: BaseException | None) -> bool:
@@ -182,5 +195,20 @@ def _interrupted(run: Run, resumed: bool) -> int:
     return EXIT_INTERRUPTED
 
 
+def _interrupted_report(run: Run) -> int:
+    """Say what Ctrl-C in the report left: a finished run, saved, whose report is to redo."""
+    print(
+        f"\ninterrupted in the report; the run ended at iteration {run.history[-1].iteration} "
+        f'with "{run.status}" and is saved in {run.dir}: write its report with '
+        f"python -m trainers.report {run.dir}",
+        file=sys.stderr,
+    )
+    return EXIT_INTERRUPTED
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    # The run is over: a Ctrl-C now would only turn the interpreter's tear-down (torch's exit
+    # handlers) into a traceback under the run's last line.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.exit(code)
