@@ -221,7 +221,7 @@ def judge_export(
     :param reference: a run directory whose cached expert traces give sigma's reference (the
         CEGIL run's, so both learners are compared with the same expert traces); written
         there if missing.
-    :param config: that run's settings (judging starts, problem).
+    :param config: that run's settings (problem, n_jobs).
     """
     from benchmarks.bench_learning import judge_policy
     from cegil_gym.problems import make_problem
@@ -229,7 +229,7 @@ def judge_export(
     from trainers.report import expert_reference, learner_front
 
     problem = make_problem(config.problem, **config.problem_kwargs)
-    expert = expert_reference(reference, problem, config, n_jobs=config.n_jobs)
+    expert = expert_reference(reference, problem, n_jobs=config.n_jobs)
     front = learner_front(policy, expert.starts, problem)
     return {
         **judge_policy(policy, samples),

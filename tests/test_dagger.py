@@ -19,11 +19,13 @@ from cegil_gym.rollout import rollout
 from trainers.cegil_dagger import _parser, _settings
 from trainers.config import configure
 from trainers.dagger import dagger, label_with_expert
+from trainers.report import judging_starts
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, Run
 
 THETA_MAX = 1.0
 """The planted expert fails wherever theta > THETA_MAX: at 4 of the 12 starts of the quick
-epsilon-net (theta = 5/3) and wherever a closed loop turns that far."""
+epsilon-net (theta = 5/3), at the judging starts beyond it and wherever a closed loop turns
+that far."""
 
 
 class _FailsAboveTheta:
@@ -115,10 +117,12 @@ def test_a_failed_label_is_left_out_and_the_rest_keep_their_times(
 def test_expert_reference_leaves_out_traces_cut_by_a_failure(failing_run: _DaggerRun) -> None:
     reference = failing_run.run._reference
     _, judge = failing_run.counts[1]
-    assert reference.failures == judge == 4  # the starts with theta = 5/3
-    assert len(reference.starts) == len(reference.traces) == 12 - 4
+    above = (judging_starts(failing_run.run.problem.x0, 32)[:, 2] > THETA_MAX).sum()
+    assert reference.failures == judge >= above > 0  # those starts and loops that turn that far
+    assert len(reference.starts) == len(reference.traces) == 32 - judge
     assert (reference.starts[:, 2] <= THETA_MAX).all()
-    assert "the expert failed on 4 of 12 judging starts; those are left out" in failing_run.err
+    message = f"the expert failed on {judge} of 32 judging starts; those are left out"
+    assert message in failing_run.err
 
 
 def test_mixture_solves_are_counted(failing_run: _DaggerRun) -> None:
@@ -135,7 +139,7 @@ def test_cached_reference_keeps_what_was_left_out(failing_run: _DaggerRun) -> No
     from trainers.report import expert_reference
 
     run = failing_run.run
-    cached = expert_reference(run.dir, run.problem, run.config, n_jobs=1)
+    cached = expert_reference(run.dir, run.problem, n_jobs=1)
     assert len(failing_run.experts) == 2  # no new expert: the traces came from the cache
     np.testing.assert_array_equal(cached.starts, run._reference.starts)
     assert cached.failures == run._reference.failures

@@ -13,8 +13,9 @@ import pytest
 from cegil_gym.problems import make_problem
 from cegil_gym.stl.mining import ParetoFront, similarity_from_fronts
 from trainers import load_policy
+from trainers.certificate import HELD_OUT_SEED, uniform_starts
 from trainers.config import Config
-from trainers.grid import get_init_samples
+from trainers.policies import make_policy
 from trainers.report import (
     EXPERT_TRACES,
     PICTURES,
@@ -23,6 +24,7 @@ from trainers.report import (
     learner_front,
     main,
 )
+from trainers.run import Run
 
 REPORT = ["--max-starts", "8", "--samples", "48", "--n-jobs", "1"]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -51,9 +53,9 @@ def test_per_iteration_fronts_from_the_cached_expert(run_dir: Path) -> None:
     run = json.loads(report_path.read_text())
     config = Config(**run["config"])
     problem = make_problem(config.problem, **config.problem_kwargs)
-    expert_reference(run_dir, problem, config, max_starts=8, n_jobs=1)  # fills the cache
+    expert_reference(run_dir, problem, max_starts=8, n_jobs=1)  # fills the cache
     no_expert = dataclasses.replace(problem, expert=_no_expert)
-    reference = expert_reference(run_dir, no_expert, config, max_starts=8)  # from the cache
+    reference = expert_reference(run_dir, no_expert, max_starts=8)  # from the cache
     front = learner_front(load_policy(run_dir / "policy.pt"), reference.starts, problem)
     sigma = similarity_from_fronts(reference.front, front)
     assert sigma > 0
@@ -70,14 +72,36 @@ def _no_expert(**env_kwargs: object) -> None:
     raise AssertionError("the expert's traces should have come from the cache")
 
 
-def test_judging_starts_are_a_fixed_subset_of_the_epsilon_net() -> None:
+def test_judging_starts_are_fixed_uniform_starts_of_x0() -> None:
     x0 = make_problem("FlyingRobot-v0").x0
-    net = get_init_samples(x0, 0.8)
-    starts = judging_starts(x0, 0.8, 5)
-    assert len(starts) == 5
-    assert (starts[:, None] == net[None]).all(-1).any(-1).all()
-    np.testing.assert_array_equal(starts, judging_starts(x0, 0.8, 5))
-    np.testing.assert_array_equal(judging_starts(x0, 0.8, len(net)), net)
+    starts = judging_starts(x0, 8)
+    assert starts.shape == (8, x0.dim) and x0.contains(starts).all()
+    np.testing.assert_array_equal(starts, judging_starts(x0, 8))
+    np.testing.assert_array_equal(judging_starts(x0, 5), starts[:5])  # fewer: the first ones
+    certificate = uniform_starts(x0, 8, np.random.default_rng(HELD_OUT_SEED))
+    assert not (starts[:, None] == certificate[None]).all(-1).any()  # not the certificate's
+
+
+class _Hover:
+    """A stand-in expert that never thrusts: cheap traces, for what the starts are."""
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        return np.zeros(2), None
+
+
+def test_runs_with_different_settings_are_judged_on_the_same_starts(tmp_path: Path) -> None:
+    """sigma compares across learners: neither eps nor the seed changes the judging starts
+    (they used to be the run's own epsilon-net)."""
+    problem = dataclasses.replace(make_problem("FlyingRobot-v0"), expert=lambda **kw: _Hover())
+    references = []
+    for eps, seed in ((0.8, 0), (1.2, 1)):
+        config = Config(eps=eps, seed=seed, n_jobs=1, progress=False)
+        run = Run(config, tmp_path / f"eps{eps}", problem)
+        run.policy = make_policy(config.policy, *problem.spaces)
+        run.judge()
+        references.append(run._reference.starts)
+    np.testing.assert_array_equal(*references)
+    np.testing.assert_array_equal(references[0], judging_starts(problem.x0, 32))
 
 
 def test_report_rejects_an_unfinished_directory(tmp_path: Path) -> None:

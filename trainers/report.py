@@ -14,11 +14,13 @@ Writes into RUN_DIR, headless (matplotlib's Agg canvas, no pyplot):
   starts of X0 (``trainers.certificate``);
 * ``report.md``: one page linking them, with sigma and the other key numbers.
 
-The judging starts are the run's epsilon-net of X0 (its first nominal starts), a seeded subset
-of at most ``max_starts`` of them: the expert is slow, so its traces are simulated once per run
-and cached in ``expert_traces.npz``. The trainer judges each iteration with the same pieces::
+The judging starts are ``max_starts`` i.i.d. uniform starts of X0 drawn with
+:data:`JUDGING_SEED`: one held-out set for every run, whatever its epsilon-net or seed, so that
+the sigmas of two learners compare. The expert is slow, so its traces are simulated once per
+run and cached in ``expert_traces.npz``. The trainer judges each iteration with the same
+pieces::
 
-    reference = expert_reference(run.dir, run.problem, run.config)  # once, cached
+    reference = expert_reference(run.dir, run.problem)  # once, cached
     front = learner_front(run.policy, reference.starts, run.problem)
     row["front"], row["sigma"] = front.to_dict(), similarity_from_fronts(reference.front, front)
 """
@@ -44,9 +46,8 @@ from cegil_gym.rollout import Policy, rollout
 from cegil_gym.specs import PSTLSpec
 from cegil_gym.stl.mining import ParetoFront, check_monotone, mine_front, similarity_from_fronts
 from cegil_gym.stl.syntax import Formula, Predicate, Var
-from trainers.certificate import Certificate, certify
+from trainers.certificate import Certificate, certify, uniform_starts
 from trainers.config import Config
-from trainers.grid import get_init_samples
 from trainers.policies import load_policy
 from trainers.storage import atomic_write
 
@@ -62,6 +63,8 @@ PICTURES = {
     "rmse": "rmse.png",
     "robustness": "robustness.png",
 }
+JUDGING_SEED = 271828
+"""Seed of sigma's judging starts: not the certificate's (``HELD_OUT_SEED``) nor a run's."""
 RASTER = 400  # pixels per axis of the False-domain raster of Fig. 2
 SHOWN_TRAJECTORIES = 8
 
@@ -86,19 +89,18 @@ class ExpertReference:
     failures: int = 0
 
 
-def judging_starts(x0: Box, eps: float, max_starts: int, seed: int = 0) -> np.ndarray:
-    """The epsilon-net of X0 with half side ``eps``, a seeded subset if it has more points.
+def judging_starts(x0: Box, samples: int, seed: int = JUDGING_SEED) -> np.ndarray:
+    """``samples`` i.i.d. uniform starts of X0 from ``seed``: the same set for every learner.
+
+    A set of its own, not the run's epsilon-net: learners trained with different eps were
+    judged on different starts, so their sigmas did not compare. The first ``n`` starts of a
+    larger set are the ``n`` of a smaller one.
 
     :param x0: the initial set.
-    :param eps: the run's epsilon.
-    :param max_starts: most starts kept (each costs one expert trace, ~0.2 s).
-    :param seed: seed of the subset.
+    :param samples: how many (each costs one expert trace, ~0.2 s).
+    :param seed: seed of ``numpy.random.default_rng`` that draws them.
     """
-    starts = get_init_samples(x0, eps)
-    if len(starts) <= max_starts:
-        return starts
-    keep = np.random.default_rng(seed).choice(len(starts), max_starts, replace=False)
-    return starts[np.sort(keep)]
+    return uniform_starts(x0, samples, np.random.default_rng(seed))
 
 
 def closed_loop_states(policy: Policy, problem: Problem, starts: np.ndarray) -> list[np.ndarray]:
@@ -110,7 +112,6 @@ def closed_loop_states(policy: Policy, problem: Problem, starts: np.ndarray) -> 
 def expert_reference(
     directory: Path,
     problem: Problem,
-    config: Config,
     *,
     max_starts: int = 32,
     n_jobs: int = 2,
@@ -126,12 +127,11 @@ def expert_reference(
     :param directory: the run directory; ``expert_traces.npz`` there is reused when it holds
         the same starts and plant, else (re)written.
     :param problem: the run's problem (X0, spec, expert).
-    :param config: the run's settings (eps).
-    :param max_starts: most judging starts.
+    :param max_starts: how many judging starts (:func:`judging_starts`).
     :param n_jobs: worker processes for the expert.
     :param executor: where the expert runs instead (a Dask cluster, ``--scheduler``).
     """
-    starts = judging_starts(problem.x0, config.eps, max_starts)
+    starts = judging_starts(problem.x0, max_starts)
     path = Path(directory) / EXPERT_TRACES
     plant = _plant(problem)
     cached = _load_traces(path, starts, plant)
@@ -413,7 +413,7 @@ def report(
     """Judge the run in ``directory``, write its pictures and ``report.md``; the key numbers.
 
     :param directory: a finished run directory (``report.json``, ``policy.pt``).
-    :param max_starts: most judging starts (expert traces, cached).
+    :param max_starts: how many judging starts (expert traces, cached).
     :param samples: held-out uniform starts of the certificate, when the run has none.
     :param n_jobs: worker processes for the expert.
     :param executor: where the expert runs instead (a Dask cluster, ``--scheduler``).
@@ -423,7 +423,7 @@ def report(
     problem = make_problem(config.problem, **config.problem_kwargs)
     policy = load_policy(directory / "policy.pt")
     reference = expert_reference(
-        directory, problem, config, max_starts=max_starts, n_jobs=n_jobs, executor=executor
+        directory, problem, max_starts=max_starts, n_jobs=n_jobs, executor=executor
     )
     check_monotone(problem.spec, reference.traces, problem.dt)
     learner_traces = closed_loop_states(policy, problem, reference.starts)
@@ -462,7 +462,8 @@ def report(
         f"sigma on the slice {', '.join(held) or 'none'} = p_bar": f"{sigma_slice:.4f}",
         "vol False(C) / vol False(N)": f"{reference.front.false_volume:.2f} / "
         f"{front.false_volume:.2f}",
-        "judging starts (epsilon-net)": f"{len(reference.starts)} (eps = {config.eps})",
+        "judging starts": f"{len(reference.starts)} i.i.d. uniform starts of X0 (seed "
+        f"{JUDGING_SEED}), the same for every run",
         "violations of Phi(p_bar)": f"{certificate.violations} of {certificate.samples:,} "
         f"held-out i.i.d. uniform starts of X0 (seed {certificate.seed}, the starts of "
         "`python -m trainers.evaluate`)",
@@ -504,7 +505,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("run_dir", type=Path, help="a finished run of trainers.cegil_dagger")
-    parser.add_argument("--max-starts", type=int, default=32, help="most judging starts")
+    parser.add_argument("--max-starts", type=int, default=32, help="how many judging starts")
     parser.add_argument(
         "--samples", type=int, default=10_000, help="certificate starts, if the run has none"
     )

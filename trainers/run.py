@@ -357,9 +357,8 @@ class Run:
         """
         if self._reference is None:
             self._reference = expert_reference(
-                self.dir, self.problem, self.config, n_jobs=self.config.n_jobs,
-                executor=self.executor,
-            )  # fmt: skip
+                self.dir, self.problem, n_jobs=self.config.n_jobs, executor=self.executor
+            )
             self._expert_failures += self._reference.failures
         front = learner_front(self.policy, self._reference.starts, self.problem)
         return similarity_from_fronts(self._reference.front, front), front.to_dict()
