@@ -4,10 +4,10 @@ Runs CEGIL (Algorithms 1-3 of Dang et al., :mod:`trainers.cegil`) or, with
 ``--algorithm dagger``, the DAgger baseline (:mod:`trainers.dagger`) on a problem of the
 registry (:mod:`cegil_gym.problems`; ``--problem package.module:factory`` for a user's own),
 with the settings of :class:`trainers.config.Config` from flags and ``--config FILE.toml``.
-Each iteration is checkpointed atomically in the run directory and a run resumes with
-``--resume DIR``. The final network gets a certificate: the Clopper-Pearson bound on its
-violation probability from fresh held-out uniform starts (:mod:`trainers.certificate`), in
-``report.json`` and the last line.
+Each iteration is checkpointed all or nothing in the run directory (a Ctrl-C at any moment
+leaves one whole iteration) and a run resumes with ``--resume DIR``. The final network gets a
+certificate: the Clopper-Pearson bound on its violation probability from fresh held-out
+uniform starts (:mod:`trainers.certificate`), in ``report.json`` and the last line.
 
 With ``--scheduler tcp://host:8786`` (or ``local[:N]``) the expert's simulations run on a Dask
 cluster (:mod:`cegil_gym.executors`), with the same results; a scheduler that does not answer
@@ -15,7 +15,8 @@ is an error (exit 2) before any work.
 
 Exit codes: 0 "No counter-example found.", 3 "Counter-examples do not add new data.",
 4 k_max reached with "New data available for training.", 2 bad arguments, 130 interrupted
-(resume with ``--resume``).
+(resume with ``--resume``); ``--resume`` of a run that already ended with one of the first two
+statuses says so and exits 0 (a run stopped by k_max goes on with a larger ``--k-max``).
 """
 
 from __future__ import annotations
@@ -24,10 +25,11 @@ import argparse
 import dataclasses
 import json
 import shutil
+import signal
 import sys
 import time
-from collections.abc import Sequence
-from contextlib import ExitStack
+from collections.abc import Iterator, Sequence
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -51,8 +53,9 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m trainers.cegil_dagger",
         description="Counter-example guided imitation learning of the NMPC expert (Dang et al.).",
-        epilog="Exit codes: 0 no counter-example found; 3 counter-examples add no new data; "
-        "4 k_max reached with new data; 2 bad arguments; 130 interrupted (use --resume).",
+        epilog="Exit codes: 0 no counter-example found (or --resume of a run that already "
+        "ended); 3 counter-examples add no new data; 4 k_max reached with new data; 2 bad "
+        "arguments; 130 interrupted (use --resume).",
     )
     parser.add_argument("--config", type=Path, help="TOML file of settings (flags override it)")
     parser.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR")
@@ -119,28 +122,46 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _train(run: Run, resumed: bool) -> int:
     """The loop, the certificate and the report of ``run``; the exit code."""
     print(f"run directory: {run.dir}", flush=True)
+    if resumed and run.status != NEW_DATA and not run.needs_certificate():
+        print(
+            f"the run already ended at iteration {run.history[-1].iteration} with "
+            f'"{run.status}": there is nothing to continue',
+            flush=True,
+        )
+        return 0
     started = time.perf_counter()
     try:
-        status = (cegil if run.config.algorithm == "cegil" else dagger)(run)
-        certificate = run.certificate
-        if certificate is None and run.config.certificate and run.policy is not None:
-            certificate = run.certify()
-        elapsed = time.perf_counter() - started
-        report(run.dir, n_jobs=run.config.n_jobs, executor=run.executor)
+        with _interrupts():
+            status = (cegil if run.config.algorithm == "cegil" else dagger)(run)
+            if run.needs_certificate():
+                run.certify()
     except KeyboardInterrupt:
         return _interrupted(run, resumed)
-    except SystemError as e:
-        if not _from_interrupt(e):
-            raise
-        return _interrupted(run, resumed)
+    elapsed = time.perf_counter() - started
+    try:
+        with _interrupts():
+            report(run.dir, n_jobs=run.config.n_jobs, executor=run.executor)
+    except KeyboardInterrupt:
+        return _interrupted_report(run)
     print(
         f"{status} ({run.iteration} iterations, {elapsed:.0f} s; policy: "
         f"{run.dir / 'policy.pt'}; report: {run.dir / 'report.md'})",
         flush=True,
     )
-    if certificate is not None:
-        print(f"certificate: {certificate.summary()}", flush=True)
+    if run.certificate is not None:
+        print(f"certificate: {run.certificate.summary()}", flush=True)
     return EXIT_CODES[status]
+
+
+@contextmanager
+def _interrupts() -> Iterator[None]:
+    """Ctrl-C as a KeyboardInterrupt, also where C code turned it into a SystemError."""
+    try:
+        yield
+    except SystemError as e:
+        if not _from_interrupt(e):
+            raise
+        raise KeyboardInterrupt from e
 
 
 def _from_interrupt(error: BaseException | None) -> bool:
@@ -155,9 +176,10 @@ def _from_interrupt(error: BaseException | None) -> bool:
 
 def _interrupted(run: Run, resumed: bool) -> int:
     """Say what Ctrl-C left: the last finished iteration, or nothing (then no directory)."""
-    if run.history:
+    saved = run.saved_iteration()
+    if saved is not None:
         print(
-            f"\ninterrupted; iteration {run.history[-1].iteration} is the last finished one, "
+            f"\ninterrupted; iteration {saved} is the last finished one, "
             f"saved in {run.dir}: continue with --resume {run.dir}",
             file=sys.stderr,
         )
@@ -173,5 +195,20 @@ def _interrupted(run: Run, resumed: bool) -> int:
     return EXIT_INTERRUPTED
 
 
+def _interrupted_report(run: Run) -> int:
+    """Say what Ctrl-C in the report left: a finished run, saved, whose report is to redo."""
+    print(
+        f"\ninterrupted in the report; the run ended at iteration {run.history[-1].iteration} "
+        f'with "{run.status}" and is saved in {run.dir}: write its report with '
+        f"python -m trainers.report {run.dir}",
+        file=sys.stderr,
+    )
+    return EXIT_INTERRUPTED
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    # The run is over: a Ctrl-C now would only turn the interpreter's tear-down (torch's exit
+    # handlers) into a traceback under the run's last line.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.exit(code)
