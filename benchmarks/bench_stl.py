@@ -1,7 +1,9 @@
 """STL robustness speed against rtamt and stlrom; writes the ``## STL`` section of BENCHMARKS.md.
 
 Run by hand: ``python -m benchmarks.bench_stl`` (``--quick``: tiny sizes, prints only). Not a
-test. stlrom builds from source with bison and flex: ``benchmarks/install_stlrom.sh``.
+test. stlrom builds from source with bison and flex: ``benchmarks/install_stlrom.sh``. A peer
+that is not installed is skipped (its columns show "-") with its install hint, as
+``bench_falsify`` skips psy-taliro.
 
 (a) Phi(p_bar) on 1000 traces of 151 samples (dt = 0.1): ours in one batched call, the peers
     one trace at a time (neither takes a batch).
@@ -19,12 +21,14 @@ In Phi every such window reaches past the last sample, so nothing is left out.
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
+import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-import rtamt
 
 from benchmarks.common import load_note, median_time, write_section
 from cegil_gym.specs import FLYING_ROBOT_FORMULA
@@ -50,14 +54,31 @@ from cegil_gym.stl import (
     robustness_trace,
 )
 
-try:
+if TYPE_CHECKING:
     import stlrom
-except ImportError as err:
-    raise SystemExit("stlrom is not installed: run benchmarks/install_stlrom.sh") from err
 
 P_BAR = {"s_ov": 15.0, "tau_tr": 14.0, "s_st": 2.0}
 WINDOW_FORMULA = "eventually[0, 14] (y > 0.5)"
 COMMAND = "python -m benchmarks.bench_stl"
+PEERS = {
+    "rtamt": 'pip install "rtamt>=0.4.10"',  # also in the test extra
+    "stlrom": "benchmarks/install_stlrom.sh",  # builds it from source
+}
+"""Each peer and the command that installs it."""
+
+
+def installed_peers() -> frozenset[str]:
+    """The peers that import; each missing one is named on stderr with its install hint."""
+    found = set()
+    for name, hint in PEERS.items():
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            print(f"{name} is not installed, its columns are skipped: install it with {hint}",
+                  file=sys.stderr)  # fmt: skip
+        else:
+            found.add(name)
+    return frozenset(found)
 
 
 def _breach_number(value: float) -> str:
@@ -118,6 +139,8 @@ def to_breach(formula: Formula, horizon: float) -> str:
 def rtamt_monitor(formula: Formula, dt: float) -> Callable[[np.ndarray], np.ndarray]:
     """rtamt's discrete offline monitor of a parameter-free formula over ``y``: rho at every
     sample of one trace (rtamt has no batch and no t = 0-only evaluation)."""
+    import rtamt
+
     spec = rtamt.StlDiscreteTimeOfflineSpecification()
     spec.declare_var("y", "float")
     spec.spec = str(formula).replace("inf)", "inf]")
@@ -141,6 +164,8 @@ def stlrom_feeder(
 ) -> Callable[[np.ndarray], stlrom.STLDriver]:
     """One trace of ``y`` -> a copy of a parsed stlrom driver holding it, fed sample by sample
     (stlrom's only input path); :func:`stlrom_rho` then evaluates it."""
+    import stlrom
+
     template = stlrom.STLDriver()
     text = f"signal y\nphi := {to_breach(formula, horizon(n_samples, dt))}\n"
     if not template.parse_string(text):
@@ -163,8 +188,11 @@ def stlrom_rho(driver: stlrom.STLDriver) -> float:
     return driver.get_monitor("phi").eval_rob()
 
 
-def case_batch(n_traces: int, n_peer: int, repeats: int) -> dict[str, float]:
-    """(a): seconds per trace, and max |ours - peer| of rho at t = 0 on the peers' traces."""
+def case_batch(
+    n_traces: int, n_peer: int, repeats: int, peers: Collection[str]
+) -> dict[str, float | str]:
+    """(a): seconds per trace, and max |ours - peer| of rho at t = 0 on the peers' traces,
+    for the installed ``peers`` only."""
     phi = parse(FLYING_ROBOT_FORMULA)
     concrete = phi.substitute(P_BAR)
     rng = np.random.default_rng(0)
@@ -175,95 +203,140 @@ def case_batch(n_traces: int, n_peer: int, repeats: int) -> dict[str, float]:
     y = amp * np.exp(-rate * t) * np.abs(np.cos(freq * t)) + 0.3
     ours = robustness(phi, {"y": y}, 0.1, P_BAR)
     subset = y[:n_peer]  # the peers are slow: time and check them on the first traces
-    by_rtamt = rtamt_monitor(concrete, 0.1)
-    feed = stlrom_feeder(concrete, 0.1, len(t))
-    feed_linear = stlrom_feeder(concrete, 0.1, len(t), "LINEAR")
-    fed = [feed(trace) for trace in subset]
 
     def max_diff(rho_of: Callable[[np.ndarray], float]) -> float:
         return max(
             abs(rho_of(trace) - rho) for trace, rho in zip(subset, ours[:n_peer], strict=True)
         )
 
-    return {
+    result: dict[str, float | str] = {
         "ours": median_time(lambda: robustness(phi, {"y": y}, 0.1, P_BAR), repeats) / n_traces,
-        "rtamt": median_time(lambda: [by_rtamt(trace) for trace in subset], 3) / n_peer,
-        "stlrom": median_time(lambda: [stlrom_rho(feed(trace)) for trace in subset], 3) / n_peer,
-        "stlrom_eval": median_time(lambda: [stlrom_rho(driver) for driver in fed], 3) / n_peer,
-        "rtamt_diff": max_diff(lambda trace: by_rtamt(trace)[0]),
-        "stlrom_diff": max_diff(lambda trace: stlrom_rho(feed(trace))),
-        "linear_diff": max_diff(lambda trace: stlrom_rho(feed_linear(trace))),
         "violations": int(np.sum(ours < 0)),
         "breach": to_breach(concrete, horizon(len(t), 0.1)),
     }
+    if "rtamt" in peers:
+        by_rtamt = rtamt_monitor(concrete, 0.1)
+        result["rtamt"] = median_time(lambda: [by_rtamt(trace) for trace in subset], 3) / n_peer
+        result["rtamt_diff"] = max_diff(lambda trace: by_rtamt(trace)[0])
+    if "stlrom" in peers:
+        feed = stlrom_feeder(concrete, 0.1, len(t))
+        feed_linear = stlrom_feeder(concrete, 0.1, len(t), "LINEAR")
+        fed = [feed(trace) for trace in subset]
+        result["stlrom"] = median_time(lambda: [stlrom_rho(feed(s)) for s in subset], 3) / n_peer
+        result["stlrom_eval"] = median_time(lambda: [stlrom_rho(d) for d in fed], 3) / n_peer
+        result["stlrom_diff"] = max_diff(lambda trace: stlrom_rho(feed(trace)))
+        result["linear_diff"] = max_diff(lambda trace: stlrom_rho(feed_linear(trace)))
+    return result
 
 
-def case_long_window(n_samples: int, dt: float, repeats: int) -> dict[str, float]:
-    """(b): seconds per call, and max |ours - peer|; rtamt runs once (it slices the window at
-    every sample, O(T w))."""
+def case_long_window(
+    n_samples: int, dt: float, repeats: int, peers: Collection[str]
+) -> dict[str, float]:
+    """(b): seconds per call, and max |ours - peer|, for the installed ``peers`` only; rtamt
+    runs once (it slices the window at every sample, O(T w))."""
     formula = parse(WINDOW_FORMULA)
     t = np.arange(n_samples) * dt
     y = np.abs(np.sin(0.7 * t)) * np.exp(-0.05 * t)
     ours_trace = robustness_trace(formula, {"y": y}, dt)
-    feed = stlrom_feeder(formula, dt, n_samples)
-    fed = feed(y)
-    start = time.perf_counter()
-    rtamt_trace = rtamt_monitor(formula, dt)(y)
-    rtamt_seconds = time.perf_counter() - start
-    return {
+    result = {
         "ours_zero": median_time(lambda: robustness(formula, {"y": y}, dt), repeats),
         "ours_trace": median_time(lambda: robustness_trace(formula, {"y": y}, dt), repeats),
-        "rtamt": rtamt_seconds,
-        "stlrom": median_time(lambda: stlrom_rho(feed(y)), 3),
-        "stlrom_eval": median_time(lambda: stlrom_rho(fed), 3),
-        "rtamt_diff": float(np.max(np.abs(rtamt_trace - ours_trace))),
-        "stlrom_diff": abs(stlrom_rho(fed) - ours_trace[0]),
-        "linear_diff": abs(
-            stlrom_rho(stlrom_feeder(formula, dt, n_samples, "LINEAR")(y)) - ours_trace[0]
-        ),
     }
+    if "rtamt" in peers:
+        start = time.perf_counter()
+        rtamt_trace = rtamt_monitor(formula, dt)(y)
+        result["rtamt"] = time.perf_counter() - start
+        result["rtamt_diff"] = float(np.max(np.abs(rtamt_trace - ours_trace)))
+    if "stlrom" in peers:
+        feed = stlrom_feeder(formula, dt, n_samples)
+        fed = feed(y)
+        linear = stlrom_feeder(formula, dt, n_samples, "LINEAR")(y)
+        result["stlrom"] = median_time(lambda: stlrom_rho(feed(y)), 3)
+        result["stlrom_eval"] = median_time(lambda: stlrom_rho(fed), 3)
+        result["stlrom_diff"] = abs(stlrom_rho(fed) - ours_trace[0])
+        result["linear_diff"] = abs(stlrom_rho(linear) - ours_trace[0])
+    return result
+
+
+def _us(seconds: float) -> str:
+    return f"{seconds * 1e6:,.1f} us"
+
+
+def _ms(seconds: float) -> str:
+    return f"{seconds * 1e3:,.2f} ms"
+
+
+def _table(a: dict, b: dict, sizes: dict) -> str:
+    """Times and ratios; "-" where a peer has no figure (not installed, or not that row)."""
+
+    def time_of(case: dict, key: str, unit: Callable[[float], str]) -> str:
+        return unit(case[key]) if key in case else "-"
+
+    def ratio(case: dict, key: str, ours: str) -> str:
+        return f"{case[key] / case[ours]:,.0f}x" if key in case else "-"
+
+    return "\n".join([
+        "| case | ours | rtamt | stlrom | rtamt / ours | stlrom / ours |",
+        "|---|---:|---:|---:|---:|---:|",
+        f"| (a) Phi(p_bar), {sizes['a']:,} x 151 samples, per trace | {_us(a['ours'])} | "
+        f"{time_of(a, 'rtamt', _us)} | {time_of(a, 'stlrom', _us)} | "
+        f"{ratio(a, 'rtamt', 'ours')} | {ratio(a, 'stlrom', 'ours')} |",
+        f"| (b) `{WINDOW_FORMULA}`, {sizes['b']:,} samples, dt = {sizes['dt']:g}, "
+        f"rho at t = 0 | {_ms(b['ours_zero'])} | - | {time_of(b, 'stlrom', _ms)} | - | "
+        f"{ratio(b, 'stlrom', 'ours_zero')} |",
+        f"| (b) the same, whole robustness trace | {_ms(b['ours_trace'])} | "
+        f"{time_of(b, 'rtamt', _ms)} | - | {ratio(b, 'rtamt', 'ours_trace')} | - |",
+    ])  # fmt: skip
 
 
 def report(a: dict, b: dict, sizes: dict, load: str) -> str:
-    """The section body: one table of times and ratios, then agreement and conditions."""
-
-    def us(seconds: float) -> str:
-        return f"{seconds * 1e6:,.1f} us"
-
-    def ms(seconds: float) -> str:
-        return f"{seconds * 1e3:,.2f} ms"
-
-    lines = [
-        "| case | ours | rtamt | stlrom | rtamt / ours | stlrom / ours |",
-        "|---|---:|---:|---:|---:|---:|",
-        f"| (a) Phi(p_bar), {sizes['a']:,} x 151 samples, per trace | {us(a['ours'])} | "
-        f"{us(a['rtamt'])} | {us(a['stlrom'])} | {a['rtamt'] / a['ours']:,.0f}x | "
-        f"{a['stlrom'] / a['ours']:,.0f}x |",
-        f"| (b) `{WINDOW_FORMULA}`, {sizes['b']:,} samples, dt = {sizes['dt']:g}, "
-        f"rho at t = 0 | {ms(b['ours_zero'])} | - | {ms(b['stlrom'])} | - | "
-        f"{b['stlrom'] / b['ours_zero']:,.0f}x |",
-        f"| (b) the same, whole robustness trace | {ms(b['ours_trace'])} | {ms(b['rtamt'])} | - | "
-        f"{b['rtamt'] / b['ours_trace']:,.0f}x | - |",
-    ]
-    return "\n".join(lines) + (
-        f"\n\nMedians over repeats, peers in the same run; the peers take one trace at a time and "
+    """The section body: one table of times and ratios, then agreement and conditions; a
+    peer missing from ``a`` and ``b`` (not installed) is named with its install hint."""
+    notes = [
+        "Medians over repeats, peers in the same run; the peers take one trace at a time and "
         f"are timed on the first {sizes['peer']} traces of (a) and once (rtamt) or 3 times "
-        f"(stlrom) in (b). A stlrom time includes copying a parsed driver and feeding the samples, "
-        f"one `add_sample` call each (its only input path); `get_monitor` + `eval_rob` on a fed "
-        f"driver alone take {us(a['stlrom_eval'])} per trace in (a) and {ms(b['stlrom_eval'])} "
-        f"in (b). rtamt's time includes building its dict of lists; it evaluates every sample, "
-        f"so it sits in the whole-trace row.\n\n"
-        f"Agreement, max |ours - peer|: (a) rtamt {a['rtamt_diff']:.1e}, stlrom "
-        f"{a['stlrom_diff']:.1e} (rho at t = 0); (b) rtamt {b['rtamt_diff']:.1e} (whole trace), "
-        f"stlrom {b['stlrom_diff']:.1e} (t = 0). stlrom runs with PREVIOUS (sample-and-hold) "
-        f"interpolation; with its default LINEAR the difference is {a['linear_diff']:.1e} in (a) "
-        f"and {b['linear_diff']:.1e} in (b). Agreement on Phi does not carry over to every "
-        f"formula (the docstring of `benchmarks/bench_stl.py` says where stlrom differs). "
+        "(stlrom) in (b)."
+    ]
+    agreement = []
+    if "stlrom" in a:
+        notes.append(
+            "A stlrom time includes copying a parsed driver and feeding the samples, one "
+            "`add_sample` call each (its only input path); `get_monitor` + `eval_rob` on a fed "
+            f"driver alone take {_us(a['stlrom_eval'])} per trace in (a) and "
+            f"{_ms(b['stlrom_eval'])} in (b)."
+        )
+    if "rtamt" in a:
+        notes.append(
+            "rtamt's time includes building its dict of lists; it evaluates every sample, so it "
+            "sits in the whole-trace row."
+        )
+        agreement.append(
+            f"(a) rtamt {a['rtamt_diff']:.1e} (rho at t = 0), (b) rtamt {b['rtamt_diff']:.1e} "
+            "(whole trace)"
+        )
+    if "stlrom" in a:
+        agreement.append(
+            f"(a) stlrom {a['stlrom_diff']:.1e}, (b) stlrom {b['stlrom_diff']:.1e} (t = 0). "
+            "stlrom runs with PREVIOUS (sample-and-hold) interpolation; with its default LINEAR "
+            f"the difference is {a['linear_diff']:.1e} in (a) and {b['linear_diff']:.1e} in (b)"
+        )
+    missing = [f"{peer} (install it with `{cmd}`)" for peer, cmd in PEERS.items() if peer not in a]
+    paragraphs = [_table(a, b, sizes), " ".join(notes)]
+    if agreement:
+        paragraphs.append(
+            f"Agreement, max |ours - peer|: {'; '.join(agreement)}. Agreement on Phi does not "
+            "carry over to every formula (the docstring of `benchmarks/bench_stl.py` says where "
+            "stlrom differs)."
+        )
+    if missing:
+        paragraphs.append(f"Not installed, so skipped: {'; '.join(missing)}.")
+    paragraphs.append(
         f"(a) has {a['violations']} violating traces out of {sizes['a']:,}. stlrom's formula "
         f"for (a), by `to_breach`: `{a['breach']}`.\n\n"
         f"Targets: (a) <= 10 us per trace, (b) <= 5 ms. {load} (the machine is shared with "
         "other jobs)."
     )
+    return "\n\n".join(paragraphs)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -277,8 +350,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     else:
         sizes = {"a": 1000, "peer": 100, "b": 100_001, "dt": 1e-3}
         repeats = 30
-    a = case_batch(sizes["a"], sizes["peer"], repeats)
-    b = case_long_window(sizes["b"], sizes["dt"], repeats)
+    peers = installed_peers()
+    a = case_batch(sizes["a"], sizes["peer"], repeats, peers)
+    b = case_long_window(sizes["b"], sizes["dt"], repeats, peers)
     body = report(a, b, sizes, load_note(load_before))
     print(body)
     if not args.quick:

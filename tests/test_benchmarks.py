@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -22,6 +24,7 @@ from benchmarks import (
     bench_learning,
     bench_main_job,
     bench_seeds,
+    bench_stl,
 )
 from benchmarks.common import BENCHMARKS_MD
 from trainers.config import Config
@@ -51,6 +54,33 @@ def test_quick_mode_runs_without_writing(
     bench.main(["--quick", "--policy", str(tiny_policy)])
     assert row in capsys.readouterr().out
     assert (BENCHMARKS_MD.read_text() if BENCHMARKS_MD.exists() else None) == before
+
+
+@pytest.mark.parametrize("hidden", [None, "stlrom", "rtamt"])
+def test_stl_quick_mode_skips_a_missing_peer_with_its_install_hint(
+    hidden: str | None, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A peer that does not import (made so by a None in sys.modules) loses its columns and
+    is named with its install command; an installed one agrees with ours exactly on Phi."""
+    installed = {p for p in bench_stl.PEERS if importlib.util.find_spec(p) and p != hidden}
+    if hidden is not None:
+        monkeypatch.setitem(sys.modules, hidden, None)
+    before = BENCHMARKS_MD.read_text()
+    bench_stl.main(["--quick"])
+    out, err = capsys.readouterr()
+    (row,) = [line for line in out.splitlines() if line.startswith("| (a) Phi(p_bar), 20 x")]
+    cells = [c.strip() for c in row.split("|")[3:7]]  # rtamt, stlrom, rtamt / ours, stlrom / ours
+    columns = {"rtamt": (cells[0], cells[2]), "stlrom": (cells[1], cells[3])}
+    for peer, hint in bench_stl.PEERS.items():
+        seconds, ratio = columns[peer]
+        skipped = f"{peer} is not installed, its columns are skipped: install it with {hint}"
+        if peer in installed:
+            assert seconds.endswith(" us") and ratio.endswith("x") and skipped not in err
+            assert f"(a) {peer} 0.0e+00" in out  # ours and the peer agree on Phi
+        else:
+            assert seconds == ratio == "-" and skipped in err
+            assert f"{peer} (install it with `{hint}`)" in out
+    assert BENCHMARKS_MD.read_text() == before
 
 
 def test_main_job_quick_mode_keeps_and_judges_the_run(
