@@ -1,8 +1,9 @@
 """CEGIL vs classic DAgger vs behaviour cloning at equal expert cost.
 
 Run: ``python -m benchmarks.bench_learning [--quick]``; writes the "Learning" section of
-BENCHMARKS.md. CEGIL runs first on its default settings; its expert solves S set the budget
-of the others:
+BENCHMARKS.md and keeps the runs in ``runs/bench_learning`` (``--output``), while ``--quick``
+trains in a temporary folder that it removes. CEGIL runs first on its default settings; its
+expert solves S set the budget of the others:
 
 * behaviour cloning: one iteration (the epsilon-net traces of the expert, filtered, trained
   once) on an epsilon-net fine enough to cost about S solves;
@@ -17,13 +18,14 @@ expert, wall time.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
+import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from tempfile import mkdtemp
 
 from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, write_section
 from cegil_gym.problems import make_problem
@@ -35,11 +37,13 @@ from trainers.grid import get_init_samples
 from trainers.policies import load_policy
 
 STEPS = 38
+OUTPUT = Path("runs/bench_learning")
+"""Where the full benchmark keeps its runs, one ``tmp*`` folder per training."""
 
 
 def train(flags: Sequence[str], output: Path) -> tuple[Path, float]:
     """Run the trainer with ``flags`` into a fresh folder; (run directory, wall time)."""
-    folder = Path(mkdtemp(dir=output))
+    folder = Path(tempfile.mkdtemp(dir=output))
     started = time.perf_counter()
     cegil_dagger.main([*flags, "--output-dir", str(folder), "--no-progress"])
     (directory,) = folder.iterdir()
@@ -151,13 +155,21 @@ def table(rows: list[tuple[str, dict]]) -> str:
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="tiny runs, no BENCHMARKS.md")
-    parser.add_argument("--output", type=Path, default=Path("runs/bench_learning"))
+    parser.add_argument(
+        "--output",
+        type=Path,
+        help=f"keep the runs here (default: {OUTPUT}; with --quick a temporary folder, removed)",
+    )
     parser.add_argument("--cegil-run", type=Path, help="reuse this finished CEGIL run")
     args = parser.parse_args(argv)
-    args.output.mkdir(parents=True, exist_ok=True)
     flags = QUICK_TRAINER_FLAGS if args.quick else []
     load_before = os.getloadavg()[0]
-    rows = run(flags, 200 if args.quick else 10_000, args.output, args.cegil_run)
+    with contextlib.ExitStack() as stack:
+        output = args.output or (
+            Path(stack.enter_context(tempfile.TemporaryDirectory())) if args.quick else OUTPUT
+        )
+        output.mkdir(parents=True, exist_ok=True)
+        rows = run(flags, 200 if args.quick else 10_000, output, args.cegil_run)
     print(table(rows))
     if not args.quick:
         write_section(

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import sys
+import tempfile
 from pathlib import Path
 from types import ModuleType
 
@@ -127,6 +129,35 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     bench_seeds.main(["--quick", "--seeds", "0", "1", "--output-dir", str(tmp_path)])
     assert len(list(tmp_path.iterdir())) == 2  # finished runs are judged, not run again
     assert capsys.readouterr().out.count("| 0 | ") == 2
+    assert BENCHMARKS_MD.read_text() == before
+
+
+def test_learning_quick_mode_judges_at_equal_cost_and_leaves_no_runs(
+    tiny_run: tuple[Path, int],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Behaviour cloning and DAgger trained at the shared tiny CEGIL run's expert cost (~25 s),
+    in a temporary folder that is gone afterwards: no runs/bench_learning/tmp* in the working
+    directory, nothing left in the temporary directory."""
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    monkeypatch.chdir(tmp_path)
+    before = BENCHMARKS_MD.read_text()
+    bench_learning.main(["--quick", "--cegil-run", str(tiny_run[0])])
+    rows = {line.split(" | ")[0][2:]: line.split(" | ") for line in
+            capsys.readouterr().out.splitlines() if line.startswith("| ")}  # fmt: skip
+    report = json.loads((tiny_run[0] / "report.json").read_text())
+    budget = sum(r["expert_solves"] for r in report["iterations"])
+    solves = {name: int(rows[name][2].replace(",", "")) for name in
+              ("CEGIL", "behaviour cloning", "DAgger")}  # fmt: skip
+    assert solves["CEGIL"] == budget
+    assert solves["behaviour cloning"] >= budget and solves["DAgger"] >= budget
+    assert rows["behaviour cloning"][3] == "1"  # one iteration
+    assert all(rows[name][5].endswith(" / 200") for name in solves)
+    assert list(tmp_path.iterdir()) == [scratch] and list(scratch.iterdir()) == []
     assert BENCHMARKS_MD.read_text() == before
 
 
