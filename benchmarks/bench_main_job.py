@@ -54,14 +54,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     ])  # fmt: skip
     print(table)
     print(f"trainers.evaluate: {check.stdout.strip()}")
-    print(f"ratio paper / ours: {PAPER_MINUTES * 60 / wall:.1f}x")
-    if not args.quick:
+    if not args.quick:  # a tiny run's wall time says nothing beside the paper's full one
+        ratio = PAPER_MINUTES * 60 / wall
+        print(f"ratio paper / ours: {ratio:.1f}x")
         # The last iteration trains only if it found new data; sigma is the final policy's.
         final_sigma = next(r["sigma"] for r in reversed(rows) if r["sigma"] is not None)
         per_iteration = ", ".join(f"{r['wall_time']:.0f}" for r in rows)
         write_section(
             "Main job",
-            f"{table}\n\nPaper / ours: {PAPER_MINUTES * 60 / wall:.1f}x less wall time on 2 "
+            f"{table}\n\nPaper / ours: {ratio:.1f}x less wall time on 2 "
             f"cores instead of 8. Seconds per iteration: {per_iteration} (the wall time "
             "above adds start-up and the final report). The final policy, by "
             f"`python -m trainers.evaluate RUN_DIR`: {check.stdout.strip()}. The run: falsifier "

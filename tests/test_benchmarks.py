@@ -94,6 +94,7 @@ def test_main_job_quick_mode_keeps_and_judges_the_run(
     out = capsys.readouterr().out
     assert "| this machine, quick flags | 2 |" in out
     assert "of 64 uniform starts of X0 violate" in out and "corners of X0: " in out
+    assert "paper / ours" not in out  # a tiny run's wall time beside the paper's says nothing
     (run_dir,) = tmp_path.iterdir()
     assert (run_dir / "policy.pt").exists() and (run_dir / "report.json").exists()
     assert BENCHMARKS_MD.read_text() == before
