@@ -44,19 +44,30 @@ BALL = dataclasses.replace(
 )
 
 
+def ball_robustness(starts: np.ndarray) -> np.ndarray:
+    """rho of BALL by hand: the distance of each start from TARGET (X0 scaled), less RADIUS."""
+    return np.linalg.norm((starts[:, FREE] - X0.low[FREE]) / SPAN - TARGET, axis=1) - RADIUS
+
+
 @pytest.mark.parametrize("method", ["global-nelder-mead", "cmaes"])
 def test_finds_a_small_interior_region(method):
+    """The ball holds ~0.1% of X0, so 300 uniform starts hit it 0.3 times on average (seed 1's
+    random search: 0); a search that descends rho keeps sampling inside once it got there."""
     result = falsify(Coast(), BALL, budget=300, method=method, batch_size=16, seed=1)
-    assert result.counter_examples, f"{method} missed; min rho {result.min_robustness}"
+    assert result.simulations == len(result.starts) == 300  # no stop_after: the whole budget
+    np.testing.assert_allclose(result.robustness, ball_robustness(result.starts), atol=1e-12)
+    inside = result.starts[ball_robustness(result.starts) < 0]
+    assert len(inside) >= 20, f"{method}: {len(inside)} of 300 starts in the ball"
     rho = [t.robustness for t in result.counter_examples]
-    assert all(r < 0 for r in rho) and rho == sorted(rho)
-    assert result.simulations <= 300 == len(result.starts)
+    assert rho == sorted(rho) and len(rho) == len(inside)
+    found = {tuple(t.initial_state) for t in result.counter_examples}
+    assert found == {tuple(s) for s in inside}
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_results_are_consistent(method):
     result = falsify(Coast(), BALL, budget=40, method=method, batch_size=16, seed=0)
-    assert result.simulations == len(result.starts) == len(result.robustness) <= 40
+    assert result.simulations == len(result.starts) == len(result.robustness) == 40
     assert X0.contains(result.starts).all()
     again = trace_robustness([np.repeat(s[None], 2, 0) for s in result.starts], BALL)
     np.testing.assert_allclose(result.robustness, again, atol=1e-12)
