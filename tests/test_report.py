@@ -7,11 +7,14 @@ import json
 import shutil
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
-from cegil_gym.problems import make_problem
-from cegil_gym.stl.mining import ParetoFront, similarity_from_fronts
+from cegil_gym.problems import Problem, make_problem
+from cegil_gym.rollout import Policy
+from cegil_gym.stl.mining import ParetoFront, similarity, similarity_from_fronts
+from cegil_gym.wrappers import STLMonitor
 from trainers import load_policy
 from trainers.config import Config
 from trainers.grid import get_init_samples
@@ -51,19 +54,40 @@ def test_per_iteration_fronts_from_the_cached_expert(run_dir: Path) -> None:
     run = json.loads(report_path.read_text())
     config = Config(**run["config"])
     problem = make_problem(config.problem, **config.problem_kwargs)
-    expert_reference(run_dir, problem, config, max_starts=8, n_jobs=1)  # fills the cache
+    (run_dir / EXPERT_TRACES).unlink(missing_ok=True)  # an earlier test's report cached it
+    simulated = expert_reference(run_dir, problem, config, max_starts=8, n_jobs=1)  # fills it
+    assert (run_dir / EXPERT_TRACES).exists()
     no_expert = dataclasses.replace(problem, expert=_no_expert)
     reference = expert_reference(run_dir, no_expert, config, max_starts=8)  # from the cache
-    front = learner_front(load_policy(run_dir / "policy.pt"), reference.starts, problem)
+    np.testing.assert_array_equal(simulated.starts, judging_starts(problem.x0, config.eps, 8))
+    np.testing.assert_array_equal(reference.starts, simulated.starts)
+    for cached, fresh in zip(reference.traces, simulated.traces, strict=True):
+        np.testing.assert_array_equal(cached, fresh)
+    np.testing.assert_array_equal(reference.front.points, simulated.front.points)
+    policy = load_policy(run_dir / "policy.pt")
+    front = learner_front(policy, reference.starts, problem)
     sigma = similarity_from_fronts(reference.front, front)
-    assert sigma > 0
-    assert similarity_from_fronts(reference.front, reference.front) == 1.0
+    # The same sigma from traces that STLMonitor records, one episode at a time in gym.make
+    learner_traces = [_monitored_trace(policy, problem, start) for start in reference.starts]
+    expected = similarity(simulated.traces, learner_traces, problem.spec, problem.dt)
+    assert sigma == pytest.approx(expected, rel=1e-9)
     for row in run["iterations"]:
         row["front"], row["sigma"] = front.to_dict(), sigma
     report_path.write_text(json.dumps(run))
     assert ParetoFront.from_dict(run["iterations"][0]["front"]).points.shape == front.points.shape
     assert main([str(run_dir), *REPORT]) == 0
     assert (run_dir / PICTURES["fronts"]).stat().st_size > 1000
+
+
+def _monitored_trace(policy: Policy, problem: Problem, start: np.ndarray) -> np.ndarray:
+    """The states of ``policy``'s episode from ``start`` as STLMonitor records them."""
+    env = STLMonitor(gym.make(problem.env_id, **problem.env_kwargs), problem=problem)
+    obs, _ = env.reset(options={"initial_state": start})
+    terminated = truncated = False
+    while not (terminated or truncated):
+        action, _ = policy.predict(obs, deterministic=True)
+        obs, _, terminated, truncated, _ = env.step(action)
+    return env.trace
 
 
 def _no_expert(**env_kwargs: object) -> None:
