@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import itertools
 import json
+import re
 import shutil
 import signal
 import subprocess
@@ -19,13 +21,14 @@ from cegil_gym.rollout import Trajectory
 from trainers import load_policy
 from trainers.cegil import _departure_order, fix_and_merge, get_new_data
 from trainers.cegil_dagger import EXIT_CODES, EXIT_INTERRUPTED, main
+from trainers.certificate import HELD_OUT_SEED
 from trainers.config import Config
 from trainers.dataset import Dataset
 from trainers.evaluate import main as evaluate_main
 from trainers.grid import StateGrid
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Run
 
-from .conftest import TINY_RUN
+from .conftest import TINY_RUN, monitored_episode
 
 STATUSES = {NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA}
 
@@ -160,14 +163,28 @@ def test_toml_takes_the_flag_spelling(tmp_path):
 
 
 def test_summary_lines_and_evaluation(tiny_run, capsys):
+    """evaluate's counts and exit code against episodes simulated apart from it: its 40
+    uniform starts (documented: ``default_rng(HELD_OUT_SEED)``) and X0's 16 corners, each run
+    under STLMonitor in gym.make."""
     directory, _ = tiny_run
     rows = json.loads((directory / "report.json").read_text())["iterations"]
     code = evaluate_main([str(directory), "--samples", "40"])
     out = capsys.readouterr().out
-    assert "of 40 uniform starts of X0 violate Phi(p_bar)" in out
-    assert "corners of X0: " in out and " of 16 violate" in out
-    clean = out.startswith("certificate: 0 of") and "corners of X0: 0 of" in out
-    assert code == (0 if clean else 1)
+
+    problem, policy = make_problem("FlyingRobot-v0"), load_policy(directory / "policy.pt")
+    x0 = problem.x0
+    uniform = np.random.default_rng(HELD_OUT_SEED).uniform(x0.low, x0.high, (40, x0.dim))
+    corners = np.array(list(itertools.product(*[sorted({lo, hi}) for lo, hi in
+                                                zip(x0.low, x0.high, strict=True)])))  # fmt: skip
+    assert len(corners) == 16  # x1 and x2 are fixed
+    rho = {name: np.array([monitored_episode(policy, problem, s).robustness() for s in starts])
+           for name, starts in (("uniform", uniform), ("corners", corners))}  # fmt: skip
+    violations = {name: int((r < 0).sum()) for name, r in rho.items()}
+    assert f"certificate: {violations['uniform']} of 40 uniform starts of X0 violate" in out
+    assert f"corners of X0: {violations['corners']} of 16 violate" in out
+    worst = float(re.search(r"uniform starts: min robustness ([-+.\d]+)", out).group(1))
+    assert worst == pytest.approx(rho["uniform"].min(), abs=1e-3)
+    assert code == (0 if violations == {"uniform": 0, "corners": 0} else 1)
     assert rows[-1]["coverage_x0"] > 0 and rows[-1]["visited_cells"] > 0
 
 

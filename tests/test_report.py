@@ -7,14 +7,11 @@ import json
 import shutil
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 
-from cegil_gym.problems import Problem, make_problem
-from cegil_gym.rollout import Policy
+from cegil_gym.problems import make_problem
 from cegil_gym.stl.mining import ParetoFront, similarity, similarity_from_fronts
-from cegil_gym.wrappers import STLMonitor
 from trainers import load_policy
 from trainers.config import Config
 from trainers.grid import get_init_samples
@@ -26,6 +23,8 @@ from trainers.report import (
     learner_front,
     main,
 )
+
+from .conftest import monitored_episode
 
 REPORT = ["--max-starts", "8", "--samples", "48", "--n-jobs", "1"]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -68,7 +67,7 @@ def test_per_iteration_fronts_from_the_cached_expert(run_dir: Path) -> None:
     front = learner_front(policy, reference.starts, problem)
     sigma = similarity_from_fronts(reference.front, front)
     # The same sigma from traces that STLMonitor records, one episode at a time in gym.make
-    learner_traces = [_monitored_trace(policy, problem, start) for start in reference.starts]
+    learner_traces = [monitored_episode(policy, problem, s).trace for s in reference.starts]
     expected = similarity(simulated.traces, learner_traces, problem.spec, problem.dt)
     assert sigma == pytest.approx(expected, rel=1e-9)
     for row in run["iterations"]:
@@ -77,17 +76,6 @@ def test_per_iteration_fronts_from_the_cached_expert(run_dir: Path) -> None:
     assert ParetoFront.from_dict(run["iterations"][0]["front"]).points.shape == front.points.shape
     assert main([str(run_dir), *REPORT]) == 0
     assert (run_dir / PICTURES["fronts"]).stat().st_size > 1000
-
-
-def _monitored_trace(policy: Policy, problem: Problem, start: np.ndarray) -> np.ndarray:
-    """The states of ``policy``'s episode from ``start`` as STLMonitor records them."""
-    env = STLMonitor(gym.make(problem.env_id, **problem.env_kwargs), problem=problem)
-    obs, _ = env.reset(options={"initial_state": start})
-    terminated = truncated = False
-    while not (terminated or truncated):
-        action, _ = policy.predict(obs, deterministic=True)
-        obs, _, terminated, truncated, _ = env.step(action)
-    return env.trace
 
 
 def _no_expert(**env_kwargs: object) -> None:
