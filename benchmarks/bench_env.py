@@ -1,12 +1,14 @@
 """Steps per second of FlyingRobot-v0 (single, through gymnasium.make) and its vector twin.
 
-Run: ``python -m benchmarks.bench_env``; writes the "Environment" section of BENCHMARKS.md.
+Run: ``python -m benchmarks.bench_env`` (``--quick``: fewer steps, prints only); writes the
+"Environment" section of BENCHMARKS.md.
 Targets on a 2-core machine: single >= 10,000 steps/s; vector >= 500,000 env-steps/s at 8192.
 """
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -45,10 +47,10 @@ def vector_env_rate(num_envs: int, steps: int) -> float:
     return num_envs * steps / median_time(run)
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="fewer steps, no BENCHMARKS.md")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     steps = 2_000 if args.quick else 20_000
     single = single_env_rate(steps)
     rows = [("single env, gymnasium.make", 1, single, 10_000)]

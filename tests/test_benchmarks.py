@@ -20,6 +20,7 @@ import cegil_gym  # noqa: F401  (registers the env)
 from benchmarks import (
     bench_acc,
     bench_controller,
+    bench_env,
     bench_expert,
     bench_falsify,
     bench_imitation,
@@ -56,6 +57,22 @@ def test_quick_mode_runs_without_writing(
     bench.main(["--quick", "--policy", str(tiny_policy)])
     assert row in capsys.readouterr().out
     assert (BENCHMARKS_MD.read_text() if BENCHMARKS_MD.exists() else None) == before
+
+
+def test_env_quick_mode_tables_both_envs(capsys: pytest.CaptureFixture[str]) -> None:
+    """The single env and the vector twin at N = 1,024 and 8,192 (~3 s)."""
+    before = BENCHMARKS_MD.read_text()
+    bench_env.main(["--quick"])
+    lines = capsys.readouterr().out.splitlines()
+    rows = [[c.strip() for c in line.split("|")[1:-1]] for line in lines[2:]]
+    assert [(name, n, target) for name, n, _, target, _ in rows] == [
+        ("single env, gymnasium.make", "1", "10,000"),
+        ("vector env", "1024", "500,000"),
+        ("vector env", "8192", "500,000"),
+    ]
+    single, *vector = (float(rate.replace(",", "")) for _, _, rate, _, _ in rows)
+    assert rows[0][4] == "1.0x" and 0 < single < min(vector)  # batching pays at N >= 1,024
+    assert BENCHMARKS_MD.read_text() == before
 
 
 @pytest.mark.parametrize("hidden", [None, "stlrom", "rtamt"])
