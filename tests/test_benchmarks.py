@@ -30,6 +30,7 @@ from benchmarks import (
     bench_stl,
 )
 from benchmarks.common import BENCHMARKS_MD
+from cegil_gym.rollout import Policy, rollout
 from trainers.config import Config
 from trainers.policies import make_policy, save_policy
 
@@ -100,6 +101,47 @@ def test_stl_quick_mode_skips_a_missing_peer_with_its_install_hint(
             assert seconds == ratio == "-" and skipped in err
             assert f"{peer} (install it with `{hint}`)" in out
     assert BENCHMARKS_MD.read_text() == before
+
+
+class Coast:
+    """No thrust: from every start of X0 the robot drifts off and violates Phi(p_bar)."""
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        return np.zeros((*obs.shape[:-1], 2), np.float32), state
+
+
+class Recording:
+    """A policy that keeps every observation it is asked about, around a real one."""
+
+    def __init__(self, policy: Policy) -> None:
+        self.policy, self.observations = policy, []
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        self.observations.append(np.array(obs))
+        return self.policy.predict(obs, state, episode_start, deterministic)
+
+
+def test_psy_taliro_adapter_drives_our_closed_loop() -> None:
+    """psy-taliro's optimizers as bench_falsify runs them (the bench extra; ~3 s): their
+    samples are starts in X0, their costs our rho from them, and a counter-example ends the
+    search."""
+    pytest.importorskip("staliro", reason="psy-taliro is in the bench extra")
+    problem = bench_falsify.PROBLEM
+    expert = Recording(problem.make_expert())
+    costs = bench_falsify.psy_taliro("UniformRandom")(expert, 3, 0)
+    states, previous = problem.split(np.concatenate(expert.observations))
+    starts = states[(previous == 0).all(axis=1)]  # the NMPC's u_{-1} is 0 only at a start
+    assert len(costs) == len(starts) == len({tuple(s) for s in starts}) == 3
+    assert problem.x0.contains(starts).all()
+    fresh = problem.make_expert()
+    expected = [rollout(fresh, problem, s[None], robustness=True)[0].robustness for s in starts]
+    np.testing.assert_allclose(costs, expected, rtol=0, atol=1e-9)
+    assert (costs > 0).all()  # the expert satisfies Phi: the whole budget is spent
+
+    assert len(bench_falsify.psy_taliro("UniformRandom")(Coast(), 5, 0)) == 1
+    for name in ("UniformRandom", "DualAnnealing"):
+        trials = bench_falsify.run_trials(bench_falsify.psy_taliro(name), Coast(), 5, 2)
+        np.testing.assert_array_equal(trials.first, [1, 1])  # the first simulation falsifies
 
 
 def test_main_job_quick_mode_keeps_and_judges_the_run(
