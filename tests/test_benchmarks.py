@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import importlib.util
+import json
 import os
+import sys
+import tempfile
 from pathlib import Path
 from types import ModuleType
 
@@ -16,14 +20,17 @@ import cegil_gym  # noqa: F401  (registers the env)
 from benchmarks import (
     bench_acc,
     bench_controller,
+    bench_env,
     bench_expert,
     bench_falsify,
     bench_imitation,
     bench_learning,
     bench_main_job,
     bench_seeds,
+    bench_stl,
 )
 from benchmarks.common import BENCHMARKS_MD
+from cegil_gym.rollout import Policy, rollout
 from trainers.config import Config
 from trainers.policies import make_policy, save_policy
 
@@ -53,6 +60,90 @@ def test_quick_mode_runs_without_writing(
     assert (BENCHMARKS_MD.read_text() if BENCHMARKS_MD.exists() else None) == before
 
 
+def test_env_quick_mode_tables_both_envs(capsys: pytest.CaptureFixture[str]) -> None:
+    """The single env and the vector twin at N = 1,024 and 8,192 (~3 s)."""
+    before = BENCHMARKS_MD.read_text()
+    bench_env.main(["--quick"])
+    lines = capsys.readouterr().out.splitlines()
+    rows = [[c.strip() for c in line.split("|")[1:-1]] for line in lines[2:]]
+    assert [(name, n, target) for name, n, _, target, _ in rows] == [
+        ("single env, gymnasium.make", "1", "10,000"),
+        ("vector env", "1024", "500,000"),
+        ("vector env", "8192", "500,000"),
+    ]
+    single, *vector = (float(rate.replace(",", "")) for _, _, rate, _, _ in rows)
+    assert rows[0][4] == "1.0x" and 0 < single < min(vector)  # batching pays at N >= 1,024
+    assert BENCHMARKS_MD.read_text() == before
+
+
+@pytest.mark.parametrize("hidden", [None, "stlrom", "rtamt"])
+def test_stl_quick_mode_skips_a_missing_peer_with_its_install_hint(
+    hidden: str | None, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A peer that does not import (made so by a None in sys.modules) loses its columns and
+    is named with its install command; an installed one agrees with ours exactly on Phi."""
+    installed = {p for p in bench_stl.PEERS if importlib.util.find_spec(p) and p != hidden}
+    if hidden is not None:
+        monkeypatch.setitem(sys.modules, hidden, None)
+    before = BENCHMARKS_MD.read_text()
+    bench_stl.main(["--quick"])
+    out, err = capsys.readouterr()
+    (row,) = [line for line in out.splitlines() if line.startswith("| (a) Phi(p_bar), 20 x")]
+    cells = [c.strip() for c in row.split("|")[3:7]]  # rtamt, stlrom, rtamt / ours, stlrom / ours
+    columns = {"rtamt": (cells[0], cells[2]), "stlrom": (cells[1], cells[3])}
+    for peer, hint in bench_stl.PEERS.items():
+        seconds, ratio = columns[peer]
+        skipped = f"{peer} is not installed, its columns are skipped: install it with {hint}"
+        if peer in installed:
+            assert seconds.endswith(" us") and ratio.endswith("x") and skipped not in err
+            assert f"(a) {peer} 0.0e+00" in out  # ours and the peer agree on Phi
+        else:
+            assert seconds == ratio == "-" and skipped in err
+            assert f"{peer} (install it with `{hint}`)" in out
+    assert BENCHMARKS_MD.read_text() == before
+
+
+class Coast:
+    """No thrust: from every start of X0 the robot drifts off and violates Phi(p_bar)."""
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        return np.zeros((*obs.shape[:-1], 2), np.float32), state
+
+
+class Recording:
+    """A policy that keeps every observation it is asked about, around a real one."""
+
+    def __init__(self, policy: Policy) -> None:
+        self.policy, self.observations = policy, []
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        self.observations.append(np.array(obs))
+        return self.policy.predict(obs, state, episode_start, deterministic)
+
+
+def test_psy_taliro_adapter_drives_our_closed_loop() -> None:
+    """psy-taliro's optimizers as bench_falsify runs them (the bench extra; ~3 s): their
+    samples are starts in X0, their costs our rho from them, and a counter-example ends the
+    search."""
+    pytest.importorskip("staliro", reason="psy-taliro is in the bench extra")
+    problem = bench_falsify.PROBLEM
+    expert = Recording(problem.make_expert())
+    costs = bench_falsify.psy_taliro("UniformRandom")(expert, 3, 0)
+    states, previous = problem.split(np.concatenate(expert.observations))
+    starts = states[(previous == 0).all(axis=1)]  # the NMPC's u_{-1} is 0 only at a start
+    assert len(costs) == len(starts) == len({tuple(s) for s in starts}) == 3
+    assert problem.x0.contains(starts).all()
+    fresh = problem.make_expert()
+    expected = [rollout(fresh, problem, s[None], robustness=True)[0].robustness for s in starts]
+    np.testing.assert_allclose(costs, expected, rtol=0, atol=1e-9)
+    assert (costs > 0).all()  # the expert satisfies Phi: the whole budget is spent
+
+    assert len(bench_falsify.psy_taliro("UniformRandom")(Coast(), 5, 0)) == 1
+    for name in ("UniformRandom", "DualAnnealing"):
+        trials = bench_falsify.run_trials(bench_falsify.psy_taliro(name), Coast(), 5, 2)
+        np.testing.assert_array_equal(trials.first, [1, 1])  # the first simulation falsifies
+
+
 def test_main_job_quick_mode_keeps_and_judges_the_run(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -62,6 +153,7 @@ def test_main_job_quick_mode_keeps_and_judges_the_run(
     out = capsys.readouterr().out
     assert "| this machine, quick flags | 2 |" in out
     assert "of 64 uniform starts of X0 violate" in out and "corners of X0: " in out
+    assert "paper / ours" not in out  # a tiny run's wall time beside the paper's says nothing
     (run_dir,) = tmp_path.iterdir()
     assert (run_dir / "policy.pt").exists() and (run_dir / "report.json").exists()
     assert BENCHMARKS_MD.read_text() == before
@@ -97,6 +189,35 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     bench_seeds.main(["--quick", "--seeds", "0", "1", "--output-dir", str(tmp_path)])
     assert len(list(tmp_path.iterdir())) == 2  # finished runs are judged, not run again
     assert capsys.readouterr().out.count("| 0 | ") == 2
+    assert BENCHMARKS_MD.read_text() == before
+
+
+def test_learning_quick_mode_judges_at_equal_cost_and_leaves_no_runs(
+    tiny_run: tuple[Path, int],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Behaviour cloning and DAgger trained at the shared tiny CEGIL run's expert cost (~25 s),
+    in a temporary folder that is gone afterwards: no runs/bench_learning/tmp* in the working
+    directory, nothing left in the temporary directory."""
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    monkeypatch.chdir(tmp_path)
+    before = BENCHMARKS_MD.read_text()
+    bench_learning.main(["--quick", "--cegil-run", str(tiny_run[0])])
+    rows = {line.split(" | ")[0][2:]: line.split(" | ") for line in
+            capsys.readouterr().out.splitlines() if line.startswith("| ")}  # fmt: skip
+    report = json.loads((tiny_run[0] / "report.json").read_text())
+    budget = sum(r["expert_solves"] for r in report["iterations"])
+    solves = {name: int(rows[name][2].replace(",", "")) for name in
+              ("CEGIL", "behaviour cloning", "DAgger")}  # fmt: skip
+    assert solves["CEGIL"] == budget
+    assert solves["behaviour cloning"] >= budget and solves["DAgger"] >= budget
+    assert rows["behaviour cloning"][3] == "1"  # one iteration
+    assert all(rows[name][5].endswith(" / 200") for name in solves)
+    assert list(tmp_path.iterdir()) == [scratch] and list(scratch.iterdir()) == []
     assert BENCHMARKS_MD.read_text() == before
 
 

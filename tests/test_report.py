@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cegil_gym.problems import make_problem
-from cegil_gym.stl.mining import ParetoFront, similarity_from_fronts
+from cegil_gym.stl.mining import ParetoFront, similarity, similarity_from_fronts
 from trainers import load_policy
 from trainers.certificate import HELD_OUT_SEED, uniform_starts
 from trainers.config import Config
@@ -25,6 +25,8 @@ from trainers.report import (
     main,
 )
 from trainers.run import Run
+
+from .conftest import monitored_episode
 
 REPORT = ["--max-starts", "8", "--samples", "48", "--n-jobs", "1"]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -53,13 +55,23 @@ def test_per_iteration_fronts_from_the_cached_expert(run_dir: Path) -> None:
     run = json.loads(report_path.read_text())
     config = Config(**run["config"])
     problem = make_problem(config.problem, **config.problem_kwargs)
-    expert_reference(run_dir, problem, max_starts=8, n_jobs=1)  # fills the cache
+    (run_dir / EXPERT_TRACES).unlink(missing_ok=True)  # an earlier test's report cached it
+    simulated = expert_reference(run_dir, problem, max_starts=8, n_jobs=1)  # fills it
+    assert (run_dir / EXPERT_TRACES).exists()
     no_expert = dataclasses.replace(problem, expert=_no_expert)
     reference = expert_reference(run_dir, no_expert, max_starts=8)  # from the cache
-    front = learner_front(load_policy(run_dir / "policy.pt"), reference.starts, problem)
+    np.testing.assert_array_equal(simulated.starts, judging_starts(problem.x0, 8))
+    np.testing.assert_array_equal(reference.starts, simulated.starts)
+    for cached, fresh in zip(reference.traces, simulated.traces, strict=True):
+        np.testing.assert_array_equal(cached, fresh)
+    np.testing.assert_array_equal(reference.front.points, simulated.front.points)
+    policy = load_policy(run_dir / "policy.pt")
+    front = learner_front(policy, reference.starts, problem)
     sigma = similarity_from_fronts(reference.front, front)
-    assert sigma > 0
-    assert similarity_from_fronts(reference.front, reference.front) == 1.0
+    # The same sigma from traces that STLMonitor records, one episode at a time in gym.make
+    learner_traces = [monitored_episode(policy, problem, s).trace for s in reference.starts]
+    expected = similarity(simulated.traces, learner_traces, problem.spec, problem.dt)
+    assert sigma == pytest.approx(expected, rel=1e-9)
     for row in run["iterations"]:
         row["front"], row["sigma"] = front.to_dict(), sigma
     report_path.write_text(json.dumps(run))
