@@ -17,8 +17,8 @@ import numpy as np
 BENCHMARKS_MD = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
 QUICK_TRAINER_FLAGS = ["--eps", "1.2", "--budget", "24", "--epochs", "10", "--neigh-budget", "4",
                        "--k-max", "2", "--n-jobs", "1", "--validation", "256",
-                       "--certificate", "1000"]  # fmt: skip
-"""Flags of a real trainer run that takes seconds (12 expert traces, two iterations): the
+                       "--certificate", "1000", "--judging", "8"]  # fmt: skip
+"""Flags of a real trainer run that takes seconds (20 expert traces, two iterations): the
 benchmarks' quick modes and the tests' shared run."""
 
 

@@ -69,6 +69,13 @@ class Config:
         default=100_000,
         metadata={"help": "held-out uniform starts of the final certificate (0: none)"},
     )
+    judging: int = field(
+        default=32,
+        metadata={
+            "help": "held-out uniform starts of X0 on which sigma compares each network's "
+            "Pareto front with the expert's (one expert trace each, once per run)"
+        },
+    )
     confidence: float = field(
         default=0.95, metadata={"help": "confidence 1 - delta of the certificate's bound"}
     )
@@ -138,6 +145,7 @@ class Config:
         for name in (
             "k_max",
             "budget",
+            "judging",
             "neigh_budget",
             "epochs",
             "patience",

@@ -405,7 +405,7 @@ def write_page(path: Path, title: str, numbers: dict[str, str]) -> None:
 def report(
     directory: Path,
     *,
-    max_starts: int = 32,
+    max_starts: int | None = None,
     samples: int = 10_000,
     n_jobs: int = 2,
     executor: Executor | None = None,
@@ -413,7 +413,7 @@ def report(
     """Judge the run in ``directory``, write its pictures and ``report.md``; the key numbers.
 
     :param directory: a finished run directory (``report.json``, ``policy.pt``).
-    :param max_starts: how many judging starts (expert traces, cached).
+    :param max_starts: how many judging starts (expert traces, cached); None: the run's.
     :param samples: held-out uniform starts of the certificate, when the run has none.
     :param n_jobs: worker processes for the expert.
     :param executor: where the expert runs instead (a Dask cluster, ``--scheduler``).
@@ -423,7 +423,11 @@ def report(
     problem = make_problem(config.problem, **config.problem_kwargs)
     policy = load_policy(directory / "policy.pt")
     reference = expert_reference(
-        directory, problem, max_starts=max_starts, n_jobs=n_jobs, executor=executor
+        directory,
+        problem,
+        max_starts=config.judging if max_starts is None else max_starts,
+        n_jobs=n_jobs,
+        executor=executor,
     )
     check_monotone(problem.spec, reference.traces, problem.dt)
     learner_traces = closed_loop_states(policy, problem, reference.starts)
@@ -505,7 +509,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("run_dir", type=Path, help="a finished run of trainers.cegil_dagger")
-    parser.add_argument("--max-starts", type=int, default=32, help="how many judging starts")
+    parser.add_argument(
+        "--max-starts", type=int, help="how many judging starts (default: the run's --judging)"
+    )
     parser.add_argument(
         "--samples", type=int, default=10_000, help="certificate starts, if the run has none"
     )

@@ -362,7 +362,11 @@ class Run:
         """
         if self._reference is None:
             self._reference = expert_reference(
-                self.dir, self.problem, n_jobs=self.config.n_jobs, executor=self.executor
+                self.dir,
+                self.problem,
+                max_starts=self.config.judging,
+                n_jobs=self.config.n_jobs,
+                executor=self.executor,
             )
             self._expert_failures += self._reference.failures
         front = learner_front(self.policy, self._reference.starts, self.problem)
