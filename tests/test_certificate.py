@@ -13,15 +13,23 @@ import numpy as np
 import pytest
 from scipy.stats import beta
 
+from cegil_gym.executors import JoblibExecutor
 from cegil_gym.experts import Attempt, ExpertFailure, FlyingRobotMPC
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import rollout
 from cegil_gym.specs import PSTLParameter, PSTLSpec, state_norm_signals
 from cegil_gym.stl import parse
 from trainers.cegil import cegil, get_new_data
-from trainers.certificate import HELD_OUT_SEED, Certificate, uniform_starts, upper_bound
+from trainers.certificate import (
+    HELD_OUT_SEED,
+    Certificate,
+    judge,
+    uniform_starts,
+    upper_bound,
+)
 from trainers.config import Config
 from trainers.evaluate import main as evaluate_main
+from trainers.policies import make_policy
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, Run
 
 
@@ -79,6 +87,30 @@ def _trained_run(tmp_path: Path, threshold: float, **settings: object) -> Run:
 def _violating_share(run: Run, threshold: float) -> float:
     starts = uniform_starts(run.problem.x0, 20_000, np.random.default_rng(0))
     return float((np.linalg.norm(starts, axis=1) > threshold).mean())
+
+
+def test_judging_on_workers_equals_judging_here() -> None:
+    """The batches judged in two worker processes give the rho and counter-examples of one
+    process, and rho is the planted spec's, threshold - ||x(0)||, from every start."""
+    threshold = 6.1
+    problem = dataclasses.replace(make_problem("FlyingRobot-v0"), spec=_norm_spec(threshold))
+    policy = make_policy("imitation", *problem.spaces)
+    starts = uniform_starts(problem.x0, 700, np.random.default_rng(3))
+    here = judge(policy, problem, starts, keep_counter_examples=True, batch_size=128)
+    there = judge(
+        policy,
+        problem,
+        starts,
+        keep_counter_examples=True,
+        batch_size=128,
+        executor=JoblibExecutor(2),
+    )
+    np.testing.assert_allclose(here.robustness, threshold - np.linalg.norm(starts, axis=1))
+    np.testing.assert_array_equal(there.robustness, here.robustness)
+    assert 0 < there.violations == here.violations < len(starts)
+    assert [t.initial_state.tolist() for t in there.counter_examples] == [
+        t.initial_state.tolist() for t in here.counter_examples
+    ]
 
 
 def test_validation_turns_a_missed_violation_into_new_data(tmp_path: Path) -> None:

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import binomtest
 
+from cegil_gym.executors import Executor
 from cegil_gym.problems import Box, Problem
 from cegil_gym.rollout import Policy, Trajectory, rollout
 
@@ -82,28 +83,48 @@ def judge(
     *,
     keep_counter_examples: bool = False,
     batch_size: int = BATCH_SIZE,
+    executor: Executor | None = None,
 ) -> Judgement:
     """Simulate ``policy`` from every start in batches; keep only rho (and violating traces).
 
-    Memory stays at one batch of traces: 100,000 full traces would take ~1.5 GB.
+    Memory stays at one batch of traces per process: 100,000 full traces would take ~1.5 GB.
+    With an ``executor`` of several workers the batches run there, the policy pickled to
+    each: the same batches, so the same rho, as in this process.
     """
-    rho, cex = [], []
-    for b in range(0, len(starts), batch_size):
-        traces = rollout(policy, problem, starts[b : b + batch_size], robustness=True)
-        rho.extend(t.robustness for t in traces)
-        if keep_counter_examples:
-            cex.extend(t for t in traces if t.robustness < 0)
-    return Judgement(starts, np.array(rho, dtype=np.float64), sorted(cex, key=_rho))
+    batches = [starts[b : b + batch_size] for b in range(0, len(starts), batch_size)]
+    tasks = [(policy, problem, batch, keep_counter_examples) for batch in batches]
+    if executor is None or executor.workers < 2 or len(batches) < 2:
+        results = [_judge_batch(*task) for task in tasks]
+    else:
+        results = list(executor.map(_judge_batch, tasks))
+    rho = np.concatenate([r for r, _ in results]) if results else np.zeros(0)
+    cex = [t for _, kept in results for t in kept]
+    return Judgement(starts, rho, sorted(cex, key=_rho))
+
+
+def _judge_batch(
+    policy: Policy, problem: Problem, starts: np.ndarray, keep_counter_examples: bool
+) -> tuple[np.ndarray, list[Trajectory]]:
+    """rho of each start of one batch, and its violating traces if kept."""
+    traces = rollout(policy, problem, starts, robustness=True)
+    rho = np.array([t.robustness for t in traces], dtype=np.float64)
+    return rho, [t for t in traces if keep_counter_examples and t.robustness < 0]
 
 
 def _rho(trace: Trajectory) -> float:
     return float(trace.robustness)
 
 
-def validate(policy: Policy, problem: Problem, samples: int, rng: np.random.Generator) -> Judgement:
+def validate(
+    policy: Policy,
+    problem: Problem,
+    samples: int,
+    rng: np.random.Generator,
+    executor: Executor | None = None,
+) -> Judgement:
     """The loop's check after an unsuccessful falsification: violating traces, worst first."""
     starts = uniform_starts(problem.x0, samples, rng)
-    return judge(policy, problem, starts, keep_counter_examples=True)
+    return judge(policy, problem, starts, keep_counter_examples=True, executor=executor)
 
 
 @dataclass(frozen=True)
@@ -165,8 +186,9 @@ def certify(
     *,
     confidence: float = 0.95,
     seed: int = HELD_OUT_SEED,
+    executor: Executor | None = None,
 ) -> tuple[Certificate, Judgement]:
     """The certificate of ``policy`` on ``samples`` held-out uniform starts, and their rho."""
     starts = uniform_starts(problem.x0, samples, np.random.default_rng(seed))
-    judgement = judge(policy, problem, starts)
+    judgement = judge(policy, problem, starts, executor=executor)
     return Certificate.from_robustness(judgement.robustness, confidence, seed), judgement

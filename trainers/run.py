@@ -25,7 +25,7 @@ import torch
 from stable_baselines3.common.base_class import BasePolicy
 from stable_baselines3.common.logger import Logger, configure
 
-from cegil_gym.executors import Executor
+from cegil_gym.executors import Executor, JoblibExecutor
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.rollout import Trajectory, rollout
 from cegil_gym.stl.mining import similarity_from_fronts
@@ -143,6 +143,11 @@ class Run:
 
     # -- the paper's helper functions -------------------------------------------------
 
+    @property
+    def workers(self) -> Executor:
+        """Where the run's parallel work goes: the Dask cluster, else ``n_jobs`` processes."""
+        return self.executor or JoblibExecutor(self.config.n_jobs)
+
     @_phase("expert")
     def sim_nominal(
         self, states: np.ndarray, previous_actions: np.ndarray | None = None
@@ -218,7 +223,9 @@ class Run:
         neither the falsifier's nor the certificate's starts.
         """
         rng = np.random.default_rng((self.config.seed, self.iteration, VALIDATION_STREAM))
-        self._validated = validate(self.policy, self.problem, self.config.validation, rng)
+        self._validated = validate(
+            self.policy, self.problem, self.config.validation, rng, executor=self.workers
+        )
         return self._validated.counter_examples
 
     def counter_examples(self) -> list[Trajectory]:
@@ -231,7 +238,11 @@ class Run:
     def certify(self) -> Certificate:
         """The final policy's certificate on the held-out starts; its rho kept for the report."""
         certificate, judgement = certify(
-            self.policy, self.problem, self.config.certificate, confidence=self.config.confidence
+            self.policy,
+            self.problem,
+            self.config.certificate,
+            confidence=self.config.confidence,
+            executor=self.workers,
         )
         with atomic_write(self.dir / CERTIFICATE_RHO) as fh:
             np.savez(fh, robustness=judgement.robustness)
