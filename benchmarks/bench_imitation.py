@@ -51,9 +51,6 @@ if TYPE_CHECKING:
 
 ROOT = Path(__file__).resolve().parent.parent
 TITLE = "Learning: the imitation library's DAgger"
-MAIN_JOB_SOLVES = 56_392
-"""Expert solves of CEGIL's main job on its defaults (BENCHMARKS.md, "Main job"): the budget
-when no ``--cegil-run`` is given."""
 QUICK_EPISODES = 2
 """``--quick``: episodes per DAgger round (two rounds)."""
 WEIGHTS, INFO = "policy_state.pt", "imitation.json"
@@ -229,7 +226,7 @@ def judge_export(
     from trainers.report import expert_reference, learner_front
 
     problem = make_problem(config.problem, **config.problem_kwargs)
-    expert = expert_reference(reference, problem, n_jobs=config.n_jobs)
+    expert = expert_reference(reference, problem, max_starts=config.judging, n_jobs=config.n_jobs)
     front = learner_front(policy, expert.starts, problem)
     return {
         **judge_policy(policy, samples),
@@ -261,8 +258,7 @@ def run(
     else:
         reference = cegil_run
         config = Config(**json.loads((cegil_run / "report.json").read_text())["config"])
-        wall = bench_learning.wall_time(cegil_run)
-        rows.append(("CEGIL", bench_learning.row(cegil_run, samples, wall, "defaults")))
+        rows.append(("CEGIL", bench_learning.row(cegil_run, samples, "defaults")))
     policy, info = load(folder)
     row = judge_export(policy, info, samples, reference, config)
     rows.append((f"imitation {info['imitation']} DAgger", row))
@@ -276,11 +272,7 @@ def section(
     from benchmarks.bench_learning import table
 
     layers = "-".join(map(str, info["net_arch"]["pi"]))
-    budget = (
-        "CEGIL's expert solves in that run"
-        if cegil_run is not None
-        else f'CEGIL\'s expert solves in the main job ({MAIN_JOB_SOLVES:,}, section "Main job")'
-    )
+    budget = "CEGIL's expert solves in that run" if cegil_run is not None else "the given solves"
     return (
         f"imitation {info['imitation']} (gymnasium {info['gymnasium']}, stable-baselines3 "
         f"{info['stable_baselines3']}) in a separate venv with casadi and cegil-gym "
@@ -299,13 +291,12 @@ def section(
         "no input scaling layer, a linear mean clipped to the action box instead of tanh, and "
         f"trained by BC's Gaussian log-likelihood (plus {info['ent_weight']:g} x entropy), not "
         'by our RMSE. It is judged like the learners of "Learning": violations of '
-        "Phi(p_bar) out of 10,000 uniform starts in X0 plus its 16 corners, sigma against the "
-        f"expert on the CEGIL run's judging starts. Expert failures (IPOPT, flagged and kept "
+        "Phi(p_bar) out of 100,000 held-out uniform starts of X0, sigma against the expert on "
+        f"the held-out judging starts. Expert failures (IPOPT, flagged and kept "
         f"as labels): {info['expert_failures']}. Wall: DAgger's `train` call (imitation), of "
         f"which the NMPC's solves took {info['expert_seconds']:.0f} s "
         f"({info['warm_solves'] / info['expert_solves']:.0%} warm-started: an executed learner "
-        f"action breaks the NMPC's plan); the run's iterations (CEGIL). {load} (the machine is "
-        "shared with other jobs).\n\n" + table(rows)
+        f"action breaks the NMPC's plan); the run's iterations (CEGIL). {load}.\n\n" + table(rows)
     )
 
 
@@ -333,12 +324,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         solves = args.solves
     elif args.quick:
         solves = 2 * QUICK_EPISODES * cegil_gym.EPISODE_STEPS
+    elif args.cegil_run is not None:
+        solves = expert_solves(args.cegil_run)
     else:
-        solves = MAIN_JOB_SOLVES if args.cegil_run is None else expert_solves(args.cegil_run)
+        parser.error("give --cegil-run (its expert solves are the budget) or --solves")
     args.output.mkdir(parents=True, exist_ok=True)
     load_before = os.getloadavg()[0]
     rows, info = run(
-        args.imitation_python, solves, 200 if args.quick else 10_000, args.output,
+        args.imitation_python, solves, 200 if args.quick else 100_000, args.output,
         args.cegil_run, args.quick,
     )  # fmt: skip
     body = section(rows, info, args.cegil_run, load_note(load_before))

@@ -23,11 +23,11 @@ import json
 import math
 import os
 import tempfile
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
 from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, write_section
+from cegil_gym.executors import JoblibExecutor
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import Policy
 from trainers import cegil_dagger
@@ -41,13 +41,12 @@ OUTPUT = Path("runs/bench_learning")
 """Where the full benchmark keeps its runs, one ``tmp*`` folder per training."""
 
 
-def train(flags: Sequence[str], output: Path) -> tuple[Path, float]:
-    """Run the trainer with ``flags`` into a fresh folder; (run directory, wall time)."""
+def train(flags: Sequence[str], output: Path) -> Path:
+    """Run the trainer with ``flags`` into a fresh folder; its run directory."""
     folder = Path(tempfile.mkdtemp(dir=output))
-    started = time.perf_counter()
     cegil_dagger.main([*flags, "--output-dir", str(folder), "--no-progress"])
     (directory,) = folder.iterdir()
-    return directory, time.perf_counter() - started
+    return directory
 
 
 def expert_solves(directory: Path) -> int:
@@ -65,7 +64,8 @@ def bc_eps(solves: int, config: Config) -> float:
 
 
 def wall_time(directory: Path) -> float:
-    """A finished run's wall time: the sum of its iterations' (start-up and report excluded)."""
+    """A finished run's wall time, the one definition for every learner: the sum of its
+    iterations' (start-up, the final certificate and the report excluded)."""
     rows = json.loads((directory / "report.json").read_text())["iterations"]
     return sum(r["wall_time"] for r in rows)
 
@@ -74,7 +74,9 @@ def judge_policy(policy: Policy, samples: int) -> dict[str, float]:
     """Violations and min robustness of ``policy`` from ``samples`` held-out uniform starts of
     X0 (the trainer's certificate set, seed ``HELD_OUT_SEED``): the same starts for every
     learner."""
-    certificate, _ = certify(policy, make_problem("FlyingRobot-v0"), samples)
+    certificate, _ = certify(
+        policy, make_problem("FlyingRobot-v0"), samples, executor=JoblibExecutor(2)
+    )
     return {
         "violations": certificate.violations,
         "starts": certificate.samples,
@@ -99,53 +101,51 @@ def run(
 ) -> list[tuple[str, dict]]:
     """The three learners at CEGIL's expert cost; one row each.
 
-    :param cegil_run: a finished CEGIL run to compare with instead of training one (its wall
-        time is the sum of its iterations').
+    :param cegil_run: a finished CEGIL run to compare with instead of training one.
     """
-    if cegil_run is None:
-        cegil_dir, cegil_time = train(flags, output)
-    else:
-        cegil_dir, cegil_time = cegil_run, wall_time(cegil_run)
+    cegil_dir = train(flags, output) if cegil_run is None else cegil_run
     budget = expert_solves(cegil_dir)
     config = Config(**json.loads((cegil_dir / "report.json").read_text())["config"])
     bc = bc_eps(budget, config)
-    bc_dir, bc_time = train([*flags, "--k-max", "1", "--eps", f"{bc:.4f}"], output)
+    bc_dir = train([*flags, "--k-max", "1", "--eps", f"{bc:.4f}"], output)
     x0 = make_problem(config.problem, **config.problem_kwargs).x0
     first = len(get_init_samples(x0, config.eps)) * STEPS
     rollouts = config.neigh_budget
     k_max = 1 + max(1, math.ceil((budget - first) / (rollouts * STEPS)))
-    dagger_dir, dagger_time = train(
+    dagger_dir = train(
         [*flags, "--algorithm", "dagger", "--dagger-rollouts", str(rollouts),
          "--k-max", str(k_max)],
         output,
     )  # fmt: skip
     rows = []
-    for name, setting, directory, wall in (
-        ("CEGIL", "defaults", cegil_dir, cegil_time),
-        ("behaviour cloning", f"eps {bc:.3f}, one iteration", bc_dir, bc_time),
+    for name, setting, directory in (
+        ("CEGIL", "defaults", cegil_dir),
+        ("behaviour cloning", f"eps {bc:.3f}, one iteration", bc_dir),
         ("DAgger", f"{rollouts} learner rollouts / iteration, beta = "
-                   f"{config.dagger_beta}^(k-1)", dagger_dir, dagger_time),
+                   f"{config.dagger_beta}^(k-1)", dagger_dir),
     ):  # fmt: skip
-        rows.append((name, row(directory, samples, wall, setting)))
+        rows.append((name, row(directory, samples, setting)))
     return rows
 
 
-def row(directory: Path, samples: int, wall: float, setting: str) -> dict:
+def row(directory: Path, samples: int, setting: str) -> dict:
     """A finished run's row of :func:`table`: its judgement, expert solves, wall time and
     how the learner was set up."""
-    return {**judge(directory, samples), "solves": expert_solves(directory), "wall": wall,
-            "setting": setting}  # fmt: skip
+    return {**judge(directory, samples), "solves": expert_solves(directory),
+            "wall": wall_time(directory), "setting": setting}  # fmt: skip
 
 
 def table(rows: list[tuple[str, dict]]) -> str:
     lines = [
-        "| learner | setting | expert solves | iterations | final status | violations | min rho "
-        "| sigma | wall s |",
-        "|---|---|---:|---:|---|---:|---:|---:|---:|",
+        "| learner | setting | expert solves | / CEGIL's | iterations | final status | violations "
+        "| min rho | sigma | wall s |",
+        "|---|---|---:|---:|---:|---|---:|---:|---:|---:|",
     ]
+    reference = rows[0][1]["solves"]
     for name, r in rows:
         lines.append(
-            f"| {name} | {r['setting']} | {r['solves']:,} | {r['iterations']} | {r['status']} | "
+            f"| {name} | {r['setting']} | {r['solves']:,} | {r['solves'] / reference:.2f}x | "
+            f"{r['iterations']} | {r['status']} | "
             f"{r['violations']} / {r['starts']:,} | {r['min_rho']:+.3f} | {r['sigma']:.3f} | "
             f"{r['wall']:.0f} |"
         )
@@ -169,7 +169,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             Path(stack.enter_context(tempfile.TemporaryDirectory())) if args.quick else OUTPUT
         )
         output.mkdir(parents=True, exist_ok=True)
-        rows = run(flags, 200 if args.quick else 10_000, output, args.cegil_run)
+        rows = run(flags, 200 if args.quick else 100_000, output, args.cegil_run)
     print(table(rows))
     if not args.quick:
         write_section(
@@ -178,8 +178,10 @@ def main(argv: Sequence[str] | None = None) -> None:
             "number of expert solves (behaviour cloning's epsilon-net shrinks in 5% steps "
             "until it costs CEGIL's solves; DAgger labels learner rollouts, without the grid "
             "filter, with the same warm-started network, and stops at CEGIL's solves). "
-            "Violations of Phi(p_bar) out of 10,000 held-out uniform starts of X0 (seed 12345); "
-            "sigma against the expert on the run's judging starts; wall: the runs' iterations. "
+            "Violations of Phi(p_bar) out of 100,000 held-out uniform starts of X0 (seed 12345, "
+            "the trainer's certificate set); sigma against the expert on the held-out judging "
+            "starts (`trainers.report.judging_starts`, the same for every learner); wall: the "
+            "sum of each run's iterations, for every learner. "
             f"{load_note(load_before)}. The imitation library's DAgger: the next section."
             "\n\n" + table(rows),
             "python -m benchmarks.bench_learning"

@@ -215,8 +215,10 @@ def test_learning_quick_mode_judges_at_equal_cost_and_leaves_no_runs(
               ("CEGIL", "behaviour cloning", "DAgger")}  # fmt: skip
     assert solves["CEGIL"] == budget
     assert solves["behaviour cloning"] >= budget and solves["DAgger"] >= budget
-    assert rows["behaviour cloning"][3] == "1"  # one iteration
-    assert all(rows[name][5].endswith(" / 200") for name in solves)
+    for name in solves:  # the ratio column: its solves over CEGIL's
+        assert rows[name][3] == f"{solves[name] / budget:.2f}x"
+    assert rows["behaviour cloning"][4] == "1"  # one iteration
+    assert all(rows[name][6].endswith(" / 200") for name in solves)
     assert list(tmp_path.iterdir()) == [scratch] and list(scratch.iterdir()) == []
     assert BENCHMARKS_MD.read_text() == before
 
@@ -257,7 +259,7 @@ def test_imitation_export_is_loaded_and_judged(tmp_path: Path) -> None:
     assert np.isfinite(row["min_rho"]) and np.isfinite(row["sigma"])
     assert (tmp_path / "expert_traces.npz").exists()  # sigma's reference, cached for reuse
     text = bench_learning.table([("imitation DAgger", row)])
-    assert "| imitation DAgger | imitation's defaults | 152 | 2 | - |" in text
+    assert "| imitation DAgger | imitation's defaults | 152 | 1.00x | 2 | - |" in text
 
 
 IMITATION_PYTHON = os.environ.get("IMITATION_PYTHON")
