@@ -90,8 +90,11 @@ class Config:
     batch_size: int = field(default=256, metadata={"help": "training minibatch size"})
     lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
     patience: int = field(default=60, metadata={"help": "early-stopping patience, epochs"})
+    warm_lr: float = field(
+        default=3e-4, metadata={"help": "Adam learning rate when continuing the previous network"}
+    )
     warm_patience: int = field(
-        default=60,
+        default=20,
         metadata={"help": "early-stopping patience when continuing the previous network"},
     )
     warm_start: bool = field(
@@ -134,7 +137,7 @@ class Config:
             raise ValueError(f"algorithm must be 'cegil' or 'dagger', got {self.algorithm!r}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
-        for name in ("eps", "state_eps", "fine_eps", "lr"):
+        for name in ("eps", "state_eps", "fine_eps", "lr", "warm_lr"):
             if not np.all(np.asarray(getattr(self, name)) > 0):
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("validation", "certificate"):

@@ -257,7 +257,11 @@ class Run:
         With ``warm_start`` (the default) the previous network goes on training on the
         aggregated data, as DAgger implementations usually do; a fresh network each iteration
         relearnt the whole map and often broke somewhere new (min rho -30 after -2.7 one
-        iteration before), a warm one keeps what it got right.
+        iteration before), a warm one keeps what it got right. A warm fit runs at
+        ``warm_lr`` with ``warm_patience``: at the first fit's lr 1e-3, Adam's first steps
+        threw the fitted network off (validation RMSE 0.056 -> 0.088), so a patience of 20
+        epochs gave back the untrained network; at 3e-4 the fit of seed 0's second
+        iteration took 49 instead of 88 epochs and ended lower (0.042 against 0.051).
         """
         torch.manual_seed(self.config.seed + self.iteration)
         warm = self.config.warm_start and self.policy is not None
@@ -268,7 +272,8 @@ class Run:
         )
         self._fit = fit_policy(
             policy, data, epochs=self.config.epochs, batch_size=self.config.batch_size,
-            lr=self.config.lr, seed=self.config.seed, progress=self.progress, prepare=not warm,
+            seed=self.config.seed, progress=self.progress, prepare=not warm,
+            lr=self.config.warm_lr if warm else self.config.lr,
             patience=self.config.warm_patience if warm else self.config.patience,
         )  # fmt: skip
         return policy
