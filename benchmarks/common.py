@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import os
 import platform
@@ -82,16 +83,22 @@ def write_section(title: str, body: str, command: str) -> None:
     BENCHMARKS_MD.write_text(text.rstrip("\n") + "\n")
 
 
-def run_trainer(flags: Sequence[str], output: Path) -> tuple[Path, int, float]:
+def run_trainer(
+    flags: Sequence[str], output: Path, log: Path | None = None
+) -> tuple[Path, int, float]:
     """Run ``python -m trainers.cegil_dagger`` as a user does, in a subprocess, into ``output``.
 
+    :param log: write the trainer's stdout there, as a job redirected to a file does (its
+        progress bars then off by default); None: ``--no-progress`` onto this stdout.
     :return: the new run directory, the trainer's exit code and the wall time (s).
     """
     command = [sys.executable, "-m", "trainers.cegil_dagger", "--output-dir", str(output),
-               "--no-progress", *flags]  # fmt: skip
+               *([] if log else ["--no-progress"]), *flags]  # fmt: skip
     before = set(output.glob("*")) if output.exists() else set()
     started = time.perf_counter()
-    code = subprocess.run(command, check=False).returncode
+    with contextlib.ExitStack() as stack:
+        stdout = stack.enter_context(log.open("w")) if log else None
+        code = subprocess.run(command, check=False, stdout=stdout).returncode
     wall = time.perf_counter() - started
     new = set(output.glob("*")) - before
     if len(new) != 1:

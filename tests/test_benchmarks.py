@@ -155,6 +155,17 @@ def test_main_job_quick_mode_keeps_and_judges_the_run(
     assert "of 64 uniform starts of X0 violate" in out and "corners of X0: " in out
     assert "paper / ours" not in out  # a tiny run's wall time beside the paper's says nothing
     (run_dir,) = tmp_path.iterdir()
+    # The phase split adds up to the wall time, and the redirected log has no progress bars.
+    rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| ")]
+    phases = {r[0][2:]: float(r[1]) for r in rows if len(r) == 3 and r[1] not in ("s", "---:")}
+    assert {"expert", "training", "falsification", "start-up and the end"} <= set(phases)
+    report = json.loads((run_dir / "report.json").read_text())["iterations"]
+    iterations = sum(r["wall_time"] for r in report)
+    assert sum(phases.values()) - phases["start-up and the end"] == pytest.approx(
+        iterations, abs=len(phases)
+    )
+    log_kb = float(next(r for r in rows if "quick flags" in r[0])[6].removesuffix(" kB |"))
+    assert 0 < log_kb < 5
     assert (run_dir / "policy.pt").exists() and (run_dir / "report.json").exists()
     assert BENCHMARKS_MD.read_text() == before
 
