@@ -199,6 +199,22 @@ def test_fit_accepts_a_dataset_and_logs(tmp_path) -> None:
     np.testing.assert_array_equal(logged["trainepoch"], [0, 1, 2])
 
 
+def test_cosine_schedule_decays_the_lr_to_zero_at_the_last_epoch() -> None:
+    """lr after epoch k of K is lr (1 + cos(pi k / K)) / 2, whatever the batches per epoch;
+    constant stays at lr, and an unknown schedule is refused."""
+    obs, actions = target_data(300)
+    epochs, lr = 4, 2e-3
+    kwargs = dict(epochs=epochs, lr=lr, batch_size=64, patience=epochs)
+    cosine = fit_policy(build("imitation"), (obs, actions), schedule="cosine", **kwargs)
+    k = np.arange(1, epochs + 1)
+    np.testing.assert_allclose(cosine.lr_history, lr * (1 + np.cos(np.pi * k / epochs)) / 2,
+                               atol=1e-12)  # fmt: skip
+    constant = fit_policy(build("imitation"), (obs, actions), **kwargs)
+    np.testing.assert_array_equal(constant.lr_history, np.full(epochs, lr))
+    with pytest.raises(ValueError, match="schedule must be one of"):
+        fit_policy(build("imitation"), (obs, actions), schedule="step")
+
+
 def test_fit_rejects_bad_data() -> None:
     obs, actions = target_data(100)
     with pytest.raises(ValueError, match="actions"):

@@ -16,6 +16,7 @@ import cegil_gym  # noqa: F401  (registers the problems)
 from cegil_gym.executors import local_workers
 from cegil_gym.problems import Problem, list_problems, make_problem
 from trainers.falsify import METHODS
+from trainers.policies import SCHEDULES
 
 Eps = float | list[float]
 """A half side for every dimension, or one per dimension (in the problem's state units)."""
@@ -86,7 +87,15 @@ class Config:
         default="imitation",
         metadata={"help": "learner: imitation, ppo, td3 or package.module:Class"},
     )
-    epochs: int = field(default=300, metadata={"help": "most training epochs per iteration"})
+    epochs: int = field(
+        default=150,
+        metadata={"help": "most epochs of a fit; the first fit's cosine schedule spans them"},
+    )
+    lr_schedule: str = field(
+        default="cosine",
+        metadata={"help": f"the first fit's learning rate: {' or '.join(SCHEDULES)} (cosine: "
+                  "from lr down to 0 over the epochs)"},
+    )  # fmt: skip
     batch_size: int = field(default=256, metadata={"help": "training minibatch size"})
     lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
     patience: int = field(default=60, metadata={"help": "early-stopping patience, epochs"})
@@ -135,6 +144,8 @@ class Config:
             local_workers(self.scheduler)  # a bad local:N fails here, with the other settings
         if self.algorithm not in ("cegil", "dagger"):
             raise ValueError(f"algorithm must be 'cegil' or 'dagger', got {self.algorithm!r}")
+        if self.lr_schedule not in SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {SCHEDULES}, got {self.lr_schedule!r}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         for name in ("eps", "state_eps", "fine_eps", "lr", "warm_lr"):

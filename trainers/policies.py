@@ -35,11 +35,12 @@ from __future__ import annotations
 import copy
 import importlib
 import inspect
+import math
 import os
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
@@ -56,6 +57,9 @@ from tqdm.auto import tqdm
 from trainers.dataset import Dataset
 from trainers.storage import atomic_write
 
+Schedule = Literal["constant", "cosine"]
+SCHEDULES: tuple[str, ...] = get_args(Schedule)
+"""Learning-rate schedules of :func:`fit_policy`."""
 DEFAULT_NET_ARCH: tuple[int, ...] = (256,) * 6
 """Hidden layers of the paper's network (Section V)."""
 POLICY_ALIASES: dict[str, str] = {
@@ -236,6 +240,7 @@ class FitReport:
     :param train_history: per epoch, the RMSE over that epoch's minibatches (raw action,
         weights changing during the epoch).
     :param val_history: per epoch, the validation RMSE after the epoch.
+    :param lr_history: per epoch, the learning rate after its last step.
     :param train_index: indices of the training samples in the fitted data.
     :param val_index: indices of the validation samples.
     """
@@ -246,6 +251,7 @@ class FitReport:
     best_epoch: int
     train_history: np.ndarray
     val_history: np.ndarray
+    lr_history: np.ndarray
     train_index: np.ndarray
     val_index: np.ndarray
 
@@ -280,6 +286,7 @@ def fit_policy(
     logger: Logger | None = None,
     num_threads: int | None = None,
     prepare: bool = True,
+    schedule: Schedule = "constant",
 ) -> FitReport:
     """``Train``: fit ``policy`` to the expert's actions by minimising the RMSE with Adam.
 
@@ -304,8 +311,12 @@ def fit_policy(
     :param prepare: run the adapter's ``before_fit`` (the imitation network refits its input
         scaling); False when continuing to train a fitted policy, whose scaling its weights
         were trained for.
+    :param schedule: the learning rate over the steps: ``"constant"``, or ``"cosine"`` from
+        ``lr`` down to 0 at the last step of ``epochs`` (a half cosine, per minibatch).
     :return: the RMSEs of the returned policy and the learning curves.
     """
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
     obs, actions = (data.obs, data.actions) if isinstance(data, Dataset) else data
     obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=policy.device)
     act_t = torch.as_tensor(np.asarray(actions), dtype=torch.float32, device=policy.device)
@@ -323,11 +334,19 @@ def fit_policy(
         if prepare and adapter.before_fit is not None:
             adapter.before_fit(policy, train_obs)
         optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=lr)
+        steps = epochs * -(-len(train_obs) // batch_size)
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer,
+            (lambda step: 0.5 * (1 + math.cos(math.pi * step / steps)))
+            if schedule == "cosine"
+            else (lambda step: 1.0),
+        )
         generator = torch.Generator().manual_seed(seed)
         best_val = _evaluate(policy, val_obs, val_act)
         best_epoch, best_state = -1, _snapshot(policy)
         train_history: list[float] = []
         val_history: list[float] = []
+        lr_history: list[float] = []
         bar = tqdm(range(epochs), desc="fit", disable=not progress)
         for epoch in bar:
             policy.set_training_mode(True)
@@ -337,8 +356,10 @@ def fit_policy(
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
+                scheduler.step()
                 squared_error += loss.item() ** 2 * len(batch)
             train_history.append(float(np.sqrt(squared_error / len(train_obs))))
+            lr_history.append(scheduler.get_last_lr()[0])
             val_history.append(_evaluate(policy, val_obs, val_act))
             if logger is not None:
                 logger.record("train/rmse", train_history[-1])
@@ -362,6 +383,7 @@ def fit_policy(
             best_epoch=best_epoch,
             train_history=np.array(train_history),
             val_history=np.array(val_history),
+            lr_history=np.array(lr_history),
             train_index=train_index,
             val_index=val_index,
         )

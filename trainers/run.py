@@ -257,7 +257,9 @@ class Run:
         With ``warm_start`` (the default) the previous network goes on training on the
         aggregated data, as DAgger implementations usually do; a fresh network each iteration
         relearnt the whole map and often broke somewhere new (min rho -30 after -2.7 one
-        iteration before), a warm one keeps what it got right. A warm fit runs at
+        iteration before), a warm one keeps what it got right. The first fit decays its lr
+        along a cosine (``lr_schedule``): on seed 0's epsilon-net data 150 epochs reached a
+        validation RMSE of 0.106, 300 at constant lr 0.110 in twice the time. A warm fit runs at
         ``warm_lr`` with ``warm_patience``: at the first fit's lr 1e-3, Adam's first steps
         threw the fitted network off (validation RMSE 0.056 -> 0.088), so a patience of 20
         epochs gave back the untrained network; at 3e-4 the fit of seed 0's second
@@ -275,6 +277,7 @@ class Run:
             seed=self.config.seed, progress=self.progress, prepare=not warm,
             lr=self.config.warm_lr if warm else self.config.lr,
             patience=self.config.warm_patience if warm else self.config.patience,
+            schedule="constant" if warm else self.config.lr_schedule,
         )  # fmt: skip
         return policy
 
