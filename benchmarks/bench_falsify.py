@@ -11,8 +11,13 @@ the trials that falsified. psy-taliro's ``DualAnnealing`` and ``UniformRandom`` 
 simulator through a cost function whose value is our robustness, searching the 4 free
 dimensions of X0; they simulate one start per call, ours in batches, so only the simulation
 counts compare like with like. Goal: ours needs <= 0.3x the simulations of uniform random.
-Beside each table: the loop's violating share and *lift* (:class:`Landscape`), which says how
-far robustness can lead a search there, and our tools' means over 100 trials.
+
+Our global-nelder-mead simulates the 16 corners of X0's free dimensions first, which no other
+tool gets. Its corner phase has a row of its own (deterministic, so one trial), and a column
+counts the trials whose first counter-example was a corner: where it is not 0, the ratio
+measures the corners, not the search. Beside each table: the loop's violating share and
+*lift* (:class:`Landscape`), which says how far robustness can lead a search there, and our
+tools' means over 100 trials.
 """
 
 from __future__ import annotations
@@ -45,10 +50,16 @@ PROBLEM = make_problem("FlyingRobot-v0")
 X0 = PROBLEM.x0
 FREE = np.flatnonzero(~X0.fixed)
 FREE_NAMES = tuple(PROBLEM.state_names[i] for i in FREE)
+CORNERS = 2 ** len(FREE)
+"""How many corners X0's free dimensions have: global-nelder-mead's first simulations."""
 BASELINE = "ours, random (uniform)"
 """The tool every ratio is taken to."""
 GOAL_TOOL = "ours, global-nelder-mead"
 """The tool the goal (<= 0.3x the mean simulations of uniform random) is set for."""
+CORNER_ROW = f"corners of X0 (global-nelder-mead's first {CORNERS} simulations)"
+"""The row of global-nelder-mead's corner phase alone."""
+CORNER_PHASE = (GOAL_TOOL, CORNER_ROW)
+"""The rows whose first :data:`CORNERS` simulations are the corners of X0."""
 # A tool maps (policy, budget, seed) to the rho of each simulation, in the order it ran them.
 Tool = Callable[[Policy, int, int], np.ndarray]
 
@@ -127,7 +138,7 @@ def psy_taliro(optimizer_name: str) -> Tool:
 def tools() -> dict[str, Tool]:
     """Every tool to compare; psy-taliro's only if it is installed (``pip install .[bench]``)."""
     found: dict[str, Tool] = {
-        "ours, global-nelder-mead": ours("global-nelder-mead"),
+        GOAL_TOOL: ours("global-nelder-mead"),
         "ours, cmaes": ours("cmaes"),
         BASELINE: ours("random"),
     }
@@ -151,6 +162,18 @@ def run_trials(tool: Tool, policy: Policy, budget: int, trials: int) -> Trials:
         hits = np.flatnonzero(rho < 0)
         first.append(hits[0] + 1 if hits.size else 0)
     return Trials(np.array(first), np.array(wall))
+
+
+def corner_phase(policy: Policy) -> Trials:
+    """global-nelder-mead's first :data:`CORNERS` simulations, the corners of X0 in the order
+    it simulates them, as one trial: the same at every seed (which draws only later points)."""
+    return run_trials(ours("global-nelder-mead"), policy, CORNERS, 1)
+
+
+def from_corners(trials: Trials) -> int:
+    """How many of the trials of a row of :data:`CORNER_PHASE` found their first
+    counter-example among the corners, its first :data:`CORNERS` simulations."""
+    return int(((trials.first > 0) & (trials.first <= CORNERS)).sum())
 
 
 @dataclass(frozen=True)
@@ -193,27 +216,47 @@ def _mean_ratio(results: dict[str, Trials], name: str) -> float:
     return ours.mean() / base.mean() if ours.size and base.size else float("inf")
 
 
-def table(results: dict[str, Trials], trials: int) -> str:
-    """The ARCH-COMP table of one closed loop, with ratios to our uniform random."""
+def table(results: dict[str, Trials]) -> str:
+    """The ARCH-COMP table of one closed loop, with ratios to our uniform random; the corners
+    column only for the rows that simulate the corners (:data:`CORNER_PHASE`)."""
     base = results[BASELINE].falsified
     lines = [
-        "| tool | FR | mean sims | median sims | mean / uniform | median / uniform "
-        "| median wall s / trial |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| tool | FR | first cex at a corner | mean sims | median sims | mean / uniform "
+        "| median / uniform | median wall s / trial |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, r in results.items():
-        sims = r.falsified
+        sims, n = r.falsified, len(r.first)
         if sims.size:
             mean, median = f"{sims.mean():.1f}", f"{np.median(sims):.1f}"
             ratio_mean = f"{_mean_ratio(results, name):.2f}x" if base.size else "-"
             ratio_median = f"{np.median(sims) / np.median(base):.2f}x" if base.size else "-"
         else:
             mean = median = ratio_mean = ratio_median = "-"
+        corner = f"{from_corners(r)}/{n}" if name in CORNER_PHASE else "-"
         lines.append(
-            f"| {name} | {sims.size}/{trials} | {mean} | {median} | {ratio_mean} "
+            f"| {name} | {sims.size}/{n} | {corner} | {mean} | {median} | {ratio_mean} "
             f"| {ratio_median} | {np.median(r.wall_s):.2f} |"
         )
     return "\n".join(lines)
+
+
+def goal_note(results: dict[str, Trials]) -> str:
+    """Whether the goal tool meets the goal on this loop, and whether its ratio measures the
+    search or the corners, which the baselines never simulate."""
+    ratio, goal = _mean_ratio(results, GOAL_TOOL), results[GOAL_TOOL]
+    verdict = "met" if ratio <= 0.3 else "not met"
+    note = f"Goal (global-nelder-mead <= 0.3x uniform's mean sims): {verdict}, {ratio:.2f}x; "
+    if cornered := from_corners(goal):
+        return note + (
+            f"its first counter-example was a corner of X0 in {cornered} of {len(goal.first)} "
+            "trials (the corner row), which the baselines never simulate: the ratio does not "
+            "measure the search."
+        )
+    return note + (
+        "no trial's first counter-example was a corner: the ratio measures the search (after "
+        f"the {CORNERS} corners it simulates first)."
+    )
 
 
 def many_trials(results: dict[str, Trials], budget: int) -> str:
@@ -240,7 +283,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     # As the trainer: more OpenMP threads than free cores made batched rollouts ~20x slower.
     torch.set_num_threads(1)
     trials, budget, share_n = (2, 20, 64) if args.quick else (10, 300, 10_000)
-    sections, met = [], 0
+    sections, met, cornered = [], 0, 0
     for path in args.policy or [EARLY_LEARNER]:
         if path.resolve() == EARLY_LEARNER and not path.exists():
             build_early_learner()
@@ -251,12 +294,15 @@ def main(argv: Sequence[str] | None = None) -> None:
             name: run_trials(tool, policy, budget, (10 if name.startswith("ours") else 1) * trials)
             for name, tool in tools().items()
         }
-        results = {name: r.head(trials) for name, r in many.items()}
+        rows = {name: r.head(trials) for name, r in many.items()}
+        results = {GOAL_TOOL: rows.pop(GOAL_TOOL), CORNER_ROW: corner_phase(policy), **rows}
         wide = {name: r for name, r in many.items() if len(r.first) > trials}
-        body = table(results, trials) + "\n\n" + many_trials(wide, budget)
+        body = f"{table(results)}\n\n{many_trials(wide, budget)} {goal_note(results)}"
         print(f"{path}: {100 * view.share:.1f}% of {share_n} uniform starts violate, "
               f"lift {view.lift:.1f}\n{body}")  # fmt: skip
-        met += _mean_ratio(results, GOAL_TOOL) <= 0.3
+        goal = _mean_ratio(results, GOAL_TOOL) <= 0.3
+        met += goal
+        cornered += goal and from_corners(results[GOAL_TOOL]) > 0
         sections.append(
             f"Closed loop: `{path.name}`; {100 * view.share:.1f}% of {share_n:,} uniform starts "
             f"in X0 violate Phi(p_bar) (uniform sampling then needs 1/p = "
@@ -274,11 +320,19 @@ def main(argv: Sequence[str] | None = None) -> None:
         "psy-taliro 3.x optimizers drive our simulator (cost = our rho at t = 0, one "
         "simulation per call, searching theta, x1dot, x2dot, thetadot over X0); ours simulate "
         "batches of 64 in the vector env, so wall times do not compare like with like. "
+        f"Corners: global-nelder-mead simulates the {CORNERS} corners of X0's free dimensions "
+        "first (then Sobol points, then Nelder-Mead); no other tool simulates them. The row "
+        f'"{CORNER_ROW}" is that corner phase alone, the same at every seed, so one trial: '
+        f"FR 1/1 if a corner violates, its sims the position (1 to {CORNERS}) of the first "
+        'violating corner in the order global-nelder-mead simulates them. "first cex at a '
+        'corner": the trials whose first counter-example was one of those corners; where it '
+        "is not 0, the ratio measures the corners, not the search. "
         f"Lift: the share of violating starts within {NEAR} (X0 scaled to [0, 1]^4) of the "
         "lowest-rho 1% of the non-violating uniform starts, over the share in all of X0; about "
         "the most a search that descends rho can gain over uniform sampling once it has found "
-        f"a near miss. The goal is met on {met} of {len(sections)} closed loops.\n\n"
-        + "\n\n".join(sections),
+        f"a near miss. The goal is met on {met} of {len(sections)} closed loops, on {cornered} "
+        "of them with first counter-examples from the corners (where the ratio does not "
+        "measure the search).\n\n" + "\n\n".join(sections),
         "python -m benchmarks.bench_falsify"
         + (" --policy " + " ".join(map(str, args.policy)) if args.policy else ""),
     )

@@ -32,6 +32,7 @@ from benchmarks import (
 from benchmarks.common import BENCHMARKS_MD
 from cegil_gym.rollout import Policy, rollout
 from trainers.config import Config
+from trainers.falsify import corners, from_unit
 from trainers.policies import make_policy, save_policy
 
 
@@ -49,7 +50,11 @@ def tiny_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.mark.parametrize(
     ("bench", "row"),
-    [(bench_falsify, "| ours, global-nelder-mead |"), (bench_controller, "| learner, NumPy")],
+    [
+        # The untrained network violates from every start: the first corner falsifies.
+        (bench_falsify, f"| {bench_falsify.CORNER_ROW} | 1/1 | 1/1 | 1.0 | 1.0 |"),
+        (bench_controller, "| learner, NumPy"),
+    ],
 )
 def test_quick_mode_runs_without_writing(
     bench: ModuleType, row: str, tiny_policy: Path, capsys: pytest.CaptureFixture[str]
@@ -142,6 +147,41 @@ def test_psy_taliro_adapter_drives_our_closed_loop() -> None:
     for name in ("UniformRandom", "DualAnnealing"):
         trials = bench_falsify.run_trials(bench_falsify.psy_taliro(name), Coast(), 5, 2)
         np.testing.assert_array_equal(trials.first, [1, 1])  # the first simulation falsifies
+
+
+class HeadingPD:
+    """Turn the thrusters along a PD law's acceleration towards the origin (or against it,
+    whichever heading is nearer) and thrust its share along the heading: a cheap controller
+    that satisfies Phi(p_bar) from the first three corners of X0 and not from the fourth."""
+
+    KP, KD, K_HEADING, K_RATE = 0.2, 1.0, 1.0, 0.5
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        position, theta, velocity, rate = obs[:, :2], obs[:, 2], obs[:, 3:5], obs[:, 5]
+        wanted = -self.KP * position - self.KD * velocity
+        heading = np.arctan2(wanted[:, 1], wanted[:, 0])
+        error = (heading - theta + np.pi / 2) % np.pi - np.pi / 2  # to the nearer of +-wanted
+        total = wanted[:, 0] * np.cos(theta) + wanted[:, 1] * np.sin(theta)
+        turn = (self.K_HEADING * error - self.K_RATE * rate) / 0.2  # thetaddot = 0.2 (u1 - u2)
+        thrust = np.stack([total + turn, total - turn], axis=-1) / 2
+        return np.clip(thrust / 3, -1, 1).astype(np.float32), state  # the action is thrust / 3
+
+
+def test_corner_row_is_the_first_violating_corner() -> None:
+    """The corner row's sims: the position of the first violating corner of X0 in
+    trainers.falsify's corner order, from rollouts of our own."""
+    problem = bench_falsify.PROBLEM
+    starts = from_unit(problem.x0, corners(len(bench_falsify.FREE)))
+    traces = rollout(HeadingPD(), problem, starts, robustness=True)
+    violating = np.flatnonzero([t.robustness < 0 for t in traces])
+    assert violating.size and violating[0] > 0  # not the first corner: the order counts
+    trials = bench_falsify.corner_phase(HeadingPD())
+    np.testing.assert_array_equal(trials.first, [violating[0] + 1])
+
+
+def test_from_corners_counts_first_counter_examples_within_the_corners() -> None:
+    first = np.array([0, 1, bench_falsify.CORNERS, bench_falsify.CORNERS + 1])
+    assert bench_falsify.from_corners(bench_falsify.Trials(first, np.zeros(4))) == 2
 
 
 def test_main_job_quick_mode_keeps_and_judges_the_run(
