@@ -1,16 +1,26 @@
 """Falsifiers on frozen closed loops, compared as in ARCH-COMP: ours vs uniform vs psy-taliro.
 
 Run: ``python -m benchmarks.bench_falsify [--quick] [--policy PATH ...]``; writes the
-"Falsification" section of BENCHMARKS.md (not with ``--quick``). The closed loops are the saved
-learners named by ``--policy``, by default an early CEGIL learner (behaviour cloning on the
-epsilon-net data, iteration 1) at ``benchmarks/.cache/early_learner.pt``, trained on first use
-(~2-3 min) when that path is asked for and missing. Each tool gets 10 trials
-(seeds) of at most 300 simulations and stops at its first counter-example (rho < 0); reported are
-the falsification rate and the mean and median simulations to that first counter-example over
-the trials that falsified. psy-taliro's ``DualAnnealing`` and ``UniformRandom`` drive our
-simulator through a cost function whose value is our robustness, searching the 4 free
-dimensions of X0; they simulate one start per call, ours in batches, so only the simulation
-counts compare like with like. Goal: ours needs <= 0.3x the simulations of uniform random.
+"Falsification" section of BENCHMARKS.md (not with ``--quick``). The closed loops are those of
+:data:`LOOPS`, each the last network of a seeded trainer run that is started on first use
+(in a subprocess, as a user runs it) and kept at ``benchmarks/.cache/<name>.pt``:
+
+* ``early_learner``: ``python -m trainers.cegil_dagger --eps 0.4 --k-max 1 --seed 0``
+  (~2-3 min), CEGIL's iteration 1 (behaviour cloning on the epsilon-net data);
+* ``iteration_3``: ``python -m trainers.cegil_dagger --k-max 3 --seed 0``, the default run
+  stopped by k_max after iteration 3 (exit code 4);
+* ``final``: ``python -m trainers.cegil_dagger --seed 0`` (~10 min), the default run.
+
+``--policy PATH ...`` tests saved learners instead. ``--quick`` builds only the quick
+two-iteration run's network (:data:`QUICK_LOOPS`, seconds), in a temporary directory.
+
+Each tool gets 10 trials (seeds) of at most 300 simulations and stops at its first
+counter-example (rho < 0); reported are the falsification rate and the mean and median
+simulations to that first counter-example over the trials that falsified. psy-taliro's
+``DualAnnealing`` and ``UniformRandom`` drive our simulator through a cost function whose value
+is our robustness, searching the 4 free dimensions of X0; they simulate one start per call,
+ours in batches, so only the simulation counts compare like with like. Goal: ours needs
+<= 0.3x the simulations of uniform random.
 
 Our global-nelder-mead simulates the 16 corners of X0's free dimensions first, which no other
 tool gets. Its corner phase has a row of its own (deterministic, so one trial), and a column
@@ -23,9 +33,8 @@ tools' means over 100 trials.
 from __future__ import annotations
 
 import argparse
-import shutil
-import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -37,15 +46,25 @@ import torch
 from scipy.spatial import cKDTree
 
 import cegil_gym  # noqa: F401  (registers the problems)
-from benchmarks.common import write_section
+from benchmarks.common import QUICK_TRAINER_FLAGS, run_trainer, write_section
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import Policy, rollout
 from trainers import load_policy
 from trainers.falsify import falsify, from_unit
+from trainers.storage import atomic_write
 
 CACHE = Path(__file__).resolve().parent / ".cache"
-EARLY_LEARNER = CACHE / "early_learner.pt"
-TRAIN_COMMAND = ["-m", "trainers.cegil_dagger", "--eps", "0.4", "--k-max", "1", "--no-progress"]
+LOOPS: dict[str, list[str]] = {
+    "early_learner": ["--eps", "0.4", "--k-max", "1", "--seed", "0"],
+    "iteration_3": ["--k-max", "3", "--seed", "0"],
+    "final": ["--seed", "0"],
+}
+"""The closed loops reported by default: name -> the flags of the seeded trainer run whose
+last network it is, built into ``CACHE/<name>.pt`` on first use."""
+QUICK_LOOPS = {"quick_run": [*QUICK_TRAINER_FLAGS, "--seed", "0"]}
+"""``--quick``'s only closed loop: the quick two-iteration run's network, built in seconds."""
+FINISHED = (0, 3, 4)
+"""The trainer's exit codes of a run that ended: no counter-example, no new data, k_max."""
 PROBLEM = make_problem("FlyingRobot-v0")
 X0 = PROBLEM.x0
 FREE = np.flatnonzero(~X0.fixed)
@@ -85,15 +104,53 @@ class Trials:
         return Trials(self.first[:n], self.wall_s[:n])
 
 
-def build_early_learner() -> None:
-    """Train CEGIL's iteration 1 and save its policy at :data:`EARLY_LEARNER`."""
-    runs = CACHE / "runs"
-    command = [sys.executable, *TRAIN_COMMAND, "--output-dir", str(runs)]
-    # Exit code 4: k_max reached with new data, the expected end of a one-iteration run.
-    if subprocess.run(command, check=False).returncode not in (0, 3, 4):
-        raise RuntimeError(f"training the early learner failed: {' '.join(command)}")
-    newest = max(runs.glob("*/policy.pt"), key=lambda p: p.stat().st_mtime)
-    shutil.copyfile(newest, EARLY_LEARNER)
+@dataclass(frozen=True)
+class Loop:
+    """A closed loop to falsify: its saved network and, for the text, where it comes from."""
+
+    name: str
+    path: Path
+    origin: str
+
+
+def trainer_command(flags: Sequence[str]) -> str:
+    """The command line of the trainer run that ``flags`` name, as the text cites it."""
+    return " ".join(["python -m trainers.cegil_dagger", *flags])
+
+
+def build_loop(name: str, flags: Sequence[str], directory: Path) -> Path:
+    """``directory/<name>.pt``: the last network of the trainer run of ``flags``, which is
+    started first if that file is missing.
+
+    The run goes to a temporary directory; its network is copied under a temporary name and
+    renamed, so a build that fails or is interrupted leaves no network behind.
+    """
+    path = directory / f"{name}.pt"
+    if path.exists():
+        return path
+    directory.mkdir(parents=True, exist_ok=True)
+    print(f"building closed loop {name}: {trainer_command(flags)}", flush=True)
+    with tempfile.TemporaryDirectory(prefix=f"bench_falsify_{name}_") as runs:
+        run_dir, code, _ = run_trainer(flags, Path(runs))
+        if code not in FINISHED:
+            raise RuntimeError(f"`{trainer_command(flags)}` exited {code}: no network is kept")
+        with atomic_write(path) as fh:
+            fh.write((run_dir / "policy.pt").read_bytes())
+    return path
+
+
+def built_loops(loops: dict[str, list[str]], directory: Path) -> list[Loop]:
+    """The closed loops of ``loops`` (name -> trainer flags), built into ``directory``."""
+    return [
+        Loop(name, build_loop(name, flags, directory),
+             f"the last network of `{trainer_command(flags)}`")
+        for name, flags in loops.items()
+    ]  # fmt: skip
+
+
+def saved_loops(paths: Sequence[Path]) -> list[Loop]:
+    """The closed loops of learners saved elsewhere (``--policy``)."""
+    return [Loop(path.name, path, f"the saved learner `{path}`") for path in paths]
 
 
 def ours(method: str) -> Tool:
@@ -273,42 +330,55 @@ def many_trials(results: dict[str, Trials], budget: int) -> str:
     )
 
 
+def falsify_loop(loop: Loop, trials: int, budget: int, share_n: int) -> tuple[str, bool, bool]:
+    """Every tool's trials on one closed loop: (its text, whether the goal is met, whether
+    the goal tool's first counter-examples came from the corners)."""
+    policy = load_policy(loop.path)
+    view = landscape(policy, share_n)
+    # Ours are cheap: 10x the trials, seeds 0-9 among them, so the table takes those.
+    many = {
+        name: run_trials(tool, policy, budget, (10 if name.startswith("ours") else 1) * trials)
+        for name, tool in tools().items()
+    }
+    rows = {name: r.head(trials) for name, r in many.items()}
+    results = {GOAL_TOOL: rows.pop(GOAL_TOOL), CORNER_ROW: corner_phase(policy), **rows}
+    wide = {name: r for name, r in many.items() if len(r.first) > trials}
+    text = (
+        f"Closed loop `{loop.name}`, {loop.origin}: {100 * view.share:.1f}% of {share_n:,} "
+        f"uniform starts in X0 violate Phi(p_bar) (uniform sampling then needs 1/p = "
+        f"{1 / view.share if view.share else float('inf'):.1f} simulations on average); "
+        f"near misses lift the violating share {view.lift:.1f}x around them.\n\n"
+        f"{table(results)}\n\n{many_trials(wide, budget)} {goal_note(results)}"
+    )
+    return text, _mean_ratio(results, GOAL_TOOL) <= 0.3, from_corners(results[GOAL_TOOL]) > 0
+
+
+def closed_loops(args: argparse.Namespace, scratch: Path) -> list[Loop]:
+    """The loops to falsify: ``--policy``'s, else :data:`QUICK_LOOPS` built in ``scratch``
+    (``--quick``), else :data:`LOOPS` built in :data:`CACHE`."""
+    if args.policy:
+        return saved_loops(args.policy)
+    return built_loops(QUICK_LOOPS, scratch) if args.quick else built_loops(LOOPS, CACHE)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="tiny sizes, no BENCHMARKS.md")
     parser.add_argument(
-        "--policy", type=Path, nargs="+", help="saved learners to test (default: the early one)"
+        "--policy", type=Path, nargs="+", help="saved learners to test (default: LOOPS)"
     )
     args = parser.parse_args(argv)
     # As the trainer: more OpenMP threads than free cores made batched rollouts ~20x slower.
     torch.set_num_threads(1)
     trials, budget, share_n = (2, 20, 64) if args.quick else (10, 300, 10_000)
     sections, met, cornered = [], 0, 0
-    for path in args.policy or [EARLY_LEARNER]:
-        if path.resolve() == EARLY_LEARNER and not path.exists():
-            build_early_learner()
-        policy = load_policy(path)
-        view = landscape(policy, share_n)
-        # Ours are cheap: 10x the trials, seeds 0-9 among them, so the table takes those.
-        many = {
-            name: run_trials(tool, policy, budget, (10 if name.startswith("ours") else 1) * trials)
-            for name, tool in tools().items()
-        }
-        rows = {name: r.head(trials) for name, r in many.items()}
-        results = {GOAL_TOOL: rows.pop(GOAL_TOOL), CORNER_ROW: corner_phase(policy), **rows}
-        wide = {name: r for name, r in many.items() if len(r.first) > trials}
-        body = f"{table(results)}\n\n{many_trials(wide, budget)} {goal_note(results)}"
-        print(f"{path}: {100 * view.share:.1f}% of {share_n} uniform starts violate, "
-              f"lift {view.lift:.1f}\n{body}")  # fmt: skip
-        goal = _mean_ratio(results, GOAL_TOOL) <= 0.3
-        met += goal
-        cornered += goal and from_corners(results[GOAL_TOOL]) > 0
-        sections.append(
-            f"Closed loop: `{path.name}`; {100 * view.share:.1f}% of {share_n:,} uniform starts "
-            f"in X0 violate Phi(p_bar) (uniform sampling then needs 1/p = "
-            f"{1 / view.share if view.share else float('inf'):.1f} simulations on average); "
-            f"near misses lift the violating share {view.lift:.1f}x around them.\n\n{body}"
-        )
+    with tempfile.TemporaryDirectory(prefix="bench_falsify_") as scratch:
+        for loop in closed_loops(args, Path(scratch)):
+            text, goal, from_the_corners = falsify_loop(loop, trials, budget, share_n)
+            print(text, flush=True)
+            sections.append(text)
+            met += goal
+            cornered += goal and from_the_corners
     if args.quick:
         return
     write_section(
@@ -330,9 +400,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"Lift: the share of violating starts within {NEAR} (X0 scaled to [0, 1]^4) of the "
         "lowest-rho 1% of the non-violating uniform starts, over the share in all of X0; about "
         "the most a search that descends rho can gain over uniform sampling once it has found "
-        f"a near miss. The goal is met on {met} of {len(sections)} closed loops, on {cornered} "
-        "of them with first counter-examples from the corners (where the ratio does not "
-        "measure the search).\n\n" + "\n\n".join(sections),
+        "a near miss. A closed loop named with a trainer command is the last network of that "
+        "seeded run, which this benchmark starts on first use and keeps in "
+        "benchmarks/.cache/<name>.pt: the same command rebuilds the same network. "
+        f"The goal is met on {met} of {len(sections)} closed loops, on {cornered} of them with "
+        "first counter-examples from the corners (where the ratio does not measure the "
+        "search).\n\n" + "\n\n".join(sections),
         "python -m benchmarks.bench_falsify"
         + (" --policy " + " ".join(map(str, args.policy)) if args.policy else ""),
     )

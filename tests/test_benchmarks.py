@@ -31,9 +31,10 @@ from benchmarks import (
 )
 from benchmarks.common import BENCHMARKS_MD
 from cegil_gym.rollout import Policy, rollout
+from trainers.cegil_dagger import _parser as trainer_parser
 from trainers.config import Config
 from trainers.falsify import corners, from_unit
-from trainers.policies import make_policy, save_policy
+from trainers.policies import load_policy, make_policy, save_policy
 
 
 @pytest.fixture(scope="module")
@@ -182,6 +183,58 @@ def test_corner_row_is_the_first_violating_corner() -> None:
 def test_from_corners_counts_first_counter_examples_within_the_corners() -> None:
     first = np.array([0, 1, bench_falsify.CORNERS, bench_falsify.CORNERS + 1])
     assert bench_falsify.from_corners(bench_falsify.Trials(first, np.zeros(4))) == 2
+
+
+def test_default_loops_are_seeded_trainer_commands_named_in_the_docstring() -> None:
+    """Each default closed loop is built by valid trainer flags that give its seed, and the
+    module docstring names that command."""
+    assert set(bench_falsify.LOOPS) == {"early_learner", "iteration_3", "final"}
+    for name, flags in bench_falsify.LOOPS.items():
+        settings = vars(trainer_parser().parse_args(flags))  # flags not given stay unset
+        command = bench_falsify.trainer_command(flags)
+        assert f" --seed {settings['seed']}" in command, name
+        assert f"``{command}``" in bench_falsify.__doc__, name
+
+
+def test_a_failed_loop_build_keeps_no_network(tmp_path: Path) -> None:
+    """The trainer refuses ``--epochs 0`` (exit 2): an error, and nothing in the directory."""
+    with pytest.raises(RuntimeError, match="exited 2"):
+        bench_falsify.build_loop("bad", ["--epochs", "0"], tmp_path)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_falsify_quick_mode_builds_the_quick_run_in_a_temporary_directory(
+    tiny_run: tuple[Path, int],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Without --policy the quick mode trains only the quick run (~15 s), in a temporary
+    directory that is gone afterwards, not in benchmarks/.cache; the network it falsifies is
+    the shared tiny run's, byte for byte (same flags, same seed), and its text names the
+    command."""
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    loaded = []
+
+    def recording_load(path: Path) -> Policy:
+        loaded.append(Path(path).read_bytes())
+        return load_policy(path)
+
+    monkeypatch.setattr(bench_falsify, "load_policy", recording_load)
+    cache = bench_falsify.CACHE
+    cached = sorted(cache.iterdir()) if cache.exists() else None
+    before = BENCHMARKS_MD.read_text()
+    bench_falsify.main(["--quick"])
+    out = capsys.readouterr().out
+    command = bench_falsify.trainer_command(bench_falsify.QUICK_LOOPS["quick_run"])
+    assert f"Closed loop `quick_run`, the last network of `{command}`: " in out
+    assert f"| {bench_falsify.CORNER_ROW} | 1/1 | " in out
+    assert loaded == [(tiny_run[0] / "policy.pt").read_bytes()]
+    assert list(scratch.iterdir()) == []
+    assert (sorted(cache.iterdir()) if cache.exists() else None) == cached
+    assert BENCHMARKS_MD.read_text() == before
 
 
 def test_main_job_quick_mode_keeps_and_judges_the_run(
