@@ -21,8 +21,9 @@ from stable_baselines3 import PPO
 from cegil_gym.problems import check_problem, list_problems, make_problem
 from cegil_gym.rollout import rollout
 from examples import custom_problem, quick_start, sb3_finetune
-from trainers import load_policy
+from trainers import cegil_dagger, load_policy
 from trainers.cegil_dagger import EXIT_CODES
+from trainers.certificate import judge, uniform_starts
 
 from .conftest import TINY_RUN
 
@@ -85,6 +86,25 @@ def test_custom_problem_trains(tmp_path):
     assert report["iterations"][0]["expert_solves"] == 4 * custom_problem.STEPS  # 2x2 net
     action, _ = load_policy(directory / "policy.pt").predict(np.zeros(3, np.float32))
     assert action.shape == (1,)
+
+
+def test_the_loop_repairs_a_weak_first_network(tmp_path):
+    """The trainer's point, judged on 2,000 held-out uniform starts: the first network (10
+    epochs on 16 expert traces) violates from a large share of X0; three more iterations of
+    counter-examples and expert fixes (resumed, as a user would) leave few violations."""
+    flags = ["--problem", "examples.custom_problem:make_problem", *custom_problem.TRAINER_FLAGS,
+             "--epochs", "10", "--budget", "24", "--validation", "256", "--certificate", "256",
+             "--judging", "8", "--no-progress"]  # fmt: skip
+    assert cegil_dagger.main([*flags, "--k-max", "1", "--output-dir", str(tmp_path)]) == 4
+    (run_dir,) = tmp_path.iterdir()
+    problem = custom_problem.make_problem()
+    starts = uniform_starts(problem.x0, 2000, np.random.default_rng(7))
+    first = judge(load_policy(run_dir / "policy.pt"), problem, starts).violations
+    cegil_dagger.main(["--resume", str(run_dir), "--k-max", "4"])
+    iterations = json.loads((run_dir / "report.json").read_text())["iterations"]
+    assert len(iterations) >= 2 and iterations[1]["counter_examples"] > 0
+    last = judge(load_policy(run_dir / "policy.pt"), problem, starts).violations
+    assert first > 400 and last < first / 10, (first, last)  # measured: 873 -> 13
 
 
 def test_sb3_finetune(tmp_path, capsys):
