@@ -26,14 +26,15 @@ naming the imitation venv's interpreter, ``pytest -m slow tests/test_benchmarks.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import inspect
 import json
 import os
 import subprocess
+import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from tempfile import mkdtemp
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
@@ -51,6 +52,8 @@ if TYPE_CHECKING:
 
 ROOT = Path(__file__).resolve().parent.parent
 TITLE = "Learning: the imitation library's DAgger"
+OUTPUT = Path("runs/bench_imitation")
+"""Where the full benchmark keeps its runs, one ``tmp*`` folder per training."""
 QUICK_EPISODES = 2
 """``--quick``: episodes per DAgger round (two rounds)."""
 WEIGHTS, INFO = "policy_state.pt", "imitation.json"
@@ -248,7 +251,7 @@ def run(
     from trainers.config import Config
     from trainers.policies import DEFAULT_NET_ARCH
 
-    folder = Path(mkdtemp(dir=output))
+    folder = Path(tempfile.mkdtemp(dir=output))
     command = [python, "-m", "benchmarks.bench_imitation", "--train-imitation", str(folder),
                "--solves", str(solves), "--net-arch", *map(str, DEFAULT_NET_ARCH)]  # fmt: skip
     subprocess.run([*command, *(["--quick"] if quick else [])], cwd=ROOT, check=True)
@@ -306,7 +309,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--quick", action="store_true", help="tiny run, no BENCHMARKS.md")
     parser.add_argument("--solves", type=int, help="expert solves (default: the CEGIL run's)")
     parser.add_argument("--cegil-run", type=Path, help="the finished CEGIL run to compare with")
-    parser.add_argument("--output", type=Path, default=Path("runs/bench_imitation"))
+    parser.add_argument(
+        "--output",
+        type=Path,
+        help=f"keep the runs here (default: {OUTPUT}; with --quick a temporary folder, removed)",
+    )
     parser.add_argument("--train-imitation", type=Path, metavar="OUT",
                         help="(imitation venv) train, export to OUT")  # fmt: skip
     parser.add_argument("--net-arch", type=int, nargs="+", help="(with --train-imitation)")
@@ -328,12 +335,16 @@ def main(argv: Sequence[str] | None = None) -> None:
         solves = expert_solves(args.cegil_run)
     else:
         parser.error("give --cegil-run (its expert solves are the budget) or --solves")
-    args.output.mkdir(parents=True, exist_ok=True)
     load_before = os.getloadavg()[0]
-    rows, info = run(
-        args.imitation_python, solves, 200 if args.quick else 100_000, args.output,
-        args.cegil_run, args.quick,
-    )  # fmt: skip
+    with contextlib.ExitStack() as stack:
+        output = args.output or (
+            Path(stack.enter_context(tempfile.TemporaryDirectory())) if args.quick else OUTPUT
+        )
+        output.mkdir(parents=True, exist_ok=True)
+        rows, info = run(
+            args.imitation_python, solves, 200 if args.quick else 100_000, output,
+            args.cegil_run, args.quick,
+        )  # fmt: skip
     body = section(rows, info, args.cegil_run, load_note(load_before))
     print(body)
     if not args.quick:
