@@ -302,6 +302,11 @@ def goal_note(results: dict[str, Trials]) -> str:
     """Whether the goal tool meets the goal on this loop, and whether its ratio measures the
     search or the corners, which the baselines never simulate."""
     ratio, goal = _mean_ratio(results, GOAL_TOOL), results[GOAL_TOOL]
+    if not results[BASELINE].falsified.size:
+        return (
+            "Goal: not applicable, uniform random never falsified this loop, so there is no "
+            "ratio to take."
+        )
     verdict = "met" if ratio <= 0.3 else "not met"
     note = f"Goal (global-nelder-mead <= 0.3x uniform's mean sims): {verdict}, {ratio:.2f}x; "
     if cornered := from_corners(goal):
@@ -330,9 +335,12 @@ def many_trials(results: dict[str, Trials], budget: int) -> str:
     )
 
 
-def falsify_loop(loop: Loop, trials: int, budget: int, share_n: int) -> tuple[str, bool, bool]:
-    """Every tool's trials on one closed loop: (its text, whether the goal is met, whether
-    the goal tool's first counter-examples came from the corners)."""
+def falsify_loop(
+    loop: Loop, trials: int, budget: int, share_n: int
+) -> tuple[str, bool, bool, bool]:
+    """Every tool's trials on one closed loop: (its text, whether the ratio is defined (the
+    baseline falsified the loop), whether the goal is met, whether the goal tool's first
+    counter-examples came from the corners)."""
     policy = load_policy(loop.path)
     view = landscape(policy, share_n)
     # Ours are cheap: 10x the trials, seeds 0-9 among them, so the table takes those.
@@ -343,14 +351,21 @@ def falsify_loop(loop: Loop, trials: int, budget: int, share_n: int) -> tuple[st
     rows = {name: r.head(trials) for name, r in many.items()}
     results = {GOAL_TOOL: rows.pop(GOAL_TOOL), CORNER_ROW: corner_phase(policy), **rows}
     wide = {name: r for name, r in many.items() if len(r.first) > trials}
+    if view.share:
+        shape = (
+            f"{100 * view.share:.1f}% of {share_n:,} uniform starts in X0 violate Phi(p_bar) "
+            f"(uniform sampling then needs 1/p = {1 / view.share:.1f} simulations on average); "
+            f"near misses lift the violating share {view.lift:.1f}x around them"
+        )
+    else:
+        shape = f"none of {share_n:,} uniform starts in X0 violates Phi(p_bar)"
     text = (
-        f"Closed loop `{loop.name}`, {loop.origin}: {100 * view.share:.1f}% of {share_n:,} "
-        f"uniform starts in X0 violate Phi(p_bar) (uniform sampling then needs 1/p = "
-        f"{1 / view.share if view.share else float('inf'):.1f} simulations on average); "
-        f"near misses lift the violating share {view.lift:.1f}x around them.\n\n"
+        f"Closed loop `{loop.name}`, {loop.origin}: {shape}.\n\n"
         f"{table(results)}\n\n{many_trials(wide, budget)} {goal_note(results)}"
     )
-    return text, _mean_ratio(results, GOAL_TOOL) <= 0.3, from_corners(results[GOAL_TOOL]) > 0
+    falsified = results[BASELINE].falsified.size > 0
+    met = falsified and _mean_ratio(results, GOAL_TOOL) <= 0.3
+    return text, falsified, met, from_corners(results[GOAL_TOOL]) > 0
 
 
 def closed_loops(args: argparse.Namespace, scratch: Path) -> list[Loop]:
@@ -371,12 +386,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     # As the trainer: more OpenMP threads than free cores made batched rollouts ~20x slower.
     torch.set_num_threads(1)
     trials, budget, share_n = (2, 20, 64) if args.quick else (10, 300, 10_000)
-    sections, met, cornered = [], 0, 0
+    sections, rated, met, cornered = [], 0, 0, 0
     with tempfile.TemporaryDirectory(prefix="bench_falsify_") as scratch:
         for loop in closed_loops(args, Path(scratch)):
-            text, goal, from_the_corners = falsify_loop(loop, trials, budget, share_n)
+            text, falsified, goal, from_the_corners = falsify_loop(loop, trials, budget, share_n)
             print(text, flush=True)
             sections.append(text)
+            rated += falsified
             met += goal
             cornered += goal and from_the_corners
     if args.quick:
@@ -403,7 +419,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         "a near miss. A closed loop named with a trainer command is the last network of that "
         "seeded run, which this benchmark starts on first use and keeps in "
         "benchmarks/.cache/<name>.pt: the same command rebuilds the same network. "
-        f"The goal is met on {met} of {len(sections)} closed loops, on {cornered} of them with "
+        f"The goal is met on {met} of the {rated} closed loops that uniform random falsifies "
+        f"(of {len(sections)}), on {cornered} of them with "
         "first counter-examples from the corners (where the ratio does not measure the "
         "search).\n\n" + "\n\n".join(sections),
         "python -m benchmarks.bench_falsify"

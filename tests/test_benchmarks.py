@@ -395,3 +395,16 @@ def test_acc_benchmark_quick_mode(capsys: pytest.CaptureFixture[str]) -> None:
         assert out.count(f"| {name}") == 2  # the published and the training X0
     assert "| NMPC (the expert) | 0 of 16 |" in out and " | 1.000 |" in out
     assert BENCHMARKS_MD.read_text() == before
+
+
+def test_falsification_goal_of_a_loop_nothing_falsifies_is_not_a_ratio() -> None:
+    """A loop that uniform random never falsifies has no ratio: the note says so instead of
+    printing 'infx', and a loop where it does gets the ratio and the corner verdict."""
+    tools = (bench_falsify.GOAL_TOOL, bench_falsify.CORNER_ROW, bench_falsify.BASELINE)
+    never = {name: bench_falsify.Trials(np.zeros(10), np.ones(10)) for name in tools}
+    assert bench_falsify.goal_note(never).startswith("Goal: not applicable")
+    found = dict(never)
+    found[bench_falsify.BASELINE] = bench_falsify.Trials(np.full(10, 100), np.ones(10))
+    found[bench_falsify.GOAL_TOOL] = bench_falsify.Trials(np.full(10, 20), np.ones(10))
+    note = bench_falsify.goal_note(found)
+    assert "met, 0.20x" in note and "the ratio measures the search" in note
