@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import gymnasium as gym
@@ -12,6 +13,13 @@ from benchmarks.common import QUICK_TRAINER_FLAGS
 from cegil_gym.problems import Problem
 from cegil_gym.rollout import Policy
 from cegil_gym.wrappers import STLMonitor
+
+# A test run started in the background by a non-interactive shell (nohup, `cmd &`, some CI
+# runners) inherits SIGINT ignored, and the Ctrl-C tests then see their interrupts vanish.
+# Python's handler here also un-ignores it for the trainers they start: exec resets a caught
+# signal to its default, where Python installs its handler, but keeps an ignored one ignored.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 TINY_RUN = [*QUICK_TRAINER_FLAGS, "--no-progress"]
 """Trainer flags of a run that takes seconds: 12 expert traces, a short falsification."""

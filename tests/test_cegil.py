@@ -252,7 +252,7 @@ def test_ctrl_c_exits_130_keeps_the_data_and_resume_completes(tmp_path: Path) ->
     """SIGINT (Ctrl-C) in iteration 2, in the expert's solves or the training after them: exit
     130, iteration 1 intact, no solve counted as failed, and --resume ends as an uninterrupted
     run does. The solver used to swallow the signal and count a failed solve instead."""
-    flags = [*TINY_RUN, "--epochs", "300", "--patience", "300"]  # iteration 2 lasts seconds
+    flags = [*TINY_RUN, "--epochs", "300", "--patience", "300", "--warm-patience", "300"]
     whole = tmp_path / "whole"
     assert main([*flags, "--output-dir", str(whole)]) == EXIT_CODES[NEW_DATA]
     (expected,) = whole.iterdir()

@@ -61,7 +61,7 @@ def failing_run(tmp_path_factory: pytest.TempPathFactory) -> _DaggerRun:
     """DAgger at the quick trainer settings (4 mixture rollouts) with the planted expert,
     both for the run's labels and for the expert reference of sigma (~10 s)."""
     directory = tmp_path_factory.mktemp("dagger")
-    flags = [*QUICK_TRAINER_FLAGS, "--no-progress", "--algorithm", "dagger"]
+    flags = [*QUICK_TRAINER_FLAGS, "--no-progress", "--algorithm", "dagger", "--judging", "32"]
     settings = {**_settings(_parser().parse_args(flags)), "dagger_rollouts": 4}
     config, problem = configure({**settings, "output_dir": str(directory)})
     experts: list[_FailsAboveTheta] = []
@@ -139,7 +139,7 @@ def test_cached_reference_keeps_what_was_left_out(failing_run: _DaggerRun) -> No
     from trainers.report import expert_reference
 
     run = failing_run.run
-    cached = expert_reference(run.dir, run.problem, n_jobs=1)
+    cached = expert_reference(run.dir, run.problem, max_starts=run.config.judging, n_jobs=1)
     assert len(failing_run.experts) == 2  # no new expert: the traces came from the cache
     np.testing.assert_array_equal(cached.starts, run._reference.starts)
     assert cached.failures == run._reference.failures

@@ -112,7 +112,7 @@ def test_report_runs_the_expert_at_a_scheduler_address(
     run_dir = Path(shutil.copytree(tiny_run[0], tmp_path / "run"))
     (run_dir / EXPERT_TRACES).unlink()
     address = cluster.client.scheduler.address
-    assert report_main([str(run_dir), "--scheduler", address, "--max-starts", "32"]) == 0
+    assert report_main([str(run_dir), "--scheduler", address]) == 0  # the run's judging starts
     with np.load(run_dir / EXPERT_TRACES) as got, np.load(tiny_run[0] / EXPERT_TRACES) as want:
         np.testing.assert_array_equal(got["states"], want["states"])
 
