@@ -333,8 +333,7 @@ def report(a: dict, b: dict, sizes: dict, load: str) -> str:
     paragraphs.append(
         f"(a) has {a['violations']} violating traces out of {sizes['a']:,}. stlrom's formula "
         f"for (a), by `to_breach`: `{a['breach']}`.\n\n"
-        f"Targets: (a) <= 10 us per trace, (b) <= 5 ms. {load} (the machine is shared with "
-        "other jobs)."
+        f"Targets: (a) <= 10 us per trace, (b) <= 5 ms. {load}."
     )
     return "\n\n".join(paragraphs)
 
