@@ -10,7 +10,6 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.base_class import BasePolicy
 
-from cegil_gym.executors import JoblibExecutor
 from cegil_gym.rollout import Policy, Trajectory, rollout
 from trainers.certificate import uniform_starts
 from trainers.dataset import Dataset
@@ -52,9 +51,8 @@ def label_with_expert(run: Run, traces: Sequence[Trajectory]) -> Dataset:
     label: as in ``simNominal`` it is left out, counted in the report, and the run goes on.
     """
     m, catch = run.problem.action_dim, run.problem.expert_failures
-    executor = run.executor or JoblibExecutor(run.config.n_jobs)
     labels = list(
-        executor.map(_expert_actions, [(run.expert, t.observations, m, catch) for t in traces])
+        run.workers.map(_expert_actions, [(run.expert, t.observations, m, catch) for t in traces])
     )
     solved = np.concatenate([ok for _, ok in labels])
     run._expert_solves += int(solved.sum())
