@@ -394,10 +394,10 @@ class NMPC:
                 try:
                     return self._build_solvers(**self._solver_config())
                 except (OSError, subprocess.CalledProcessError) as e:
-                    detail = getattr(e, "stderr", b"") or str(e)
+                    detail = getattr(e, "stderr", "") or str(e)
                     warnings.warn(
                         f"{type(self).__name__}: compiling the NLP failed, so the expert runs "
-                        f"interpreted (slower): {detail!s:.300}",
+                        f"interpreted (slower): {detail.strip():.300}",
                         stacklevel=3,
                     )
                     self._config["jit"] = False
@@ -596,6 +596,7 @@ def _compiled_library(solver: ca.Function, cache_dir: Path) -> Path:
             ["gcc", *_JIT_CFLAGS, str(source), "-o", str(built), "-lm"],
             check=True,
             capture_output=True,
+            text=True,
         )
         built.replace(library)
     return library
