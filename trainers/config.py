@@ -124,7 +124,10 @@ class Config:
             "(default 2); 'none': joblib's n_jobs, e.g. to resume a run without its cluster"
         },
     )
-    torch_threads: int = field(default=1, metadata={"help": "torch threads for training"})
+    torch_threads: int = field(
+        default=2,
+        metadata={"help": "torch threads for training (the expert's workers idle meanwhile)"},
+    )
     seed: int = field(default=0, metadata={"help": "seed of everything random"})
     output_dir: str = field(default="runs", metadata={"help": "where run directories go"})
     progress: bool | None = field(

@@ -25,7 +25,7 @@ from cegil_gym.problems import Box, make_problem
 from trainers.certificate import HELD_OUT_SEED, Judgement, certify, judge
 from trainers.config import Config
 from trainers.falsify import corners, from_unit
-from trainers.policies import load_policy
+from trainers.policies import load_policy, numpy_form
 
 
 def corner_starts(x0: Box) -> np.ndarray:
@@ -58,7 +58,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     path = args.policy or args.run_dir / "policy.pt"
     try:
         config = json.loads((args.run_dir / "report.json").read_text())["config"]
-        policy = load_policy(path) if path.suffix == ".pt" else ExportedPolicy.load(path)
+        # A .pt as the trainer judged it (its NumPy form), an export as it is.
+        is_pt = path.suffix == ".pt"
+        policy = numpy_form(load_policy(path)) if is_pt else ExportedPolicy.load(path)
     except (OSError, KeyError, ValueError) as e:
         parser.error(f"{args.run_dir} is not a finished run directory or {path} no policy: {e}")
     samples = args.samples

@@ -26,16 +26,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
-from stable_baselines3.common.torch_layers import FlattenExtractor
-from stable_baselines3.td3.policies import TD3Policy
-from torch import nn
+from stable_baselines3.common.policies import BasePolicy
 
 from cegil_gym.deploy import OPSET, ExportedPolicy, Network
 from cegil_gym.problems import Problem, make_problem
 from trainers.certificate import HELD_OUT_SEED, judge, uniform_starts
 from trainers.dataset import Dataset
-from trainers.policies import ImitationPolicy, act, load_policy
+from trainers.policies import act, load_policy, network_of
 from trainers.storage import atomic_write
 
 FORMATS = {"onnx": ".onnx", "numpy": ".npz"}
@@ -47,60 +44,10 @@ RHO_TOLERANCE = 1e-3
 """Max |rho exported - rho torch| in closed loop."""
 CLOSED_LOOP_STARTS = 1000
 """Uniform starts of X0 of the closed-loop check (~1 s for both policies)."""
-_ACTIVATION_NAMES = {nn.ReLU: "relu", nn.Tanh: "tanh"}
 
 
 class ExportCheckError(RuntimeError):
     """The exported policy does not act as the torch policy it was made from."""
-
-
-def network_of(policy: BasePolicy) -> Network:
-    """The deployed action of an MLP policy as a :class:`Network` of its weights.
-
-    Handles the paper's :class:`ImitationPolicy` (scaling layer, squashed), TD3's actor
-    (squashed) and PPO's ``ActorCriticPolicy`` (the Gaussian mean, clipped), with flat
-    observations and ReLU or Tanh layers.
-
-    :raises ValueError: a class or a layer that a Network cannot express, naming it.
-    """
-    obs_dim = policy.observation_space.shape[0]
-    mean, std = np.zeros(obs_dim), np.ones(obs_dim)
-    if isinstance(policy, ImitationPolicy):
-        mean, std = policy.normalizer.mean.cpu().numpy(), policy.normalizer.std.cpu().numpy()
-        extractors, modules = [], list(policy.mlp)
-    elif isinstance(policy, TD3Policy):
-        extractors, modules = [policy.actor.features_extractor], list(policy.actor.mu)
-    elif isinstance(policy, ActorCriticPolicy):
-        extractors = [policy.pi_features_extractor]
-        modules = [*policy.mlp_extractor.policy_net, policy.action_net]
-    else:
-        raise ValueError(
-            f"cannot export a {type(policy).__name__}: trainers.export knows ImitationPolicy, "
-            "TD3Policy and ActorCriticPolicy"
-        )
-    if not all(isinstance(e, FlattenExtractor) for e in extractors):
-        raise ValueError(
-            f"cannot export {type(policy).__name__} with a features extractor "
-            f"{[type(e).__name__ for e in extractors]}: only FlattenExtractor"
-        )
-    weights, biases, activations = [], [], []
-    for i, module in enumerate(modules):
-        if isinstance(module, nn.Linear):
-            weights.append(module.weight.detach().cpu().numpy().T)
-            biases.append(module.bias.detach().cpu().numpy())
-        elif type(module) in _ACTIVATION_NAMES and len(activations) < len(weights):
-            activations.append(_ACTIVATION_NAMES[type(module)])
-        else:
-            raise ValueError(f"cannot export layer {i} of {type(policy).__name__}: {module}")
-    # create_mlp(squash_output=True) ends with a Tanh: the squash, not a hidden layer's.
-    squash = len(activations) == len(weights)
-    if squash != policy.squash_output or (squash and activations.pop() != "tanh"):
-        raise ValueError(
-            f"{type(policy).__name__}: squash_output={policy.squash_output} but its last layer "
-            f"is {modules[-1]}"
-        )
-    low, high = policy.action_space.low, policy.action_space.high
-    return Network(mean, std, tuple(weights), tuple(biases), tuple(activations), squash, low, high)
 
 
 def export_bytes(policy: BasePolicy, fmt: str) -> tuple[bytes, ExportedPolicy]:

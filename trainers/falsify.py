@@ -137,19 +137,37 @@ def _global_nelder_mead(f: _Objective, rng: np.random.Generator, batch_size: int
         if f.done:
             return
         f(phase1[start : start + batch_size])
-    # Nelder-Mead from the best points in turn, LOCAL_RUNS at a time.
+    # Nelder-Mead from the best points in turn, several at a time (lockstep_width).
     tried = np.array(f.starts)[:, f.free]
     lows, span = f.x0.low[f.free], f.x0.high[f.free] - f.x0.low[f.free]
     seeds = (tried[np.argsort(f.rho)] - lows) / span
-    _lockstep(f, iter(seeds), LOCAL_RUNS)
+    _lockstep(f, iter(seeds), lockstep_width(f.budget - f.used))
 
 
-LOCAL_RUNS = 8
-"""Nelder-Mead runs advanced together, one batched simulation per step. One run at a time
-simulates a single closed loop per call: on a frozen learner with 1% of X0 violating, the
-trainer's 2,000 simulations took 40-45 s that way against 8-9 s in lockstep, which found as
-many counter-examples (1,090-1,393 vs 1,006-1,196) in as many or more cells of side 0.1
-(49-105 vs 76-117), two seeds each."""
+LOCAL_RUNS = (8, 32)
+"""The fewest and the most Nelder-Mead runs advanced together (:func:`lockstep_width`)."""
+SIMULATIONS_PER_RUN = 40
+"""The least that the lockstep phase's budget gives each of its runs on average."""
+
+
+def lockstep_width(budget: int) -> int:
+    """How many Nelder-Mead runs to advance together with ``budget`` simulations left.
+
+    One batched simulation per step, so wider is faster, but each run gets fewer steps. One run
+    at a time simulated a single closed loop per call: on a frozen learner with 1% of X0
+    violating, the trainer's 2,000 simulations took 40-45 s that way against 8-9 s with 8 in
+    lockstep, which found as many counter-examples (1,090-1,393 vs 1,006-1,196) in as many or
+    more cells of side 0.1 (49-105 vs 76-117), two seeds each. 32 runs (2026-12-17, AMD EPYC,
+    the network's NumPy form; seed 0's network after 3 iterations, 0.24% of X0 violating,
+    seeds 0-2): 5.0-5.8 s against 13.4-14.9 s with 8, fewer counter-examples (298-335 vs
+    822-1,025) in more cells (49-69 vs 38-42), the same min rho (-37.2 to -38.9); fixAndMerge's
+    budget goes to new cells, so their spread counts, not their number. With 300 simulations
+    (220 in this phase), 8 runs of ~27 steps still descend into a region of 0.1% of X0
+    (tests/test_falsify.py); 32 runs of 7 steps did not.
+    """
+    low, high = LOCAL_RUNS
+    return int(np.clip(budget // SIMULATIONS_PER_RUN, low, high))
+
 
 # A Nelder-Mead run as a coroutine: it yields the next point to simulate and is sent its rho.
 _Run = Generator[np.ndarray, float, None]

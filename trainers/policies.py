@@ -46,14 +46,16 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.logger import Logger
-from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.preprocessing import preprocess_obs
-from stable_baselines3.common.torch_layers import create_mlp
+from stable_baselines3.common.torch_layers import FlattenExtractor, create_mlp
 from stable_baselines3.common.utils import ConstantSchedule
 from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
 from tqdm.auto import tqdm
 
+from cegil_gym.deploy import ExportedPolicy, Network
+from cegil_gym.rollout import Policy
 from trainers.dataset import Dataset
 from trainers.storage import atomic_write
 
@@ -226,6 +228,77 @@ def act(policy: BasePolicy, obs: np.ndarray) -> np.ndarray:
     with torch.no_grad():
         action = deployed_action(policy, obs_tensor.reshape(-1, obs_tensor.shape[-1]))
     return action.cpu().numpy().reshape(*obs_tensor.shape[:-1], -1)
+
+
+_ACTIVATION_NAMES = {nn.ReLU: "relu", nn.Tanh: "tanh"}
+
+
+def network_of(policy: BasePolicy) -> Network:
+    """The deployed action of an MLP policy as a :class:`Network` of its weights.
+
+    Handles the paper's :class:`ImitationPolicy` (scaling layer, squashed), TD3's actor
+    (squashed) and PPO's ``ActorCriticPolicy`` (the Gaussian mean, clipped), with flat
+    observations and ReLU or Tanh layers.
+
+    :raises ValueError: a class or a layer that a Network cannot express, naming it.
+    """
+    obs_dim = policy.observation_space.shape[0]
+    mean, std = np.zeros(obs_dim), np.ones(obs_dim)
+    if isinstance(policy, ImitationPolicy):
+        mean, std = policy.normalizer.mean.cpu().numpy(), policy.normalizer.std.cpu().numpy()
+        extractors, modules = [], list(policy.mlp)
+    elif isinstance(policy, TD3Policy):
+        extractors, modules = [policy.actor.features_extractor], list(policy.actor.mu)
+    elif isinstance(policy, ActorCriticPolicy):
+        extractors = [policy.pi_features_extractor]
+        modules = [*policy.mlp_extractor.policy_net, policy.action_net]
+    else:
+        raise ValueError(
+            f"cannot export a {type(policy).__name__}: trainers.export knows ImitationPolicy, "
+            "TD3Policy and ActorCriticPolicy"
+        )
+    if not all(isinstance(e, FlattenExtractor) for e in extractors):
+        raise ValueError(
+            f"cannot export {type(policy).__name__} with a features extractor "
+            f"{[type(e).__name__ for e in extractors]}: only FlattenExtractor"
+        )
+    weights, biases, activations = [], [], []
+    for i, module in enumerate(modules):
+        if isinstance(module, nn.Linear):
+            weights.append(module.weight.detach().cpu().numpy().T)
+            biases.append(module.bias.detach().cpu().numpy())
+        elif type(module) in _ACTIVATION_NAMES and len(activations) < len(weights):
+            activations.append(_ACTIVATION_NAMES[type(module)])
+        else:
+            raise ValueError(f"cannot export layer {i} of {type(policy).__name__}: {module}")
+    # create_mlp(squash_output=True) ends with a Tanh: the squash, not a hidden layer's.
+    squash = len(activations) == len(weights)
+    if squash != policy.squash_output or (squash and activations.pop() != "tanh"):
+        raise ValueError(
+            f"{type(policy).__name__}: squash_output={policy.squash_output} but its last layer "
+            f"is {modules[-1]}"
+        )
+    low, high = policy.action_space.low, policy.action_space.high
+    return Network(mean, std, tuple(weights), tuple(biases), tuple(activations), squash, low, high)
+
+
+def numpy_form(policy: Policy) -> Policy:
+    """``policy`` as the trainer simulates it to judge it: its :func:`network_of` behind
+    ``predict`` (NumPy, float32, the deployed controller), or ``policy`` unchanged where a
+    :class:`Network` cannot express it (or it is no SB3 policy, as the expert).
+
+    The same function as ``predict``, in float32 rounding: measured on a final network, the
+    falsifier's 2,000 simulations and the validation's uniform starts took 1.5x less time,
+    and the same rho to 4 digits; SB3's ``predict`` overhead and torch's small matrix
+    products (on this AMD EPYC, MKL's sgemm ran at half NumPy's OpenBLAS speed) went.
+    """
+    if not isinstance(policy, BasePolicy):
+        return policy
+    try:
+        network = network_of(policy)
+    except ValueError:
+        return policy
+    return ExportedPolicy.from_network(network, f"the NumPy form of a {type(policy).__name__}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -48,7 +48,7 @@ from cegil_gym.stl.mining import ParetoFront, check_monotone, mine_front, simila
 from cegil_gym.stl.syntax import Formula, Predicate, Var
 from trainers.certificate import Certificate, certify, uniform_starts
 from trainers.config import Config
-from trainers.policies import load_policy
+from trainers.policies import load_policy, numpy_form
 from trainers.storage import atomic_write
 
 if TYPE_CHECKING:
@@ -421,7 +421,7 @@ def report(
     run = json.loads((directory / "report.json").read_text())
     config = Config(**run["config"])
     problem = make_problem(config.problem, **config.problem_kwargs)
-    policy = load_policy(directory / "policy.pt")
+    policy = numpy_form(load_policy(directory / "policy.pt"))  # as the trainer judged it
     reference = expert_reference(
         directory,
         problem,
