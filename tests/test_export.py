@@ -18,7 +18,7 @@ from cegil_gym.deploy import OPSET, ExportedPolicy, Network
 from cegil_gym.problems import make_problem
 from trainers import evaluate, export
 from trainers.export import ExportCheckError, check_actions, check_closed_loop, network_of
-from trainers.policies import act, load_policy, make_policy
+from trainers.policies import act, load_policy, make_policy, numpy_form
 
 STANDARD_OPS = {"Sub", "Div", "Gemm", "Relu", "Tanh", "Mul", "Add"}
 """The operators of the paper's network's graph: scaling, ReLU MLP, tanh onto the box."""
@@ -163,6 +163,24 @@ def test_a_policy_it_cannot_express_is_refused_by_name() -> None:
         network_of(sac)
     with pytest.raises(ValueError, match="is not a cegil-gym network: no"):
         Network.load(_npz(mean=np.zeros(8)))
+
+
+def test_numpy_form_is_the_network_where_a_network_can_express_it(
+    tiny_run: tuple[Path, int],
+) -> None:
+    """What the trainer simulates to judge its network: the NumPy export of an MLP policy, any
+    other policy (or the expert, no SB3 policy) as it is."""
+    policy = load_policy(tiny_run[0] / "policy.pt")
+    fast = numpy_form(policy)
+    assert isinstance(fast, ExportedPolicy) and "ImitationPolicy" in fast.source
+    obs = np.random.default_rng(1).uniform(-4, 4, (64, 8))
+    np.testing.assert_allclose(fast.predict(obs)[0], policy.predict(obs, deterministic=True)[0],
+                               atol=1e-5)  # fmt: skip
+    env = gym.make("FlyingRobot-v0")
+    sac = make_policy("stable_baselines3.sac.policies:SACPolicy", env.observation_space,
+                      env.action_space, net_arch=[8])  # fmt: skip
+    assert numpy_form(sac) is sac
+    assert numpy_form(fast) is fast
 
 
 def _npz(**arrays: np.ndarray) -> io.BytesIO:
