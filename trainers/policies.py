@@ -287,10 +287,11 @@ def numpy_form(policy: Policy) -> Policy:
     ``predict`` (NumPy, float32, the deployed controller), or ``policy`` unchanged where a
     :class:`Network` cannot express it (or it is no SB3 policy, as the expert).
 
-    The same function as ``predict``, in float32 rounding: measured on a final network, the
-    falsifier's 2,000 simulations and the validation's uniform starts took 1.5x less time,
-    and the same rho to 4 digits; SB3's ``predict`` overhead and torch's small matrix
-    products (on this AMD EPYC, MKL's sgemm ran at half NumPy's OpenBLAS speed) went.
+    The same function as ``predict``, in float32 rounding (the same rho to 4 digits). Measured
+    on a final network (2026-12-17, AMD EPYC, where MKL's sgemm ran at half NumPy's OpenBLAS
+    speed): the falsifier's 2,000 simulations took 13.3 instead of 19.5 s, SB3's ``predict``
+    overhead gone; 10,000 validation starts in one process 6.0 instead of 8.8 s, but on the
+    trainer's 2 workers (one BLAS thread each) 40,000 starts took 13.4-14.3 against 14.6 s.
     """
     if not isinstance(policy, BasePolicy):
         return policy
