@@ -127,8 +127,8 @@ class Config:
     torch_threads: int = field(
         default=2,
         metadata={"help": "torch threads for training (the expert's workers idle meanwhile); "
-                  "1 on a machine that other jobs load: threads beyond the free cores made "
-                  "training ~3x slower"},
+                  "1 on a machine that other jobs load: beside another job, 2 threads trained "
+                  "~3x slower than alone"},
     )  # fmt: skip
     seed: int = field(default=0, metadata={"help": "seed of everything random"})
     output_dir: str = field(default="runs", metadata={"help": "where run directories go"})
