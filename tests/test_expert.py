@@ -6,8 +6,10 @@ from __future__ import annotations
 import itertools
 import os
 import pickle
+import signal
 import subprocess
 
+import casadi as ca
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -24,6 +26,7 @@ from cegil_gym.experts import (
     Rung,
     jit_available,
 )
+from cegil_gym.experts.nmpc import _interrupts_kept
 from cegil_gym.specs import flying_robot_requirement
 from cegil_gym.stl import robustness
 
@@ -181,6 +184,36 @@ def test_ladder_rescues_a_stalled_solve() -> None:
     # A valid solve: the optimum that IPOPT reaches at a tighter tolerance from scratch.
     tight, _ = FlyingRobotMPC(tol=1e-10, max_iter=3000, ladder=()).predict(STALLING_OBSERVATION)
     np.testing.assert_allclose(action, tight, atol=1e-4)
+
+
+class _Interrupting(ca.Callback):
+    """A CasADi function that sends this process SIGINT while CasADi runs it, as Ctrl-C does."""
+
+    def __init__(self) -> None:
+        ca.Callback.__init__(self)
+        self.construct("interrupting", {})
+
+    def get_n_in(self) -> int:
+        return 1
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def eval(self, arg: list) -> list:
+        os.kill(os.getpid(), signal.SIGINT)
+        return [arg[0]]
+
+
+def test_ctrl_c_inside_a_casadi_call_stays_a_keyboard_interrupt() -> None:
+    """CasADi turns the KeyboardInterrupt raised in its call into a RuntimeError (seen in CI:
+    the trainer then exited 1 instead of 130); the solve's guard gives the interrupt back."""
+    interrupting = _Interrupting()
+    with pytest.raises(RuntimeError, match="KeyboardInterrupt"):
+        interrupting(1.0)
+    with pytest.raises(KeyboardInterrupt), _interrupts_kept():
+        interrupting(1.0)
+    with pytest.raises(RuntimeError, match="not an interrupt"), _interrupts_kept():
+        raise RuntimeError("not an interrupt")
 
 
 ACC_OBSERVATIONS = np.array(

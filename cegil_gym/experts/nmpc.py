@@ -59,9 +59,11 @@ def _interrupts_kept() -> Iterator[None]:
 
     CasADi catches the KeyboardInterrupt that Python's SIGINT handler raises inside IPOPT's
     callbacks and returns a failed solve (its log says "KeyboardInterruptException"), which the
-    ladder then retried: the interrupt was lost and the run's data changed. Here the handler
-    also remembers the signal, and the end of the solve raises KeyboardInterrupt again. Only
-    the main thread can set handlers; an ignored SIGINT (a joblib worker's) stays ignored.
+    ladder then retried: the interrupt was lost and the run's data changed. A signal that lands
+    in one of CasADi's own function calls comes out as a RuntimeError instead, which the
+    trainer reported as a crash (exit 1, not 130). Here the handler also remembers the signal,
+    and the end of the solve, failed or not, raises KeyboardInterrupt again. Only the main
+    thread can set handlers; an ignored SIGINT (a joblib worker's) stays ignored.
     """
     previous = signal.getsignal(signal.SIGINT)
     if threading.current_thread() is not threading.main_thread() or not callable(previous):
@@ -76,6 +78,10 @@ def _interrupts_kept() -> Iterator[None]:
     signal.signal(signal.SIGINT, remember)
     try:
         yield
+    except Exception as error:
+        if caught:
+            raise KeyboardInterrupt from error
+        raise
     finally:
         signal.signal(signal.SIGINT, previous)
     if caught:
