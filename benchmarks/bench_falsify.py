@@ -192,6 +192,18 @@ def psy_taliro(optimizer_name: str) -> Tool:
     return run
 
 
+PSY_TALIRO_MISSING = "psy-taliro is not installed (`pip install .[bench]`)"
+
+
+def psy_taliro_installed() -> bool:
+    """Whether psy-taliro imports here: its rows are in the tables only then."""
+    try:
+        import staliro  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def tools() -> dict[str, Tool]:
     """Every tool to compare; psy-taliro's only if it is installed (``pip install .[bench]``)."""
     found: dict[str, Tool] = {
@@ -199,14 +211,23 @@ def tools() -> dict[str, Tool]:
         "ours, cmaes": ours("cmaes"),
         BASELINE: ours("random"),
     }
-    try:
-        import staliro  # noqa: F401
-    except ImportError:
-        print("psy-taliro is not installed: its rows are skipped", file=sys.stderr)
-    else:
+    if psy_taliro_installed():
         found["psy-taliro DualAnnealing"] = psy_taliro("DualAnnealing")
         found["psy-taliro UniformRandom"] = psy_taliro("UniformRandom")
+    else:
+        print(f"{PSY_TALIRO_MISSING}: its rows are skipped", file=sys.stderr)
     return found
+
+
+def peers_text() -> str:
+    """The section's sentence on psy-taliro: how it is driven, or that it was skipped."""
+    if not psy_taliro_installed():
+        return f"{PSY_TALIRO_MISSING}, so its rows are skipped. "
+    return (
+        "psy-taliro 3.x optimizers drive our simulator (cost = our rho at t = 0, one "
+        "simulation per call, searching theta, x1dot, x2dot, thetadot over X0); ours simulate "
+        "batches of 64 in the vector env, so wall times do not compare like with like. "
+    )
 
 
 def run_trials(tool: Tool, policy: Policy, budget: int, trials: int) -> Trials:
@@ -403,10 +424,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         "trial stopping at its first counter-example (rho < 0). FR: trials that falsified; "
         "sims: simulations up to and including the first counter-example, over the trials "
         "that falsified; ratios to our uniform random in the same run (goal: <= 0.3x). "
-        "psy-taliro 3.x optimizers drive our simulator (cost = our rho at t = 0, one "
-        "simulation per call, searching theta, x1dot, x2dot, thetadot over X0); ours simulate "
-        "batches of 64 in the vector env, so wall times do not compare like with like. "
-        f"Corners: global-nelder-mead simulates the {CORNERS} corners of X0's free dimensions "
+        + peers_text()
+        + f"Corners: global-nelder-mead simulates the {CORNERS} corners of X0's free dimensions "
         "first (then Sobol points, then Nelder-Mead); no other tool simulates them. The row "
         f'"{CORNER_ROW}" is that corner phase alone, the same at every seed, so one trial: '
         f"FR 1/1 if a corner violates, its sims the position (1 to {CORNERS}) of the first "

@@ -111,6 +111,19 @@ def test_stl_quick_mode_skips_a_missing_peer_with_its_install_hint(
     assert BENCHMARKS_MD.read_text() == before
 
 
+def test_falsify_text_says_psy_taliro_was_skipped_when_it_is(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Without psy-taliro the section must not describe how psy-taliro was driven."""
+    if bench_falsify.psy_taliro_installed():
+        assert "psy-taliro 3.x optimizers drive our simulator" in bench_falsify.peers_text()
+        assert "psy-taliro DualAnnealing" in bench_falsify.tools()
+    monkeypatch.setitem(sys.modules, "staliro", None)
+    assert not bench_falsify.psy_taliro_installed()
+    assert bench_falsify.peers_text().startswith(bench_falsify.PSY_TALIRO_MISSING)
+    assert not [name for name in bench_falsify.tools() if "psy-taliro" in name]
+
+
 class Coast:
     """No thrust: from every start of X0 the robot drifts off and violates Phi(p_bar)."""
 
