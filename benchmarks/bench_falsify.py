@@ -46,7 +46,7 @@ import torch
 from scipy.spatial import cKDTree
 
 import cegil_gym  # noqa: F401  (registers the problems)
-from benchmarks.common import QUICK_TRAINER_FLAGS, run_trainer, write_section
+from benchmarks.common import QUICK_TRAINER_FLAGS, importable, run_trainer, write_section
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import Policy, rollout
 from trainers import load_policy
@@ -197,11 +197,7 @@ PSY_TALIRO_MISSING = "psy-taliro is not installed (`pip install .[bench]`)"
 
 def psy_taliro_installed() -> bool:
     """Whether psy-taliro imports here: its rows are in the tables only then."""
-    try:
-        import staliro  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    return importable("staliro")
 
 
 def tools() -> dict[str, Tool]:

@@ -21,7 +21,6 @@ In Phi every such window reaches past the last sample, so nothing is left out.
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import sys
 import time
@@ -30,7 +29,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from benchmarks.common import load_note, median_time, write_section
+from benchmarks.common import importable, load_note, median_time, write_section
 from cegil_gym.specs import FLYING_ROBOT_FORMULA
 from cegil_gym.stl import (
     Abs,
@@ -71,13 +70,11 @@ def installed_peers() -> frozenset[str]:
     """The peers that import; each missing one is named on stderr with its install hint."""
     found = set()
     for name, hint in PEERS.items():
-        try:
-            importlib.import_module(name)
-        except ImportError:
+        if importable(name):
+            found.add(name)
+        else:
             print(f"{name} is not installed, its columns are skipped: install it with {hint}",
                   file=sys.stderr)  # fmt: skip
-        else:
-            found.add(name)
     return frozenset(found)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime
+import importlib
 import os
 import platform
 import re
@@ -48,6 +49,15 @@ def median_time(fn: Callable[[], object], repeats: int = 5, number: int = 1) -> 
             fn()
         times.append((time.perf_counter() - start) / number)
     return float(np.median(times))
+
+
+def importable(module: str) -> bool:
+    """Whether an optional peer's ``module`` imports here (the benchmarks skip it if not)."""
+    try:
+        importlib.import_module(module)
+    except ImportError:
+        return False
+    return True
 
 
 def load_note(before: float) -> str:
