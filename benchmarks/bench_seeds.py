@@ -6,8 +6,7 @@ writes the "Reliability across seeds" section of BENCHMARKS.md. Each seed runs
 otherwise); its final policy is then judged on ``FRESH_SAMPLES`` uniform starts of X0 drawn
 with ``FRESH_SEED``, a set that neither the run's falsifier, its validation nor its
 certificate used, beside the run's own certificate from ``report.json``. With
-``--output-dir``, a seed whose run there went to the end is judged, not run again (its wall
-time is then the sum of its iterations').
+``--output-dir``, a seed whose run there went to the end is judged, not run again.
 """
 
 from __future__ import annotations
@@ -45,8 +44,13 @@ def finished_run(output: Path, seed: int) -> Path | None:
     return None
 
 
-def judge_run(run_dir: Path, code: int, wall: float, samples: int) -> dict[str, Any]:
-    """One row: the run's status and cost, its certificate, and the fresh starts' verdict."""
+def judge_run(run_dir: Path, code: int, samples: int) -> dict[str, Any]:
+    """One row: the run's status and cost, its certificate, and the fresh starts' verdict.
+
+    The wall time is its iterations' (report.json), for a seed run here as for one found
+    finished: one definition for every row, which a resumed run also has (a process's would
+    count only its last session).
+    """
     report = json.loads((run_dir / "report.json").read_text())
     rows, config = report["iterations"], report["config"]
     torch.set_num_threads(config["torch_threads"])
@@ -61,7 +65,7 @@ def judge_run(run_dir: Path, code: int, wall: float, samples: int) -> dict[str, 
         "code": code,
         "iterations": rows[-1]["iteration"],
         "solves": sum(r["expert_solves"] for r in rows),
-        "wall": wall,
+        "wall": sum(r["wall_time"] for r in rows),
         "fresh": fresh,
         "certificate": report.get("certificate"),
     }
@@ -70,7 +74,8 @@ def judge_run(run_dir: Path, code: int, wall: float, samples: int) -> dict[str, 
 def table(rows: Sequence[dict[str, Any]]) -> str:
     samples = rows[0]["fresh"].samples
     lines = [
-        "| seed | final status | exit | iterations | expert solves | wall | violations, "
+        "| seed | final status | exit | iterations | expert solves | wall of the iterations | "
+        "violations, "
         f"{samples:,} fresh starts (min rho) | certificate: violations, bound (95%) |",
         "|---:|---|---:|---:|---:|---:|---:|---:|",
     ]
@@ -104,12 +109,11 @@ def main(argv: Sequence[str] | None = None) -> None:
             run_dir = finished_run(output, seed)
             if run_dir is None:
                 flags = [*(QUICK_TRAINER_FLAGS if args.quick else []), "--seed", str(seed)]
-                run_dir, code, wall = run_trainer(flags, output)
-            else:  # its iterations' wall time: the subprocess's was not kept
+                run_dir, code, _ = run_trainer(flags, output)
+            else:
                 report = json.loads((run_dir / "report.json").read_text())
                 code = EXIT_CODES[report["iterations"][-1]["status"]]
-                wall = sum(r["wall_time"] for r in report["iterations"])
-            rows.append(judge_run(run_dir, code, wall, samples))
+            rows.append(judge_run(run_dir, code, samples))
             print(table(rows[-1:]).splitlines()[-1], flush=True)
     body = table(rows)
     print(body)
@@ -125,7 +129,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         write_section(
             "Reliability across seeds",
             f"The default main job on each seed. {summary} The certificate is the run's own, "
-            "on its held-out starts (seed 12345), written by the trainer to report.json. "
+            "on its held-out starts (seed 12345), written by the trainer to report.json. Wall: "
+            "the sum of the run's iterations (report.json), without the start-up and the final "
+            'certificate ("Main job" has those). '
             f"{load_note(load_before)}.\n\n{body}",
             "python -m benchmarks.bench_seeds"
             + (

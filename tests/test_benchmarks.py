@@ -307,7 +307,11 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     assert "64 fresh starts (min rho)" in out and "seeds ended" in out
     bench_seeds.main(["--quick", "--seeds", "0", "1", "--output-dir", str(tmp_path)])
     assert len(list(tmp_path.iterdir())) == 2  # finished runs are judged, not run again
-    assert capsys.readouterr().out.count("| 0 | ") == 2
+    again = capsys.readouterr().out
+    assert again.count("| 0 | ") == 2
+    # One wall-time definition: a finished run's row, wall included, is the row it had when run.
+    rows = [line for line in out.splitlines() if line.startswith(("| 0 | ", "| 1 | "))]
+    assert rows == [line for line in again.splitlines() if line.startswith(("| 0 | ", "| 1 | "))]
     assert BENCHMARKS_MD.read_text() == before
 
 
