@@ -26,7 +26,7 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, write_section
+from benchmarks.common import QUICK_TRAINER_FLAGS, iterations_wall, load_note, write_section
 from cegil_gym.executors import JoblibExecutor
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import Policy
@@ -64,10 +64,8 @@ def bc_eps(solves: int, config: Config) -> float:
 
 
 def wall_time(directory: Path) -> float:
-    """A finished run's wall time, the one definition for every learner: the sum of its
-    iterations' (start-up, the final certificate and the report excluded)."""
-    rows = json.loads((directory / "report.json").read_text())["iterations"]
-    return sum(r["wall_time"] for r in rows)
+    """A finished run's wall time (:func:`benchmarks.common.iterations_wall`)."""
+    return iterations_wall(json.loads((directory / "report.json").read_text())["iterations"])
 
 
 def judge_policy(policy: Policy, samples: int) -> dict[str, float]:

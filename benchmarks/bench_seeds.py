@@ -22,7 +22,13 @@ from typing import Any
 
 import torch
 
-from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, run_trainer, write_section
+from benchmarks.common import (
+    QUICK_TRAINER_FLAGS,
+    iterations_wall,
+    load_note,
+    run_trainer,
+    write_section,
+)
 from cegil_gym.problems import make_problem
 from trainers.cegil_dagger import EXIT_CODES
 from trainers.certificate import certify
@@ -44,12 +50,14 @@ def finished_run(output: Path, seed: int) -> Path | None:
     return None
 
 
-def judge_run(run_dir: Path, code: int, samples: int) -> dict[str, Any]:
+def judge_run(run_dir: Path, samples: int, code: int | None = None) -> dict[str, Any]:
     """One row: the run's status and cost, its certificate, and the fresh starts' verdict.
 
-    The wall time is its iterations' (report.json), for a seed run here as for one found
-    finished: one definition for every row, which a resumed run also has (a process's would
-    count only its last session).
+    The wall time is :func:`~benchmarks.common.iterations_wall`, for a seed run here as for
+    one found finished.
+
+    :param code: the trainer's exit code; None (a run found finished): the one its final
+        status maps to.
     """
     report = json.loads((run_dir / "report.json").read_text())
     rows, config = report["iterations"], report["config"]
@@ -62,10 +70,10 @@ def judge_run(run_dir: Path, code: int, samples: int) -> dict[str, Any]:
     return {
         "seed": config["seed"],
         "status": rows[-1]["status"],
-        "code": code,
+        "code": EXIT_CODES[rows[-1]["status"]] if code is None else code,
         "iterations": rows[-1]["iteration"],
         "solves": sum(r["expert_solves"] for r in rows),
-        "wall": sum(r["wall_time"] for r in rows),
+        "wall": iterations_wall(rows),
         "fresh": fresh,
         "certificate": report.get("certificate"),
     }
@@ -106,14 +114,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     with contextlib.ExitStack() as stack:
         output = args.output_dir or Path(stack.enter_context(tempfile.TemporaryDirectory()))
         for seed in args.seeds:
-            run_dir = finished_run(output, seed)
+            run_dir, code = finished_run(output, seed), None
             if run_dir is None:
                 flags = [*(QUICK_TRAINER_FLAGS if args.quick else []), "--seed", str(seed)]
                 run_dir, code, _ = run_trainer(flags, output)
-            else:
-                report = json.loads((run_dir / "report.json").read_text())
-                code = EXIT_CODES[report["iterations"][-1]["status"]]
-            rows.append(judge_run(run_dir, code, samples))
+            rows.append(judge_run(run_dir, samples, code))
             print(table(rows[-1:]).splitlines()[-1], flush=True)
     body = table(rows)
     print(body)

@@ -11,8 +11,9 @@ import re
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -58,6 +59,13 @@ def importable(module: str) -> bool:
     except ImportError:
         return False
     return True
+
+
+def iterations_wall(iterations: Sequence[Mapping[str, Any]]) -> float:
+    """A run's wall time from its ``report.json`` iterations, the one definition for every run
+    the benchmarks compare: the sum of its iterations' (start-up, the final certificate and the
+    report excluded), which a resumed run also has (a process's would count its last session)."""
+    return sum(r["wall_time"] for r in iterations)
 
 
 def load_note(before: float) -> str:
