@@ -144,6 +144,35 @@ def test_warm_start_only_speeds_up(expert: FlyingRobotMPC) -> None:
     np.testing.assert_allclose(warm, cold, atol=1e-3)
 
 
+def test_buffered_solver_gives_the_plain_calls_numbers(expert: FlyingRobotMPC) -> None:
+    """The FunctionBuffer path returns what calling the nlpsol returns, bit for bit, cold
+    (multipliers left to their defaults) and warm; its arrays are copies, not the buffer."""
+    solvers = expert._solvers
+    obs = observation()
+    bounds = {"lbx": solvers.lbx, "ubx": solvers.ubx, "lbg": solvers.lbg, "ubg": solvers.ubg}
+    cold = {"p": obs, "x0": solvers.guess(obs), **bounds}
+    buffered = solvers.cold(**cold)
+    plain = solvers.cold.function(**cold)
+    for name, value in plain.items():
+        np.testing.assert_array_equal(buffered[name], np.asarray(value).ravel(), err_msg=name)
+    assert solvers.cold.stats()["return_status"] == "Solve_Succeeded"
+
+    warm = {**cold, "x0": buffered["x"], "lam_g0": buffered["lam_g"], "lam_x0": buffered["lam_x"]}
+    again = solvers.warm(**warm)
+    np.testing.assert_array_equal(
+        again["x"], np.asarray(solvers.warm.function(**warm)["x"]).ravel()
+    )
+    assert solvers.warm.stats()["iter_count"] < solvers.cold.stats()["iter_count"]
+    first = buffered["x"].copy()
+    solvers.cold(**{**cold, "p": observation() + 0.1})
+    np.testing.assert_array_equal(buffered["x"], first)
+
+
+def test_buffered_solver_names_an_unknown_input(expert: FlyingRobotMPC) -> None:
+    with pytest.raises(ValueError, match=r"no input.*'x_init'"):
+        expert._solvers.cold(x_init=np.zeros(3))
+
+
 @pytest.mark.parametrize("column", range(8))
 def test_non_finite_observation_raises(expert: FlyingRobotMPC, column: int) -> None:
     obs = observation()

@@ -220,6 +220,48 @@ def _shift(vector: np.ndarray, blocks: Sequence[int], horizon: int) -> np.ndarra
     return np.concatenate(parts)
 
 
+class Solver:
+    """An IPOPT ``nlpsol`` called on NumPy arrays through CasADi's ``FunctionBuffer``.
+
+    Calling the Function itself converts its eight inputs to DM and its six outputs back, which
+    took 0.6 ms of a 3.4 ms warm solve of the flying robot (2026-12-17, AMD EPYC); here the
+    arrays are the solver's own memory, so the numbers that IPOPT sees and returns are the same
+    bit for bit. An input that a call leaves out gets the Function's default, as in a plain
+    call. Not reentrant: one process calls its solvers in turn (see :meth:`NMPC.__setstate__`).
+
+    :param function: the ``nlpsol``.
+    """
+
+    def __init__(self, function: ca.Function) -> None:
+        self.function = function
+        self._inputs = {
+            name: np.zeros(function.nnz_in(i)) for i, name in enumerate(function.name_in())
+        }
+        self._defaults = {name: function.default_in(i) for i, name in enumerate(function.name_in())}
+        self._outputs = {
+            name: np.zeros(function.nnz_out(i)) for i, name in enumerate(function.name_out())
+        }
+        self._buffer, self._evaluate = function.buffer()
+        for i, array in enumerate(self._inputs.values()):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate(self._outputs.values()):
+            self._buffer.set_res(i, memoryview(array))
+
+    def __call__(self, **inputs: Any) -> dict[str, np.ndarray]:
+        """Solve from ``inputs`` (``x0``, ``p``, bounds, multipliers); a copy of every output."""
+        unknown = set(inputs) - set(self._inputs)
+        if unknown:
+            raise ValueError(f"{self.function.name()} has no input {sorted(unknown)}")
+        for name, array in self._inputs.items():
+            array[:] = inputs.get(name, self._defaults[name])
+        self._evaluate()
+        return {name: array.copy() for name, array in self._outputs.items()}
+
+    def stats(self) -> dict[str, Any]:
+        """IPOPT's statistics of the last solve (``return_status``, ``iter_count``, ...)."""
+        return self._buffer.stats()
+
+
 @dataclass(frozen=True)
 class NLPSolvers:
     """The CasADi functions of one configuration and the layout of its NLP.
@@ -242,8 +284,8 @@ class NLPSolvers:
     :param variants: cold solvers with other options (the ladder's), by those options.
     """
 
-    cold: ca.Function
-    warm: ca.Function
+    cold: Solver
+    warm: Solver
     guess: Callable[[np.ndarray], np.ndarray]
     lbx: np.ndarray
     ubx: np.ndarray
@@ -256,15 +298,16 @@ class NLPSolvers:
     name: str
     source: dict[str, Any] | str
     ipopt: dict[str, Any]
-    variants: dict[tuple[tuple[str, Any], ...], ca.Function] = field(default_factory=dict)
+    variants: dict[tuple[tuple[str, Any], ...], Solver] = field(default_factory=dict)
 
-    def with_options(self, options: tuple[tuple[str, Any], ...]) -> ca.Function:
+    def with_options(self, options: tuple[tuple[str, Any], ...]) -> Solver:
         """The cold solver with ``options`` changed. Built at the first call: building one
         takes 0.1-0.2 s, and most experts never retry (5 in 20,000 cold solves fail)."""
         if not options:
             return self.cold
         if options not in self.variants:
-            self.variants[options] = _ipopt(self.name, self.source, {**self.ipopt, **dict(options)})
+            ipopt = {**self.ipopt, **dict(options)}
+            self.variants[options] = Solver(_ipopt(self.name, self.source, ipopt))
         return self.variants[options]
 
     def first_states_and_input(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -300,8 +343,8 @@ def build_solvers(
         cold = _ipopt(name, source, ipopt)
     warm = _ipopt(name, source, {**ipopt, **_WARM_OPTIONS})
     return NLPSolvers(
-        cold,
-        warm,
+        Solver(cold),
+        Solver(warm),
         guess,
         *(np.asarray(b, dtype=float) for b in (lbx, ubx, lbg, ubg)),
         blocks=blocks,
@@ -487,7 +530,7 @@ class NMPC:
                 rescues = self.stats.rescues
                 rescues[attempts[-1].name] = rescues.get(attempts[-1].name, 0) + 1
 
-        w = np.asarray(result["x"]).ravel()
+        w = result["x"]
         next_state, control = solvers.first_states_and_input(w)
         action = solvers.plant.action(control)
         if not succeeded:
@@ -498,8 +541,8 @@ class NMPC:
             return np.clip(action, -1.0, 1.0)
         self._plans[row] = _Plan(
             w=w,
-            lam_g=np.asarray(result["lam_g"]).ravel(),
-            lam_x=np.asarray(result["lam_x"]).ravel(),
+            lam_g=result["lam_g"],
+            lam_x=result["lam_x"],
             next_observation=np.concatenate([next_state, action]),
         )
         # IPOPT keeps iterates inside the bounds up to its bound relaxation (~1e-8).
@@ -514,11 +557,11 @@ class NMPC:
     def _attempt(
         self,
         name: str,
-        solver: ca.Function,
+        solver: Solver,
         obs: np.ndarray,
         guess: dict[str, Any],
         attempts: list[Attempt],
-    ) -> dict[str, ca.DM]:
+    ) -> dict[str, np.ndarray]:
         """One IPOPT call from ``guess``; appends its :class:`Attempt` and counts iterations."""
         s = self._solvers
         with _interrupts_kept():
