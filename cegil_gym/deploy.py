@@ -41,6 +41,12 @@ ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "tanh": np.tanh,
 }
 """Hidden activations a :class:`Network` may use, by name."""
+BLOCK_ROWS = 512
+"""Rows of a batch that :meth:`Network.forward` multiplies at a time. A block's 256-wide
+activations (512 KB of float32) stay in a core's 1 MB L2 cache, where a whole 4,096-row batch
+does not: 4,096 rows through 6 x 256 took 42 instead of 54 ms (2026-12-17, AMD EPYC, one
+OpenBLAS thread). OpenBLAS rounds a product's rows differently with its row count, so this
+fixes a batch's float32 actions as much as the batch did (within 1e-6 of one row at a time)."""
 _ONNX_OPS = {"relu": "Relu", "tanh": "Tanh"}
 
 
@@ -138,8 +144,18 @@ class Network:
 
         Give a single observation as (obs_dim,): a vector-matrix product is faster than a
         (1, obs_dim) matrix product (measured on 2 loaded cores, 6 x 256: 42 against 52 us).
+        A batch goes through in blocks of :data:`BLOCK_ROWS` rows.
         """
         h = (np.asarray(obs, dtype=np.float32) - self.mean) / self.std
+        if h.ndim == 1:
+            return self._layers(h)
+        rows = h.reshape(-1, self.obs_dim)
+        blocks = [self._layers(rows[i : i + BLOCK_ROWS]) for i in range(0, len(rows), BLOCK_ROWS)]
+        actions = np.concatenate(blocks) if blocks else self._layers(rows)
+        return actions.reshape(*h.shape[:-1], self.act_dim)
+
+    def _layers(self, h: np.ndarray) -> np.ndarray:
+        """The layers on standardised observations (obs_dim,) or (B, obs_dim)."""
         for weight, bias, name in zip(self.weights, self.biases, self.activations, strict=False):
             h = ACTIVATIONS[name](h @ weight + bias)
         z = h @ self.weights[-1] + self.biases[-1]

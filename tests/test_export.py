@@ -14,7 +14,7 @@ import pytest
 import torch
 
 import cegil_gym  # noqa: F401  (registers the envs)
-from cegil_gym.deploy import OPSET, ExportedPolicy, Network
+from cegil_gym.deploy import BLOCK_ROWS, OPSET, ExportedPolicy, Network
 from cegil_gym.problems import make_problem
 from trainers import evaluate, export
 from trainers.export import ExportCheckError, check_actions, check_closed_loop, network_of
@@ -153,6 +153,23 @@ def test_sb3_policies_export_as_they_act(name: str, kwargs: dict) -> None:
     np.testing.assert_allclose(network.forward(obs[0]), expected[0], atol=1e-6)
     if name == "ppo":
         assert (expected[:, 0] == 1.0).all()
+
+
+@pytest.mark.parametrize("rows", [0, 1, BLOCK_ROWS, 2 * BLOCK_ROWS + 37])
+def test_a_batch_in_blocks_acts_as_the_policy(rows: int) -> None:
+    """Blocks of BLOCK_ROWS rows, the last one short, and batches of any leading shape."""
+    env = gym.make("FlyingRobot-v0")
+    with torch.random.fork_rng():
+        torch.manual_seed(2)
+        policy = make_policy("imitation", env.observation_space, env.action_space)
+    obs = np.random.default_rng(3).uniform(-3, 3, (rows, 8)).astype(np.float32)
+    policy.normalizer.fit(torch.as_tensor(np.r_[obs, -obs, np.ones((2, 8), np.float32)]))
+    network = network_of(policy)
+    actions = network.forward(obs)
+    assert actions.shape == (rows, 2) and actions.dtype == np.float32
+    expected = act(policy, obs) if rows else np.zeros((0, 2), np.float32)
+    np.testing.assert_allclose(actions, expected, atol=1e-6)
+    np.testing.assert_array_equal(network.forward(obs[None]), actions[None])
 
 
 def test_a_policy_it_cannot_express_is_refused_by_name() -> None:
