@@ -39,8 +39,13 @@ def simulate_period(
     """
 
     # Component-major (n, B) rows are contiguous, which makes each RK4 stage a few fast ufuncs.
+    # Rows written into one array instead of np.stack, whose checks took half of the 25 us of a
+    # falsifier's ~36-row call of the flying robot's rhs (2026-12-17): the same numbers.
     def f(x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return np.stack(rhs(x, u))
+        dx = np.empty_like(x)
+        for row, component in zip(dx, rhs(x, u), strict=True):
+            row[...] = component
+        return dx
 
     h = period / n_substeps
     x, u = np.ascontiguousarray(state.T), np.ascontiguousarray(control.T)
