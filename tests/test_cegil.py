@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 
 from benchmarks.common import QUICK_TRAINER_FLAGS
@@ -20,7 +21,7 @@ from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import Trajectory
 from trainers import load_policy
 from trainers.cegil import _departure_order, fix_and_merge, get_new_data
-from trainers.cegil_dagger import EXIT_CODES, EXIT_INTERRUPTED, main
+from trainers.cegil_dagger import EXIT_CODES, EXIT_INTERRUPTED, EXIT_TERMINATED, main
 from trainers.certificate import HELD_OUT_SEED
 from trainers.config import Config
 from trainers.dataset import Dataset
@@ -278,6 +279,28 @@ def test_ctrl_c_exits_130_keeps_the_data_and_resume_completes(tmp_path: Path) ->
     np.testing.assert_array_equal(
         Dataset.load(cut / "dataset.npz").obs, Dataset.load(expected / "dataset.npz").obs
     )
+
+
+def test_sigterm_stops_as_ctrl_c_does_and_takes_the_workers_along(tmp_path: Path) -> None:
+    """SIGTERM (``kill``, ``timeout``, a batch system's limit) in iteration 2: exit 143,
+    iteration 1 kept for --resume, and the expert's joblib workers end too. Python's default
+    death by SIGTERM left them running, and the run unsaid."""
+    process = _trainer([*TINY_RUN, "--n-jobs", "2", "--output-dir", str(tmp_path)])
+    for line in process.stdout:
+        if line.startswith("iter 1 "):
+            break
+    workers = psutil.Process(process.pid).children(recursive=True)
+    assert workers, "the run's expert pool should have worker processes by now"
+    time.sleep(0.5)  # into iteration 2
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == EXIT_TERMINATED, err
+    assert "terminated (SIGTERM); iteration 1 is the last finished one" in err
+    _, alive = psutil.wait_procs(workers, timeout=30)
+    assert alive == [], f"workers left running: {alive}"
+    (run,) = tmp_path.iterdir()
+    rows = json.loads((run / "report.json").read_text())["iterations"]
+    assert [r["iteration"] for r in rows] == [1]
 
 
 def test_ctrl_c_before_the_first_iteration_leaves_nothing_to_resume(tmp_path: Path) -> None:

@@ -15,8 +15,10 @@ is an error (exit 2) before any work.
 
 Exit codes: 0 "No counter-example found.", 3 "Counter-examples do not add new data.",
 4 k_max reached with "New data available for training.", 2 bad arguments, 130 interrupted
-(resume with ``--resume``); ``--resume`` of a run that already ended with one of the first two
-statuses says so and exits 0 (a run stopped by k_max goes on with a larger ``--k-max``).
+(Ctrl-C) and 143 terminated (SIGTERM: ``kill``, ``timeout``, a batch system's time limit),
+both with the last whole iteration kept (resume with ``--resume``); ``--resume`` of a run
+that already ended with one of the first two statuses says so and exits 0 (a run stopped by
+k_max goes on with a larger ``--k-max``).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import json
 import shutil
 import signal
 import sys
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import ExitStack, contextmanager
@@ -44,6 +47,9 @@ from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Run
 
 EXIT_CODES = {NO_COUNTER_EXAMPLE: 0, NO_NEW_DATA: 3, NEW_DATA: 4}
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
+_TERMINATED: list[int] = []
+"""SIGTERMs received by :func:`_terminate`, which this process turns into KeyboardInterrupt."""
 
 
 # -- command line ---------------------------------------------------------------------------
@@ -55,7 +61,7 @@ def _parser() -> argparse.ArgumentParser:
         description="Counter-example guided imitation learning of the NMPC expert (Dang et al.).",
         epilog="Exit codes: 0 no counter-example found (or --resume of a run that already "
         "ended); 3 counter-examples add no new data; 4 k_max reached with new data; 2 bad "
-        "arguments; 130 interrupted (use --resume).",
+        "arguments; 130 interrupted, 143 terminated (both: use --resume).",
     )
     parser.add_argument("--config", type=Path, help="TOML file of settings (flags override it)")
     parser.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR")
@@ -116,7 +122,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 run.executor = executor
         except (ValueError, TypeError, OSError, ImportError) as e:
             parser.error(str(e))
-        return _train(run, resumed=args.resume is not None)
+        with _sigterm_as_interrupt():
+            return _train(run, resumed=args.resume is not None)
 
 
 def _train(run: Run, resumed: bool) -> int:
@@ -154,6 +161,33 @@ def _train(run: Run, resumed: bool) -> int:
 
 
 @contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM ends the run as Ctrl-C does: the last whole iteration kept, the expert's worker
+    pool shut down (Python's default death by SIGTERM left the joblib workers running), exit
+    143. Only the main thread can set a handler; elsewhere SIGTERM keeps its own."""
+    _TERMINATED.clear()
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    """The SIGTERM handler: a KeyboardInterrupt, remembered as a termination."""
+    _TERMINATED.append(signum)
+    raise KeyboardInterrupt
+
+
+def _stop_code() -> int:
+    """The exit code of a stop by signal: 143 after a SIGTERM, else 130 (Ctrl-C)."""
+    return EXIT_TERMINATED if _TERMINATED else EXIT_INTERRUPTED
+
+
+@contextmanager
 def _interrupts() -> Iterator[None]:
     """Ctrl-C as a KeyboardInterrupt, also where C code turned it into a SystemError."""
     try:
@@ -179,31 +213,36 @@ def _interrupted(run: Run, resumed: bool) -> int:
     saved = run.saved_iteration()
     if saved is not None:
         print(
-            f"\ninterrupted; iteration {saved} is the last finished one, "
+            f"\n{_stopped()}; iteration {saved} is the last finished one, "
             f"saved in {run.dir}: continue with --resume {run.dir}",
             file=sys.stderr,
         )
     elif resumed:
-        print(f"\ninterrupted; {run.dir} is as it was", file=sys.stderr)
+        print(f"\n{_stopped()}; {run.dir} is as it was", file=sys.stderr)
     else:
         shutil.rmtree(run.dir, ignore_errors=True)
         print(
-            "\ninterrupted before the first iteration finished; nothing was saved and the run "
+            f"\n{_stopped()} before the first iteration finished; nothing was saved and the run "
             "directory is removed: start the run again",
             file=sys.stderr,
         )
-    return EXIT_INTERRUPTED
+    return _stop_code()
+
+
+def _stopped() -> str:
+    """How the stop reads in its message."""
+    return "terminated (SIGTERM)" if _TERMINATED else "interrupted"
 
 
 def _interrupted_report(run: Run) -> int:
     """Say what Ctrl-C in the report left: a finished run, saved, whose report is to redo."""
     print(
-        f"\ninterrupted in the report; the run ended at iteration {run.history[-1].iteration} "
+        f"\n{_stopped()} in the report; the run ended at iteration {run.history[-1].iteration} "
         f'with "{run.status}" and is saved in {run.dir}: write its report with '
         f"python -m trainers.report {run.dir}",
         file=sys.stderr,
     )
-    return EXIT_INTERRUPTED
+    return _stop_code()
 
 
 if __name__ == "__main__":

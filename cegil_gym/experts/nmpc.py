@@ -53,6 +53,10 @@ _JIT_CFLAGS = ("-O1", "-fPIC", "-shared")
 """-O1 compiles the ~3 MB of generated C in ~20 s and runs as fast as -O2 (which takes ~50 s)."""
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+"""The signals that end a run: Ctrl-C, and SIGTERM where the trainer turns it into Ctrl-C."""
+
+
 @contextmanager
 def _interrupts_kept() -> Iterator[None]:
     """Ctrl-C during a solve ends the run, not only the solve.
@@ -61,21 +65,25 @@ def _interrupts_kept() -> Iterator[None]:
     callbacks and returns a failed solve (its log says "KeyboardInterruptException"), which the
     ladder then retried: the interrupt was lost and the run's data changed. A signal that lands
     in one of CasADi's own function calls comes out as a RuntimeError instead, which the
-    trainer reported as a crash (exit 1, not 130). Here the handler also remembers the signal,
+    trainer reported as a crash (exit 1, not 130). Here each of :data:`STOP_SIGNALS` whose
+    handler is Python's (SIGINT's default; SIGTERM's in the trainer) also remembers the signal,
     and the end of the solve, failed or not, raises KeyboardInterrupt again. Only the main
-    thread can set handlers; an ignored SIGINT (a joblib worker's) stays ignored.
+    thread can set handlers; a signal ignored or left to the OS (a joblib worker's SIGINT,
+    SIGTERM outside the trainer) stays so.
     """
-    previous = signal.getsignal(signal.SIGINT)
-    if threading.current_thread() is not threading.main_thread() or not callable(previous):
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
     caught: list[int] = []
+    previous = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+    handled = {s: handler for s, handler in previous.items() if callable(handler)}
 
     def remember(signum: int, frame: Any) -> None:
         caught.append(signum)
-        previous(signum, frame)
+        handled[signum](signum, frame)
 
-    signal.signal(signal.SIGINT, remember)
+    for s in handled:
+        signal.signal(s, remember)
     try:
         yield
     except Exception as error:
@@ -83,7 +91,8 @@ def _interrupts_kept() -> Iterator[None]:
             raise KeyboardInterrupt from error
         raise
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for s, handler in handled.items():
+            signal.signal(s, handler)
     if caught:
         raise KeyboardInterrupt
 
