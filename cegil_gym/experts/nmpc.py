@@ -75,8 +75,7 @@ def _interrupts_kept() -> Iterator[None]:
         yield
         return
     caught: list[int] = []
-    previous = {s: signal.getsignal(s) for s in STOP_SIGNALS}
-    handled = {s: handler for s, handler in previous.items() if callable(handler)}
+    handled = {s: h for s in STOP_SIGNALS if callable(h := signal.getsignal(s))}
 
     def remember(signum: int, frame: Any) -> None:
         caught.append(signum)
