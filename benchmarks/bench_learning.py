@@ -22,6 +22,7 @@ import contextlib
 import json
 import math
 import os
+import shutil
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -54,13 +55,30 @@ def expert_solves(directory: Path) -> int:
     return sum(r["expert_solves"] for r in rows)
 
 
-def bc_eps(solves: int, config: Config) -> float:
-    """The largest epsilon (to 5%) whose epsilon-net of X0 costs at least ``solves`` solves."""
+def bc_eps(solves: int, config: Config, per_trace: float) -> float:
+    """The largest epsilon (to 5%) whose epsilon-net of X0 costs at least ``solves`` solves, at
+    ``per_trace`` solves a trace (CEGIL's first iteration's: traces end once settled)."""
     x0 = make_problem(config.problem, **config.problem_kwargs).x0
     eps = float((x0.high - x0.low).max())
-    while len(get_init_samples(x0, eps)) * STEPS < solves:
+    while len(get_init_samples(x0, eps)) * per_trace < solves:
         eps *= 0.95
     return eps
+
+
+def behaviour_cloning(
+    flags: Sequence[str], output: Path, budget: int, config: Config, per_trace: float
+) -> tuple[float, Path]:
+    """One iteration of CEGIL's trainer on an epsilon-net that costs at least ``budget``
+    solves: sized at ``per_trace``, then shrunk by 5% while a run falls short (a finer net's
+    traces may settle sooner); its eps and run directory."""
+    eps = bc_eps(budget, config, per_trace)
+    while (
+        expert_solves(directory := train([*flags, "--k-max", "1", "--eps", f"{eps:.4f}"], output))
+        < budget
+    ):
+        shutil.rmtree(directory.parent)
+        eps *= 0.95
+    return eps, directory
 
 
 def wall_time(directory: Path) -> float:
@@ -104,10 +122,10 @@ def run(
     cegil_dir = train(flags, output) if cegil_run is None else cegil_run
     budget = expert_solves(cegil_dir)
     config = Config(**json.loads((cegil_dir / "report.json").read_text())["config"])
-    bc = bc_eps(budget, config)
-    bc_dir = train([*flags, "--k-max", "1", "--eps", f"{bc:.4f}"], output)
     x0 = make_problem(config.problem, **config.problem_kwargs).x0
-    first = len(get_init_samples(x0, config.eps)) * STEPS
+    first = json.loads((cegil_dir / "report.json").read_text())["iterations"][0]["expert_solves"]
+    per_trace = first / len(get_init_samples(x0, config.eps))
+    bc, bc_dir = behaviour_cloning(flags, output, budget, config, per_trace)
     rollouts = config.neigh_budget
     k_max = 1 + max(1, math.ceil((budget - first) / (rollouts * STEPS)))
     dagger_dir = train(

@@ -26,6 +26,13 @@ epsilon-net has 4 x 4 x 1 x 4 = 64 starts over X0's free sides (20 m, 10.2 m/s, 
 flying robot's 0.2. Measured: the default run ends "No counter-example found." after 3
 iterations (BENCHMARKS.md, "Adaptive cruise control")."""
 
+ROBOT_SETTINGS = {"settle": 2}
+"""The flying robot's expert traces end once the robot holds still (0.8 s within one 0.2 cell,
+:class:`cegil_gym.rollout.Settle`): the NMPC stabilises it near the origin, where every later
+state falls in cells already visited. Measured on seed 0's epsilon-net (972 traces of 38
+steps): 19,469 instead of 36,936 expert solves, and gridFilter keeps the same 11,224 cells. The
+ACC gets whole episodes: its cars drive on, so a slow stretch is no equilibrium."""
+
 
 def _boxes(plant: Plant) -> dict[str, Box]:
     return {
@@ -53,6 +60,7 @@ def flying_robot(dynamics: str = "differential") -> Problem:
         env_kwargs={"dynamics": dynamics},
         expert_failures=(ExpertFailure,),
         phase_plane=("x1", "x2"),
+        settings=ROBOT_SETTINGS,
     )
 
 

@@ -76,6 +76,35 @@ class Trajectory:
         return self.states[0]
 
 
+@dataclass(frozen=True)
+class Settle:
+    """When an episode of the unbatched path may end early: once the plant holds still.
+
+    The episode ends after the action at control step k when the states of the observations
+    at steps k - ``steps``, ..., k all lie within ``width`` of each other in every coordinate.
+    With ``width`` the side of a state-grid cell (:class:`trainers.grid.StateGrid`), a
+    stabilised plant's remaining states fall in the cells it has just visited, whose samples
+    gridFilter drops; the CEGIL trainer's ``simNominal`` ends its expert traces so.
+
+    :param width: per-coordinate width, shape (n,).
+    :param steps: control steps the state must hold still over, >= 1.
+    """
+
+    width: np.ndarray
+    steps: int
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ValueError(f"Settle.steps must be >= 1, got {self.steps}")
+
+    def __call__(self, states: Sequence[np.ndarray]) -> bool:
+        """Whether the last ``steps + 1`` of ``states`` (each (n,)) have settled."""
+        if len(states) <= self.steps:
+            return False
+        window = np.asarray(states[-self.steps - 1 :])
+        return bool((np.ptp(window, axis=0) < self.width).all())
+
+
 def _episode_single(
     policy: Policy,
     problem: Problem,
@@ -84,9 +113,11 @@ def _episode_single(
     prev: np.ndarray,
     steps: int,
     catch: tuple[type[Exception], ...],
+    settle: Settle | None = None,
 ) -> Trajectory:
     obs, info = env.reset(options={"initial_state": state, "previous_action": prev})
     observations, actions, substates = [], [], [info["substates"]]
+    plant_states = []
     terminated, failure = False, None
     episode_start = np.array([True])
     for _ in range(steps):
@@ -97,10 +128,11 @@ def _episode_single(
             break
         episode_start = np.array([False])
         observations.append(obs)
+        plant_states.append(problem.split(obs)[0])
         obs, _, terminated, truncated, info = env.step(action)
         actions.append(problem.split(obs)[1])  # the action as applied, after clipping
         substates.append(info["substates"])
-        if terminated or truncated:
+        if terminated or truncated or (settle is not None and settle(plant_states)):
             break
     return _trajectory(
         problem,
@@ -132,6 +164,7 @@ def _episodes_single(
     steps: int,
     progress: bool,
     catch: tuple[type[Exception], ...],
+    settle: Settle | None = None,
 ) -> list[Trajectory]:
     env = gym.make(problem.env_id, max_episode_steps=steps, **problem.env_kwargs)
     rows = zip(states, prevs, strict=True)
@@ -139,7 +172,7 @@ def _episodes_single(
         from tqdm.auto import tqdm
 
         rows = tqdm(rows, total=len(states), desc="nominal traces", unit="trace")
-    return [_episode_single(policy, problem, env, s, p, steps, catch) for s, p in rows]
+    return [_episode_single(policy, problem, env, s, p, steps, catch, settle) for s, p in rows]
 
 
 def has_vector_env(problem: Problem) -> bool:
@@ -199,6 +232,7 @@ def rollout(
     executor: Executor | None = None,
     progress: bool = False,
     catch: tuple[type[Exception], ...] = (),
+    settle: Settle | None = None,
 ) -> list[Trajectory]:
     """Simulate ``policy`` in closed loop on ``problem``'s plant from each initial state.
 
@@ -219,7 +253,13 @@ def rollout(
     :param catch: exceptions of ``predict`` that end an episode early instead of the whole
         rollout (unbatched path), e.g. the expert's ``ExpertFailure``; the trajectory keeps
         the steps before and says why in ``failure``.
+    :param settle: end an episode of the unbatched path early once it has settled (see
+        :class:`Settle`); such a trajectory is shorter than ``steps`` without ``terminated``.
+    :raises ValueError: bad shapes, or ``settle`` with ``robustness`` or ``batched``: rho of a
+        shortened trace is not the episode's.
     """
+    if settle is not None and (robustness or (batched and has_vector_env(problem))):
+        raise ValueError("settle ends episodes early: it needs batched=False, robustness=False")
     states = check_points(np.atleast_2d(initial_states), problem.state_dim, "initial_states")
     steps = problem.episode_steps if steps is None else steps
     prevs = (
@@ -237,10 +277,14 @@ def rollout(
     if batched and has_vector_env(problem):
         trajectories = _episodes_batched(policy, problem, states, prevs, steps)
     elif executor is None and n_jobs == 1:
-        trajectories = _episodes_single(policy, problem, states, prevs, steps, progress, catch)
+        trajectories = _episodes_single(
+            policy, problem, states, prevs, steps, progress, catch, settle
+        )
     else:
         executor = executor or JoblibExecutor(n_jobs)
-        trajectories = _parallel(policy, problem, states, prevs, steps, executor, progress, catch)
+        trajectories = _parallel(
+            policy, problem, states, prevs, steps, executor, progress, catch, settle
+        )
     return with_robustness(trajectories, problem, params) if robustness else trajectories
 
 
@@ -253,6 +297,7 @@ def _parallel(
     executor: Executor,
     progress: bool,
     catch: tuple[type[Exception], ...],
+    settle: Settle | None,
 ) -> list[Trajectory]:
     """The unbatched path on an executor's worker processes, chunk by chunk, in order.
 
@@ -263,7 +308,7 @@ def _parallel(
     chunks = np.array_split(np.arange(len(states)), tasks)
     results = executor.map(
         _episodes_single,
-        [(policy, problem, states[c], prevs[c], steps, False, catch) for c in chunks],
+        [(policy, problem, states[c], prevs[c], steps, False, catch, settle) for c in chunks],
     )
     if progress:
         from tqdm.auto import tqdm

@@ -23,7 +23,7 @@ from trainers import load_policy
 from trainers.cegil import _departure_order, fix_and_merge, get_new_data
 from trainers.cegil_dagger import EXIT_CODES, EXIT_INTERRUPTED, EXIT_TERMINATED, main
 from trainers.certificate import HELD_OUT_SEED
-from trainers.config import Config
+from trainers.config import Config, configure
 from trainers.dataset import Dataset
 from trainers.evaluate import main as evaluate_main
 from trainers.grid import StateGrid
@@ -47,7 +47,8 @@ def test_end_to_end_run_and_resume(tiny_run, tmp_path):
     assert code == EXIT_CODES[rows[-1]["status"]]
     assert [r["iteration"] for r in rows] == list(range(1, len(rows) + 1))
     assert rows[0]["status"] == NEW_DATA and rows[0]["simulations"] == 0
-    assert rows[0]["expert_solves"] == 12 * 38  # the epsilon-net of X0 at eps 1.2: 3x2x2x1
+    # The epsilon-net of X0 at eps 1.2 (3x2x2x1): 12 traces of 38 steps, or fewer once settled.
+    assert 12 * 3 <= rows[0]["expert_solves"] < 12 * 38
     assert {r["status"] for r in rows} <= STATUSES
     for name in ("policy.pt", "dataset.npz", "checkpoint.json", "progress.csv", "state.npz"):
         assert (directory / name).stat().st_size > 0
@@ -80,6 +81,24 @@ def test_counter_examples_in_covered_cells_add_no_data(tmp_path):
     visited_covered = Trajectory(nominal.times, nominal.states, data.obs[:20], data.actions[:20])
     merged, status = fix_and_merge(run, data, [visited_covered])
     assert status == NO_NEW_DATA and merged is data
+
+
+def test_sim_nominal_ends_a_trace_once_the_plant_has_settled(tmp_path):
+    start = np.array([[3.8, 3.8, 1.0, 0.5, -0.5, 0.2]])
+    traces = {}
+    for settle in (0, 2):
+        config = Config(settle=settle, n_jobs=1, progress=False, output_dir=str(tmp_path))
+        run = Run(config, tmp_path)
+        (traces[settle],) = run.sim_nominal(start)
+        assert run._expert_solves == traces[settle].steps
+    whole, settled = traces[0], traces[2]
+    assert whole.steps == 38 and 3 <= settled.steps < 38 and not settled.terminated
+    np.testing.assert_array_equal(settled.actions, whole.actions[: settled.steps])
+    last = run.states(settled.observations[-3:])
+    assert (np.ptp(last, axis=0) < run.grid.cell_side).all()
+    # The flying robot's default; the ACC's cars drive on, so its traces stay whole.
+    assert configure({})[0].settle == 2
+    assert configure({"problem": "AdaptiveCruise-v0"})[0].settle == 0
 
 
 def test_fix_and_merge_adds_cells_next_to_the_data(tmp_path):

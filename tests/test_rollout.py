@@ -8,7 +8,7 @@ import pytest
 from cegil_gym.envs import X0_HIGH, X0_LOW
 from cegil_gym.experts import FlyingRobotMPC
 from cegil_gym.problems import make_problem
-from cegil_gym.rollout import rollout, trace_robustness
+from cegil_gym.rollout import Settle, rollout, trace_robustness
 
 ROBOT = make_problem("FlyingRobot-v0")
 
@@ -77,3 +77,38 @@ def test_ragged_robustness_equals_one_by_one(starts):
 def test_bad_previous_actions_shape(starts):
     with pytest.raises(ValueError, match=r"previous_actions must have shape \(2, 2\)"):
         rollout(Linear(), ROBOT, starts[:2], previous_actions=np.zeros((3, 2)))
+
+
+def test_a_plant_that_holds_still_ends_its_episode_once_settled():
+    coast = Linear()
+    coast.gain = np.zeros((8, 2))  # no thrust: the robot keeps its velocity
+    still = [3.8, 3.8, 0.0, 0.0, 0.0, 0.0]
+    slow = [3.8, 3.8, 0.0, 0.2, 0.0, 0.0]  # 0.08 per step: 0.16 over two, inside a 0.2 cell
+    fast = [3.8, 3.8, 0.0, 0.3, 0.0, 0.0]  # 0.24 over two steps
+    starts = np.array([still, slow, fast])
+    settle = Settle(np.full(6, 0.2), steps=2)
+    whole = rollout(coast, ROBOT, starts, batched=False)
+    for n_jobs in (1, 2):
+        settled = rollout(coast, ROBOT, starts, batched=False, settle=settle, n_jobs=n_jobs)
+        assert [t.steps for t in settled] == [3, 3, 38]
+        assert not any(t.terminated for t in settled)
+        for s, w in zip(settled, whole, strict=True):
+            np.testing.assert_array_equal(s.observations, w.observations[: s.steps])
+            np.testing.assert_array_equal(s.states, w.states[: len(s.states)])
+
+
+def test_settle_judges_the_last_steps_only():
+    settle = Settle(np.array([0.2, 0.2]), steps=2)
+    assert not settle([np.zeros(2), np.zeros(2)])  # fewer than steps + 1 states
+    assert settle([np.array([5.0, 0.0]), np.zeros(2), np.array([0.1, 0.0]), np.zeros(2)])
+    assert not settle([np.zeros(2), np.zeros(2), np.array([0.0, 0.2])])  # a whole cell apart
+    with pytest.raises(ValueError, match="steps must be >= 1"):
+        Settle(np.ones(2), steps=0)
+
+
+def test_settle_refuses_what_needs_whole_episodes(starts):
+    settle = Settle(np.full(6, 0.2), steps=2)
+    with pytest.raises(ValueError, match="settle ends episodes early"):
+        rollout(Linear(), ROBOT, starts[:1], batched=False, robustness=True, settle=settle)
+    with pytest.raises(ValueError, match="settle ends episodes early"):
+        rollout(Linear(), ROBOT, starts[:1], settle=settle)

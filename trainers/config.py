@@ -54,6 +54,12 @@ class Config:
     fine_eps: Eps = field(
         default=0.1, metadata={"help": "half side of the finer grid of the coverage measure"}
     )
+    settle: int = field(
+        default=0,
+        metadata={"help": "simNominal ends an expert trace once its last N + 1 states lie within "
+                  "one state-grid cell of each other (0: whole episodes, as in the paper; "
+                  "FlyingRobot-v0: 2)"},
+    )  # fmt: skip
     k_max: int = field(default=15, metadata={"help": "most iterations of Algorithm 1"})
     budget: int = field(default=2000, metadata={"help": "falsification budget, simulations"})
     method: str = field(
@@ -156,7 +162,7 @@ class Config:
         for name in ("eps", "state_eps", "fine_eps", "lr", "warm_lr"):
             if not np.all(np.asarray(getattr(self, name)) > 0):
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("validation", "certificate"):
+        for name in ("validation", "certificate", "settle"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.confidence < 1:

@@ -27,7 +27,7 @@ from stable_baselines3.common.logger import Logger, configure
 
 from cegil_gym.executors import Executor, JoblibExecutor
 from cegil_gym.problems import Problem, make_problem
-from cegil_gym.rollout import Policy, Trajectory, rollout
+from cegil_gym.rollout import Policy, Settle, Trajectory, rollout
 from cegil_gym.stl.mining import similarity_from_fronts
 from trainers.certificate import Certificate, Judgement, certify, validate
 from trainers.config import Config
@@ -155,6 +155,11 @@ class Run:
     ) -> list[Trajectory]:
         """``simNominal``: closed-loop traces of the expert from ``states``.
 
+        With ``settle`` (the flying robot's default) a trace ends once the plant has held
+        still for that many steps within one state-grid cell (:class:`~cegil_gym.rollout.Settle`,
+        ``cegil_gym.case_studies.ROBOT_SETTINGS``): a stabilised plant's later states lie in
+        the cells it has just visited, whose samples gridFilter drops.
+
         A trace whose expert solve fails (one of the problem's ``expert_failures``) keeps its
         steps before the failure (each of those is a solved, valid expert action); the
         failures are counted in the report.
@@ -169,6 +174,7 @@ class Run:
             executor=self.executor,
             progress=self.progress,
             catch=self.problem.expert_failures,
+            settle=self._settle(),
         )
         self._expert_solves += sum(t.steps for t in traces)
         self._expert_failures += sum(t.failure is not None for t in traces)
@@ -178,6 +184,15 @@ class Run:
                 print(f"the expert gave no action from x0 = {x0}: {trace.failure}", file=sys.stderr)
         self._visit(traces)
         return traces
+
+    def _settle(self) -> Settle | None:
+        """When ``simNominal`` ends a trace: ``settle`` steps within one cell's side (a fixed
+        dimension of the box, whose state cannot move, does not count)."""
+        if not self.config.settle:
+            return None
+        return Settle(
+            np.where(self.grid.box.fixed, np.inf, self.grid.cell_side), self.config.settle
+        )
 
     def grid_filter(self, data: Dataset) -> Dataset:
         """``gridFilter``: one sample per state-space cell, the first in order."""
