@@ -23,7 +23,6 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-from scipy.stats import binomtest
 
 from cegil_gym.executors import Executor
 from cegil_gym.problems import Box, Problem
@@ -31,8 +30,10 @@ from cegil_gym.rollout import Policy, Trajectory, rollout
 
 HELD_OUT_SEED = 12345
 """Seed of the held-out certificate starts: the same documented set for every learner."""
-BATCH_SIZE = 4096
-"""Closed loops simulated together (the vector env): ~0.3 ms per loop, memory ~40 MB."""
+BATCH_SIZE = 2048
+"""Closed loops simulated together (the vector env): ~0.3 ms per loop, as fast as 4,096 a batch
+(measured) at half the memory, ~100 MB at the peak. A worker process that grows by 300 MB
+past its first task is restarted by loky's leak check, with a warning in the log."""
 
 
 def uniform_starts(x0: Box, samples: int, rng: np.random.Generator) -> np.ndarray:
@@ -46,6 +47,8 @@ def upper_bound(violations: int, samples: int, confidence: float) -> float:
     >>> round(upper_bound(0, 10_000, 0.95), 7)
     0.0002995
     """
+    from scipy.stats import binomtest  # here: 62 MB that validation's workers need not load
+
     if samples < 1:
         raise ValueError(f"a bound needs at least one sample, got {samples}")
     if not 0 < confidence < 1:
