@@ -211,7 +211,6 @@ def test_bad_action_and_render_mode_raise() -> None:
         AdaptiveCruiseEnv(render_mode="human")
 
 
-@pytest.mark.filterwarnings("ignore:.*not within the observation space")
 def test_reversing_terminates() -> None:
     env = gym.make("AdaptiveCruise-v0")
     env.reset(options={"initial_state": [100.0, 30.0, 0.0, 10.0, 0.05, -3.0]})

@@ -16,6 +16,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 import cegil_gym
 from cegil_gym.envs import X0_HIGH, X0_LOW, FlyingRobotEnv, FlyingRobotVectorEnv
 from cegil_gym.envs.dynamics import TS, rhs_components
+from cegil_gym.problems import make_problem
 
 START = np.array([3.8, 3.8, 0.5, -0.3, 1.2, 0.1])
 
@@ -290,9 +291,30 @@ def test_unknown_dynamics_raises():
         FlyingRobotEnv(dynamics="literal")
 
 
-@pytest.mark.filterwarnings("ignore:.*not within the observation space")
-def test_leaving_the_state_box_terminates():
-    env = gym.make("FlyingRobot-v0")
+def test_leaving_the_state_box_terminates_inside_the_observation_space():
+    env = gym.make("FlyingRobot-v0")  # with Gymnasium's env checker, which warned here
     env.reset(options={"initial_state": [19.9, 0.0, 0.0, 5.0, 0.0, 0.0]})
-    _, _, terminated, truncated, _ = env.step(np.array([1.0, 1.0], np.float32))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        obs, _, terminated, truncated, _ = env.step(np.array([1.0, 1.0], np.float32))
     assert terminated and not truncated
+    assert obs[0] > 20 and env.observation_space.contains(obs)
+
+
+@pytest.mark.parametrize("env_id", ["FlyingRobot-v0", "AdaptiveCruise-v0"])
+def test_a_step_from_the_state_box_stays_in_the_observation_space(env_id):
+    problem = make_problem(env_id)
+    box, rng, n = problem.state_box, np.random.default_rng(0), 2000
+    starts = rng.uniform(box.low, box.high, size=(n, box.dim))
+    corners = np.where(rng.integers(0, 2, size=starts.shape) == 1, box.high, box.low)
+    starts[: n // 2] = corners[: n // 2]  # half the starts at corners of the box, half inside
+    envs = gym.make_vec(
+        env_id, num_envs=n, vectorization_mode="vector_entry_point",
+        autoreset_mode=AutoresetMode.DISABLED,
+    )  # fmt: skip
+    envs.reset(
+        options={"initial_state": starts, "previous_action": np.zeros((n, problem.action_dim))}
+    )
+    actions = rng.choice([-1.0, 1.0], size=(n, problem.action_dim)).astype(np.float32)
+    obs, *_ = envs.step(actions)
+    assert all(envs.single_observation_space.contains(o) for o in obs)

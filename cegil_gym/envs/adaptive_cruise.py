@@ -88,8 +88,9 @@ class AdaptiveCruiseEnv(PlantEnv):
 
     ## Observation Space
 
-    ``Box(float64)`` of 7 numbers: the six states inside the state box (positions in
-    [0, 1000], velocities in [0, 60], accelerations in [-5, 5]), then the previous action
+    ``Box(float64)`` of 7 numbers: the six states in the state box widened by its width on
+    each side (the episode ends when they leave the state box: positions in [0, 1000],
+    velocities in [0, 60], accelerations in [-5, 5]), then the previous action
     a_prev in [-1, 1] after clipping, as the flying robot observes (x, u_{k-1}).
 
     ## Rewards
@@ -112,9 +113,8 @@ class AdaptiveCruiseEnv(PlantEnv):
     ## Episode End
 
     Truncation after 50 control steps (t = 5 s, ``TimeLimit`` from the registration).
-    Termination when the state leaves the state box (a car reversing, or past 1000 m; the
-    observation then lies outside the observation space). From the training X0 no input
-    leaves the box within an episode.
+    Termination when the state leaves the state box (a car reversing, or past 1000 m). From
+    the training X0 no input leaves the box within an episode.
 
     ## Info
 

@@ -74,7 +74,8 @@ class FlyingRobotEnv(PlantEnv):
 
     ## Observation Space
 
-    ``Box(float64)`` of 8 numbers: the six states, each in [-20, 20], then the previous action
+    ``Box(float64)`` of 8 numbers: the six states, in [-60, 60] (the episode ends when one
+    leaves [-20, 20], and that step's observation lies past it), then the previous action
     (a1_prev, a2_prev) in [-1, 1] after clipping. The previous action is observed because the
     expert's rate penalty and the paper's network both use u_{k-1}.
 
@@ -96,8 +97,7 @@ class FlyingRobotEnv(PlantEnv):
     ## Episode End
 
     Truncation after 38 control steps (t = 15.2 s, ``TimeLimit`` from the registration).
-    Termination when the state leaves the state box (|x_i| > 20; the observation then lies
-    outside the observation space, as it does in CartPole).
+    Termination when the state leaves the state box (|x_i| > 20).
 
     ## Info
 

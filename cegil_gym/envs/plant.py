@@ -91,21 +91,23 @@ class Plant:
     def action_dim(self) -> int:
         return len(self.action_names)
 
-    @property
-    def obs_low(self) -> np.ndarray:
-        """Lower corner of the observation box: the state box, then -1 per action."""
-        return np.concatenate([self.state_low, -np.ones(self.action_dim)])
-
-    @property
-    def obs_high(self) -> np.ndarray:
-        return np.concatenate([self.state_high, np.ones(self.action_dim)])
-
     def action_space(self) -> spaces.Box:
         """``Box(-1, 1, (m,), float32)``: the normalised action."""
         return spaces.Box(-1.0, 1.0, (self.action_dim,), dtype=np.float32)
 
     def observation_space(self) -> spaces.Box:
-        return spaces.Box(self.obs_low, self.obs_high, dtype=np.float64)
+        """The state box widened by its own width on each side, then the previous action in
+        [-1, 1]. An episode ends when the state leaves the state box, and the observation of
+        that step, past the box, must still lie in the space (Gymnasium's contract; its env
+        checker warned in runs' logs). One control period cannot carry a registered plant's
+        state that far (tests); infinite bounds would draw the checker's warnings instead."""
+        width = self.state_high - self.state_low
+        ones = np.ones(self.action_dim)
+        return spaces.Box(
+            np.concatenate([self.state_low - width, -ones]),
+            np.concatenate([self.state_high + width, ones]),
+            dtype=np.float64,
+        )
 
     def control(self, action: np.ndarray) -> np.ndarray:
         """The plant input of normalised actions (..., m), affinely from [-1, 1]."""
