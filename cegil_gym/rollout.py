@@ -317,6 +317,26 @@ def _parallel(
     return [t for chunk in results for t in chunk]
 
 
+def label(
+    policy: Policy, observations: np.ndarray, action_dim: int, catch: tuple[type[Exception], ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The policy's action at each observation (0 where ``predict`` raised one of ``catch``),
+    and which got one: DAgger's expert labels, one task of a worker process.
+
+    Here and not in ``trainers.dagger``, whose import loads torch and stable-baselines3: a
+    worker that unpickles this function loads only the expert's modules (loky restarted
+    workers that grew by 300 MB, with a warning in the log).
+    """
+    actions = np.zeros((len(observations), action_dim))
+    solved = np.ones(len(observations), dtype=bool)
+    for i, o in enumerate(observations):
+        try:
+            actions[i] = policy.predict(o)[0]
+        except catch:
+            solved[i] = False
+    return actions, solved
+
+
 def with_robustness(
     trajectories: Sequence[Trajectory],
     problem: Problem,

@@ -7,6 +7,8 @@ import dataclasses
 import json
 import os
 import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -111,6 +113,23 @@ def test_judging_on_workers_equals_judging_here() -> None:
     assert [t.initial_state.tolist() for t in there.counter_examples] == [
         t.initial_state.tolist() for t in here.counter_examples
     ]
+
+
+def test_worker_tasks_load_neither_torch_nor_scipy_stats() -> None:
+    """A worker process unpickles its task's function: validation's batches, the expert's
+    traces and DAgger's labels. Their modules loading torch, SB3 or scipy.stats (~370 MB) made
+    loky's leak check restart the workers, with a warning in every run's log."""
+    tasks = (
+        "from trainers.certificate import _judge_batch; "
+        "from cegil_gym.rollout import _episodes_single, label; "
+        "import cegil_gym.experts"
+    )
+    heavy = "{'torch', 'stable_baselines3', 'scipy.stats'}"
+    check = f"import sys; print(sorted({heavy} & set(sys.modules)))"
+    out = subprocess.run(
+        [sys.executable, "-c", f"{tasks}; {check}"], capture_output=True, text=True, check=True
+    ).stdout
+    assert out.strip() == "[]"
 
 
 def test_validation_turns_a_missed_violation_into_new_data(tmp_path: Path) -> None:

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.base_class import BasePolicy
 
-from cegil_gym.rollout import Policy, Trajectory, rollout
+from cegil_gym.rollout import Policy, Trajectory, label, rollout
 from trainers.certificate import uniform_starts
 from trainers.dataset import Dataset
 from trainers.grid import get_init_samples
@@ -51,9 +51,7 @@ def label_with_expert(run: Run, traces: Sequence[Trajectory]) -> Dataset:
     label: as in ``simNominal`` it is left out, counted in the report, and the run goes on.
     """
     m, catch = run.problem.action_dim, run.problem.expert_failures
-    labels = list(
-        run.workers.map(_expert_actions, [(run.expert, t.observations, m, catch) for t in traces])
-    )
+    labels = list(run.workers.map(label, [(run.expert, t.observations, m, catch) for t in traces]))
     solved = np.concatenate([ok for _, ok in labels])
     run._expert_solves += int(solved.sum())
     run._expert_failures += int((~solved).sum())
@@ -63,20 +61,6 @@ def label_with_expert(run: Run, traces: Sequence[Trajectory]) -> Dataset:
     ]
     # Left out after to_dataset, which gives each sample its time on the trace.
     return run.to_dataset(relabelled).subset(solved)
-
-
-def _expert_actions(
-    expert: Policy, observations: np.ndarray, action_dim: int, catch: tuple[type[Exception], ...]
-) -> tuple[np.ndarray, np.ndarray]:
-    """The expert's action at each observation (0 where its solve failed) and which solved."""
-    actions = np.zeros((len(observations), action_dim))
-    solved = np.ones(len(observations), dtype=bool)
-    for i, o in enumerate(observations):
-        try:
-            actions[i] = expert.predict(o)[0]
-        except catch:
-            solved[i] = False
-    return actions, solved
 
 
 def dagger(run: Run) -> str:
