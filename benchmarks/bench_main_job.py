@@ -4,8 +4,8 @@ Run: ``python -m benchmarks.bench_main_job [--quick]``; writes the "Main job" se
 BENCHMARKS.md, beside the paper's figure (about 120 minutes for 6 iterations on an 8-core
 Intel i7-10700). The job runs as a user runs it, in a subprocess, into ``--output-dir`` (a
 temporary folder by default; keep it to pass to ``bench_learning --cegil-run``), its stdout
-redirected to a file, as a batch job's is. The section gives the wall time split into the
-trainer's phases and the log's size; the final policy is then checked by
+and stderr redirected to a file, as a batch job's are. The section gives the wall time split
+into the trainer's phases, the log's size and its warnings; the final policy is then checked by
 ``python -m trainers.evaluate`` on 10,000 fresh uniform starts of X0 (plus its corners).
 """
 
@@ -54,16 +54,18 @@ def main(argv: Sequence[str] | None = None) -> None:
         if check.returncode not in (0, 1):  # 1: violations found, a result to report
             raise RuntimeError(f"trainers.evaluate failed on {run_dir}:\n{check.stderr}")
         log_kb = log.stat().st_size / 1e3
+        warnings = warning_lines(log.read_text())
     rows = report["iterations"]
     last = rows[-1]
     settings = "quick flags" if args.quick else "defaults"
     solves = sum(r["expert_solves"] for r in rows)
     table = "\n".join([
-        "| run | iterations | final status | exit code | expert solves | wall | log |",
-        "|---|---:|---|---:|---:|---:|---:|",
+        "| run | iterations | final status | exit code | expert solves | wall | log | "
+        "warnings |",
+        "|---|---:|---|---:|---:|---:|---:|---:|",
         f"| this machine, {settings} | {last['iteration']} | {last['status']} | {code} | "
-        f"{solves:,} | {wall / 60:.1f} min | {log_kb:.1f} kB |",
-        f"| paper (8-core i7-10700) | 6 | - | - | - | ~{PAPER_MINUTES:.0f} min | - |",
+        f"{solves:,} | {wall / 60:.1f} min | {log_kb:.1f} kB | {warnings} |",
+        f"| paper (8-core i7-10700) | 6 | - | - | - | ~{PAPER_MINUTES:.0f} min | - | - |",
     ])  # fmt: skip
     phases = phase_table(rows, wall)
     print(table + "\n\n" + phases)
@@ -75,7 +77,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     per_iteration = ", ".join(f"{r['wall_time']:.0f}" for r in rows)
     write_section(
         "Main job",
-        f"The default run as a user starts it, stdout redirected to a file (`log`: its size). "
+        f"The default run as a user starts it, stdout and stderr redirected to a file (`log`: "
+        f"its size; `warnings`: its lines that hold a Python or Gymnasium warning). "
         f"Goal: <= {GOAL_MINUTES:g} min on this machine, {met}. Paper / ours: "
         f"{PAPER_MINUTES * 60 / wall:.1f}x less wall time, on {os.cpu_count()} cores instead of "
         f"8.\n\n{table}\n\nWhere the time goes, summed over the iterations (seconds per "
@@ -89,6 +92,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         "python -m benchmarks.bench_main_job"
         + (f" --output-dir {args.output_dir}" if args.output_dir else ""),
     )
+
+
+def warning_lines(log: str) -> int:
+    """Lines of a log that hold a Python warning (``UserWarning: ...``) or Gymnasium's
+    ``WARN:``: what a clean log has none of."""
+    return sum("Warning:" in line or "WARN:" in line for line in log.splitlines())
 
 
 def phase_table(rows: list[dict], wall: float) -> str:

@@ -106,8 +106,9 @@ def run_trainer(
 ) -> tuple[Path, int, float]:
     """Run ``python -m trainers.cegil_dagger`` as a user does, in a subprocess, into ``output``.
 
-    :param log: write the trainer's stdout there, as a job redirected to a file does (its
-        progress bars then off by default); None: ``--no-progress`` onto this stdout.
+    :param log: write the trainer's stdout and stderr there, as a job redirected with
+        ``> log 2>&1`` does (its progress bars then off by default); None: ``--no-progress``
+        onto this process's stdout and stderr.
     :return: the new run directory, the trainer's exit code and the wall time (s).
     """
     command = [sys.executable, "-m", "trainers.cegil_dagger", "--output-dir", str(output),
@@ -116,7 +117,8 @@ def run_trainer(
     started = time.perf_counter()
     with contextlib.ExitStack() as stack:
         stdout = stack.enter_context(log.open("w")) if log else None
-        code = subprocess.run(command, check=False, stdout=stdout).returncode
+        stderr = subprocess.STDOUT if log else None
+        code = subprocess.run(command, check=False, stdout=stdout, stderr=stderr).returncode
     wall = time.perf_counter() - started
     new = set(output.glob("*")) - before
     if len(new) != 1:

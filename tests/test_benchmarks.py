@@ -272,8 +272,11 @@ def test_main_job_quick_mode_keeps_and_judges_the_run(
     assert sum(phases.values()) - phases["start-up and the end"] == pytest.approx(
         iterations, abs=len(phases)
     )
-    log_kb = float(next(r for r in rows if "quick flags" in r[0])[6].removesuffix(" kB |"))
-    assert 0 < log_kb < 5
+    quick = next(r for r in rows if "quick flags" in r[0])
+    assert 0 < float(quick[6].removesuffix(" kB")) < 5
+    assert quick[7] == "0 |"  # stdout and stderr: no warning in the log
+    joblib_and_gymnasium = "p.py:7: UserWarning: A worker\n  warnings.warn(\nWARN: obs"
+    assert bench_main_job.warning_lines(joblib_and_gymnasium) == 2
     assert (run_dir / "policy.pt").exists() and (run_dir / "report.json").exists()
     assert BENCHMARKS_MD.read_text() == before
 
