@@ -72,13 +72,12 @@ def behaviour_cloning(
     solves: sized at ``per_trace``, then shrunk by 5% while a run falls short (a finer net's
     traces may settle sooner); its eps and run directory."""
     eps = bc_eps(budget, config, per_trace)
-    while (
-        expert_solves(directory := train([*flags, "--k-max", "1", "--eps", f"{eps:.4f}"], output))
-        < budget
-    ):
+    while True:
+        directory = train([*flags, "--k-max", "1", "--eps", f"{eps:.4f}"], output)
+        if expert_solves(directory) >= budget:
+            return eps, directory
         shutil.rmtree(directory.parent)
         eps *= 0.95
-    return eps, directory
 
 
 def wall_time(directory: Path) -> float:
@@ -121,9 +120,10 @@ def run(
     """
     cegil_dir = train(flags, output) if cegil_run is None else cegil_run
     budget = expert_solves(cegil_dir)
-    config = Config(**json.loads((cegil_dir / "report.json").read_text())["config"])
+    report = json.loads((cegil_dir / "report.json").read_text())
+    config = Config(**report["config"])
     x0 = make_problem(config.problem, **config.problem_kwargs).x0
-    first = json.loads((cegil_dir / "report.json").read_text())["iterations"][0]["expert_solves"]
+    first = report["iterations"][0]["expert_solves"]
     per_trace = first / len(get_init_samples(x0, config.eps))
     bc, bc_dir = behaviour_cloning(flags, output, budget, config, per_trace)
     rollouts = config.neigh_budget

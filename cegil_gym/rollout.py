@@ -258,7 +258,8 @@ def rollout(
     :raises ValueError: bad shapes, or ``settle`` with ``robustness`` or ``batched``: rho of a
         shortened trace is not the episode's.
     """
-    if settle is not None and (robustness or (batched and has_vector_env(problem))):
+    vectorised = batched and has_vector_env(problem)
+    if settle is not None and (robustness or vectorised):
         raise ValueError("settle ends episodes early: it needs batched=False, robustness=False")
     states = check_points(np.atleast_2d(initial_states), problem.state_dim, "initial_states")
     steps = problem.episode_steps if steps is None else steps
@@ -274,7 +275,7 @@ def rollout(
         )
     if len(states) == 0:
         return []
-    if batched and has_vector_env(problem):
+    if vectorised:
         trajectories = _episodes_batched(policy, problem, states, prevs, steps)
     elif executor is None and n_jobs == 1:
         trajectories = _episodes_single(
