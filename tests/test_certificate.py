@@ -115,6 +115,30 @@ def test_judging_on_workers_equals_judging_here() -> None:
     ]
 
 
+@pytest.mark.parametrize(("executor", "judged"), [(None, 6 * 16), (JoblibExecutor(2), 8 * 16)])
+def test_judging_stops_at_the_round_that_holds_the_first_violation(executor, judged) -> None:
+    """Rounds of two batches per worker: one process judges batches 0-1, 2-3, 4-5 and stops
+    at the violation in batch 5; two workers judge 0-3 and 4-7. A clean set is judged whole."""
+    threshold = 6.1
+    problem = dataclasses.replace(make_problem("FlyingRobot-v0"), spec=_norm_spec(threshold))
+    policy = make_policy("imitation", *problem.spaces)
+    pool = uniform_starts(problem.x0, 2000, np.random.default_rng(5))
+    norms = np.linalg.norm(pool, axis=1)
+    clean, violating = pool[norms < threshold][:160], pool[norms > threshold][:2]
+    starts = clean.copy()
+    starts[5 * 16 + 3], starts[9 * 16] = violating  # batches 5 and 9 of 16 starts
+    stopped = judge(policy, problem, starts, keep_counter_examples=True, batch_size=16,
+                    executor=executor, stop_at_violation=True)  # fmt: skip
+    whole = judge(policy, problem, starts, batch_size=16, executor=executor)
+    np.testing.assert_array_equal(stopped.starts, starts[:judged])
+    np.testing.assert_array_equal(stopped.robustness, whole.robustness[:judged])
+    assert stopped.violations == 1 and whole.violations == 2
+    np.testing.assert_array_equal(stopped.counter_examples[0].initial_state, violating[0])
+    everything = judge(policy, problem, clean, batch_size=16, executor=executor,
+                       stop_at_violation=True)  # fmt: skip
+    assert len(everything.robustness) == len(clean) and everything.violations == 0
+
+
 def test_worker_tasks_load_neither_torch_nor_scipy_stats() -> None:
     """A worker process unpickles its task's function: validation's batches, the expert's
     traces and DAgger's labels. Their modules loading torch, SB3 or scipy.stats (~370 MB) made

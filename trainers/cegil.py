@@ -116,8 +116,9 @@ def check_last_network(run: Run) -> str:
     if not cex:
         run.end_iteration(NO_COUNTER_EXAMPLE, started, trained=False)
         return NO_COUNTER_EXAMPLE
-    found = run._validated.violations if run._validated else len(cex)
-    source = "validation starts" if run._validated else "falsification"
+    validated = run._validated
+    found = validated.violations if validated else len(cex)
+    source = f"of {len(validated.starts):,} validation starts" if validated else "falsification"
     print(f"k_max reached; the last network still fails: {found} counter-examples ({source})")
     run.iteration -= 1
     run._falsified, run._validated, run._phases = None, None, {}

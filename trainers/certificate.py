@@ -87,22 +87,34 @@ def judge(
     keep_counter_examples: bool = False,
     batch_size: int = BATCH_SIZE,
     executor: Executor | None = None,
+    stop_at_violation: bool = False,
 ) -> Judgement:
     """Simulate ``policy`` from every start in batches; keep only rho (and violating traces).
 
     Memory stays at one batch of traces per process: 100,000 full traces would take ~1.5 GB.
     With an ``executor`` of several workers the batches run there, the policy pickled to
     each: the same batches, so the same rho, as in this process.
+
+    With ``stop_at_violation`` the batches go out in rounds, two per worker, and the first
+    round that holds a violation is the last: the judgement covers the starts judged so far
+    (a prefix of ``starts``). A clean policy is still judged on every start.
     """
     batches = [starts[b : b + batch_size] for b in range(0, len(starts), batch_size)]
     tasks = [(policy, problem, batch, keep_counter_examples) for batch in batches]
-    if executor is None or executor.workers < 2 or len(batches) < 2:
-        results = [_judge_batch(*task) for task in tasks]
-    else:
-        results = list(executor.map(_judge_batch, tasks))
+    workers = 1 if executor is None else executor.workers
+    per_round = 2 * workers if stop_at_violation else max(len(tasks), 1)
+    results: list[tuple[np.ndarray, list[Trajectory]]] = []
+    for first in range(0, len(tasks), per_round):
+        round_ = tasks[first : first + per_round]
+        if executor is None or workers < 2 or len(round_) < 2:
+            results += [_judge_batch(*task) for task in round_]
+        else:
+            results += executor.map(_judge_batch, round_)
+        if stop_at_violation and any((rho < 0).any() for rho, _ in results[first:]):
+            break
     rho = np.concatenate([r for r, _ in results]) if results else np.zeros(0)
     cex = [t for _, kept in results for t in kept]
-    return Judgement(starts, rho, sorted(cex, key=_rho))
+    return Judgement(starts[: len(rho)], rho, sorted(cex, key=_rho))
 
 
 def _judge_batch(
@@ -124,10 +136,20 @@ def validate(
     samples: int,
     rng: np.random.Generator,
     executor: Executor | None = None,
+    stop_at_violation: bool = True,
 ) -> Judgement:
-    """The loop's check after an unsuccessful falsification: violating traces, worst first."""
+    """The loop's check after an unsuccessful falsification: violating traces, worst first.
+
+    By default it stops at the first round of batches that holds a violation (see
+    :func:`judge`): those counter-examples send the loop on, and the rest of the starts would
+    judge a network that is about to be retrained. Only a clean validation ends the loop, and
+    that one has judged all ``samples`` starts.
+    """
     starts = uniform_starts(problem.x0, samples, rng)
-    return judge(policy, problem, starts, keep_counter_examples=True, executor=executor)
+    return judge(
+        policy, problem, starts, keep_counter_examples=True, executor=executor,
+        stop_at_violation=stop_at_violation,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -72,6 +72,11 @@ class Config:
             "counter-example found.'; violating ones are counter-examples (0: the paper's loop)"
         },
     )
+    validation_stop: bool = field(
+        default=True,
+        metadata={"help": "end a validation at the first round of batches (2,048 starts each, "
+                  "two per worker) that holds a violation; a clean one judges every start"},
+    )  # fmt: skip
     certificate: int = field(
         default=100_000,
         metadata={"help": "held-out uniform starts of the final certificate (0: none)"},

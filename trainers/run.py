@@ -245,8 +245,9 @@ class Run:
         """
         rng = np.random.default_rng((self.config.seed, self.iteration, VALIDATION_STREAM))
         self._validated = validate(
-            self.controller(), self.problem, self.config.validation, rng, executor=self.workers
-        )
+            self.controller(), self.problem, self.config.validation, rng, executor=self.workers,
+            stop_at_violation=self.config.validation_stop,
+        )  # fmt: skip
         return self._validated.counter_examples
 
     def counter_examples(self) -> list[Trajectory]:
