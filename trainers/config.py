@@ -114,7 +114,7 @@ class Config:
         default=3e-4, metadata={"help": "Adam learning rate when continuing the previous network"}
     )
     warm_patience: int = field(
-        default=20,
+        default=10,
         metadata={"help": "early-stopping patience when continuing the previous network"},
     )
     warm_start: bool = field(

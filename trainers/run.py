@@ -285,7 +285,9 @@ class Run:
         ``warm_lr`` with ``warm_patience``: at the first fit's lr 1e-3, Adam's first steps
         threw the fitted network off (validation RMSE 0.056 -> 0.088), so a patience of 20
         epochs gave back the untrained network; at 3e-4 the fit of seed 0's second
-        iteration took 49 instead of 88 epochs and ended lower (0.042 against 0.051).
+        iteration took 49 instead of 88 epochs and ended lower (0.042 against 0.051). The
+        warm patience is 10 epochs: seed 0's warm fits ran 24-71 epochs, the last 20 of each
+        after its best (~0.35 s an epoch on 13,000 samples).
         """
         torch.manual_seed(self.config.seed + self.iteration)
         warm = self.config.warm_start and self.policy is not None
