@@ -97,7 +97,9 @@ def judge(
 
     With ``stop_at_violation`` the batches go out in rounds, two per worker, and the first
     round that holds a violation is the last: the judgement covers the starts judged so far
-    (a prefix of ``starts``). A clean policy is still judged on every start.
+    (a prefix of ``starts``). A clean policy is still judged on every start, 10-25% slower
+    than in one map (measured: 100,000 starts on 2 workers, 27.8-38.8 s against 24.9-30.5 s):
+    a worker idles at the end of each round.
     """
     batches = [starts[b : b + batch_size] for b in range(0, len(starts), batch_size)]
     tasks = [(policy, problem, batch, keep_counter_examples) for batch in batches]
