@@ -20,11 +20,13 @@ with ``distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null``.
 
 from __future__ import annotations
 
+import itertools
 import re
 import sys
 import threading
 import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, TypeVar
@@ -38,6 +40,8 @@ WORKER_RETRIES = 2
 (Dask's own limit is the scheduler's ``distributed.scheduler.allowed-failures``, 3)."""
 CONNECT_TIMEOUT = 5.0
 """Seconds to wait for a Dask scheduler at start-up before giving up."""
+DASK_AHEAD = 4
+"""Tasks per worker submitted ahead of the results read (as ``rollout`` splits its work)."""
 LOCAL_WORKERS = 2
 """Worker processes of ``--scheduler local``."""
 _PRE_SPAWN_ENVIRON = "distributed.nanny.pre-spawn-environ"
@@ -55,8 +59,12 @@ class Executor(Protocol):
     def task_size(self) -> int:
         """Fewest traces a task should hold, so that scheduling stays a small share of it."""
 
-    def map(self, fn: Callable[..., T], tasks: Sequence[tuple[Any, ...]]) -> Iterator[T]:
-        """``fn(*task)`` of each task on the workers, yielded in task order."""
+    def map(self, fn: Callable[..., T], tasks: Iterable[tuple[Any, ...]]) -> Iterator[T]:
+        """``fn(*task)`` of each task on the workers, yielded in task order.
+
+        ``tasks`` is drawn from as workers free up, a few tasks per worker ahead of the
+        results read, so an iterable that ends early ends the map without running the rest.
+        """
 
 
 @dataclass(frozen=True)
@@ -70,26 +78,35 @@ class JoblibExecutor:
     def workers(self) -> int:
         return max(self.n_jobs, 1)  # joblib's -1 (every core) counts as one, as it always did
 
-    def map(self, fn: Callable[..., T], tasks: Sequence[tuple[Any, ...]]) -> Iterator[T]:
+    def map(self, fn: Callable[..., T], tasks: Iterable[tuple[Any, ...]]) -> Iterator[T]:
         """A worker process that dies (killed, out of memory) breaks joblib's pool; the tasks
-        not yet returned run again on a fresh pool, up to ``WORKER_RETRIES`` times."""
+        drawn but not yet returned run again on a fresh pool, then the rest, up to
+        ``WORKER_RETRIES`` times. joblib draws tasks lazily (its ``pre_dispatch``)."""
         from joblib import Parallel, delayed
         from joblib.externals.loky.process_executor import BrokenProcessPool
 
-        done = 0
+        source = iter(tasks)
+        unfinished: deque[tuple[Any, ...]] = deque()  # drawn, not yet returned, in order
+
+        def jobs() -> Iterator[Any]:
+            for task in list(unfinished):  # a dead pool's tasks first (none on attempt 0)
+                yield delayed(fn)(*task)
+            for task in source:  # drawn from joblib's dispatch thread: deque is thread-safe
+                unfinished.append(task)
+                yield delayed(fn)(*task)
+
         for attempt in range(WORKER_RETRIES + 1):
-            jobs = (delayed(fn)(*task) for task in tasks[done:])
             try:
-                for result in Parallel(n_jobs=self.n_jobs, return_as="generator")(jobs):
-                    done += 1
+                for result in Parallel(n_jobs=self.n_jobs, return_as="generator")(jobs()):
+                    unfinished.popleft()
                     yield result
                 return
             except BrokenProcessPool as e:
                 if attempt == WORKER_RETRIES:
                     raise
                 print(
-                    f"a worker process died ({type(e).__name__}); running the "
-                    f"{len(tasks) - done} unfinished tasks again",
+                    f"a worker process died ({type(e).__name__}); running its unfinished "
+                    "tasks again",
                     file=sys.stderr,
                     flush=True,
                 )
@@ -114,16 +131,29 @@ class DaskExecutor:
     def workers(self) -> int:
         return max(1, len(self.client.nthreads()))
 
-    def map(self, fn: Callable[..., T], tasks: Sequence[tuple[Any, ...]]) -> Iterator[T]:
-        futures = [
-            self.client.submit(_one_at_a_time, fn, *task, key=f"{fn.__name__}-{uuid.uuid4().hex}")
-            for task in tasks
-        ]
+    def map(self, fn: Callable[..., T], tasks: Iterable[tuple[Any, ...]]) -> Iterator[T]:
+        """Up to :data:`DASK_AHEAD` tasks per worker submitted at a time, one more as each
+        finishes; the results in task order. On exit the tasks not yet done are cancelled."""
+        from distributed import as_completed
+
+        source = iter(tasks)
+        pending: deque[Any] = deque()  # submitted futures, in task order
+        finished = as_completed()
+
+        def submit(count: int) -> None:
+            for task in itertools.islice(source, count):
+                key = f"{fn.__name__}-{uuid.uuid4().hex}"
+                pending.append(self.client.submit(_one_at_a_time, fn, *task, key=key))
+                finished.add(pending[-1])
+
+        submit(DASK_AHEAD * self.workers)
         try:
-            for future in futures:
-                yield future.result()
+            for _ in finished:
+                submit(1)
+                while pending and pending[0].done():
+                    yield pending.popleft().result()
         finally:
-            self.client.cancel(futures)
+            self.client.cancel(list(pending))
 
 
 _SOLVER_LOCK = threading.Lock()

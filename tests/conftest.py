@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+from collections.abc import Iterator
 from pathlib import Path
 
 import gymnasium as gym
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 from benchmarks.common import QUICK_TRAINER_FLAGS
+from cegil_gym.executors import Executor
 from cegil_gym.problems import Problem
 from cegil_gym.rollout import Policy
 from cegil_gym.wrappers import STLMonitor
@@ -46,3 +48,33 @@ def monitored_episode(policy: Policy, problem: Problem, start: np.ndarray) -> ST
         action, _ = policy.predict(obs, deterministic=True)
         obs, _, terminated, truncated, _ = env.step(action)
     return env
+
+
+def _worker_pid(index: int) -> tuple[int, int]:
+    """One task of :func:`assert_map_draws_lazily`: its index and the process that ran it."""
+    import os
+    import time
+
+    time.sleep(0.05)
+    return index, os.getpid()
+
+
+def assert_map_draws_lazily(executor: Executor, tasks: int = 200, stop_after: int = 3) -> None:
+    """``executor.map`` draws tasks as workers free up: a task iterable that ends once
+    ``stop_after`` results are read ends the map after a few more, in order, and the same
+    worker processes run the next map (joblib aborting a map restarts its workers)."""
+    read: list[tuple[int, int]] = []
+
+    def draw() -> Iterator[tuple[int]]:
+        for index in range(tasks):
+            if len(read) >= stop_after:
+                return
+            yield (index,)
+
+    for result in executor.map(_worker_pid, draw()):
+        read.append(result)
+    indices = [index for index, _ in read]
+    assert indices == list(range(len(read)))
+    assert stop_after <= len(read) <= stop_after + 8 * executor.workers
+    again = {pid for _, pid in executor.map(_worker_pid, [(i,) for i in range(20)])}
+    assert again <= {pid for _, pid in read}

@@ -21,6 +21,7 @@ from cegil_gym.problems import make_problem
 from cegil_gym.rollout import rollout
 from cegil_gym.specs import PSTLParameter, PSTLSpec, state_norm_signals
 from cegil_gym.stl import parse
+from tests.conftest import assert_map_draws_lazily
 from trainers.cegil import cegil, get_new_data
 from trainers.certificate import (
     HELD_OUT_SEED,
@@ -282,3 +283,9 @@ def test_an_expert_that_fails_from_a_start_names_it(tmp_path: Path, capsys) -> N
     assert f"the expert gave no action from x0 = {np.array2string(bad, precision=4)}" in err
     assert "Infeasible_Problem_Detected" in err and run._expert_failures == 1
     assert len(run.to_dataset(traces)) == traces[0].steps  # the run goes on with the rest
+
+
+def test_joblib_map_draws_its_tasks_as_workers_free_up(capfd) -> None:
+    """So that validation's early stop ends a map cleanly, keeping the workers' experts."""
+    assert_map_draws_lazily(JoblibExecutor(2))
+    assert "worker" not in capfd.readouterr().err

@@ -23,7 +23,7 @@ from cegil_gym.executors import DaskExecutor, connect, local_workers
 from cegil_gym.experts import FlyingRobotMPC
 from cegil_gym.problems import Problem
 from cegil_gym.rollout import rollout
-from tests.conftest import TINY_RUN
+from tests.conftest import TINY_RUN, assert_map_draws_lazily
 from trainers.cegil import get_new_data
 from trainers.cegil_dagger import EXIT_INTERRUPTED
 from trainers.cegil_dagger import main as trainer_main
@@ -93,6 +93,11 @@ def test_each_worker_builds_the_expert_once(cluster: DaskExecutor) -> None:
         solvers.setdefault(pid, set()).add(solver)
     assert os.getpid() not in solvers  # every task ran in a worker process
     assert all(len(ids) == 1 for ids in solvers.values()), solvers  # one build per process
+
+
+def test_a_map_on_the_cluster_draws_its_tasks_as_workers_free_up(cluster: DaskExecutor) -> None:
+    """So that validation's early stop on a cluster starts no batch past its prefix."""
+    assert_map_draws_lazily(cluster)
 
 
 def test_dagger_labels_on_the_cluster(cluster: DaskExecutor, tmp_path: Path) -> None:

@@ -19,6 +19,7 @@ Two uses, each on its own seed stream so that neither reuses the other's starts:
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -95,25 +96,38 @@ def judge(
     With an ``executor`` of several workers the batches run there, the policy pickled to
     each: the same batches, so the same rho, as in this process.
 
-    With ``stop_at_violation`` the batches go out in rounds, two per worker, and the first
+    With ``stop_at_violation`` the batches count in rounds, two per worker, and the first
     round that holds a violation is the last: the judgement covers the starts judged so far
-    (a prefix of ``starts``). A clean policy is still judged on every start, 10-25% slower
-    than in one map (measured: 100,000 starts on 2 workers, 27.8-38.8 s against 24.9-30.5 s):
-    a worker idles at the end of each round.
+    (a prefix of ``starts``, the same whatever the workers' timing). The batches are drawn
+    by the executor as workers free up, so no worker waits for a round to end; once the last
+    round is known, no further batch starts, and those already running past it are dropped.
     """
     batches = [starts[b : b + batch_size] for b in range(0, len(starts), batch_size)]
     tasks = [(policy, problem, batch, keep_counter_examples) for batch in batches]
     workers = 1 if executor is None else executor.workers
-    per_round = 2 * workers if stop_at_violation else max(len(tasks), 1)
+    per_round = 2 * workers
+    judged = len(tasks)  # lowered to the end of the first round that holds a violation
+
+    def until_judged() -> Iterator[tuple[Any, ...]]:
+        """The tasks in order, none past ``judged`` as it stands when the next is drawn."""
+        for index, task in enumerate(tasks):
+            if index >= judged:
+                return
+            yield task
+
     results: list[tuple[np.ndarray, list[Trajectory]]] = []
-    for first in range(0, len(tasks), per_round):
-        round_ = tasks[first : first + per_round]
-        if executor is None or workers < 2 or len(round_) < 2:
-            results += [_judge_batch(*task) for task in round_]
-        else:
-            results += executor.map(_judge_batch, round_)
-        if stop_at_violation and any((rho < 0).any() for rho, _ in results[first:]):
-            break
+    if executor is None or workers < 2 or len(tasks) < 2:
+        outcomes: Iterator[tuple[np.ndarray, list[Trajectory]]] = (
+            _judge_batch(*task) for task in until_judged()
+        )
+    else:
+        outcomes = executor.map(_judge_batch, until_judged())
+    for index, (rho, kept) in enumerate(outcomes):
+        if index >= judged:
+            continue  # running when the last round became known: past the prefix
+        results.append((rho, kept))
+        if stop_at_violation and judged == len(tasks) and (rho < 0).any():
+            judged = min(len(tasks), (index // per_round + 1) * per_round)
     rho = np.concatenate([r for r, _ in results]) if results else np.zeros(0)
     cex = [t for _, kept in results for t in kept]
     return Judgement(starts[: len(rho)], rho, sorted(cex, key=_rho))
