@@ -105,8 +105,8 @@ class JoblibExecutor:
                 if attempt == WORKER_RETRIES:
                     raise
                 print(
-                    f"a worker process died ({type(e).__name__}); running its unfinished "
-                    "tasks again",
+                    f"a worker process died ({type(e).__name__}); running the "
+                    f"{len(unfinished)} tasks it left unfinished again, then the rest",
                     file=sys.stderr,
                     flush=True,
                 )

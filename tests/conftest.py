@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import signal
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -52,9 +54,6 @@ def monitored_episode(policy: Policy, problem: Problem, start: np.ndarray) -> ST
 
 def _worker_pid(index: int) -> tuple[int, int]:
     """One task of :func:`assert_map_draws_lazily`: its index and the process that ran it."""
-    import os
-    import time
-
     time.sleep(0.05)
     return index, os.getpid()
 

@@ -126,8 +126,8 @@ def judge(
         if index >= judged:
             continue  # running when the last round became known: past the prefix
         results.append((rho, kept))
-        if stop_at_violation and judged == len(tasks) and (rho < 0).any():
-            judged = min(len(tasks), (index // per_round + 1) * per_round)
+        if stop_at_violation and (rho < 0).any():  # the first one's round end is the least
+            judged = min(judged, (index // per_round + 1) * per_round)
     rho = np.concatenate([r for r, _ in results]) if results else np.zeros(0)
     cex = [t for _, kept in results for t in kept]
     return Judgement(starts[: len(rho)], rho, sorted(cex, key=_rho))
