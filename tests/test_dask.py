@@ -186,14 +186,18 @@ def test_no_dask_names_the_extra(monkeypatch, tmp_path: Path, capsys) -> None:
 
 class _SlowInWorkers:
     """The NMPC, 0.2 s slower per solve in a worker process, which writes its pid to
-    ``marker`` first: the trainer is then surely waiting on the cluster."""
+    ``marker`` first: the trainer is then surely waiting on the cluster. The pid goes to a
+    file of the worker's own and is renamed onto ``marker``, so that a reader (or a worker
+    killed mid-write as the cluster closes) never leaves ``marker`` empty."""
 
     def __init__(self, marker: str, **env_kwargs: object) -> None:
         self.expert, self.marker, self.parent = FlyingRobotMPC(**env_kwargs), marker, os.getpid()
 
     def predict(self, obs, state=None, episode_start=None, deterministic=True):
         if os.getpid() != self.parent:
-            Path(self.marker).write_text(str(os.getpid()))
+            own = Path(f"{self.marker}.{os.getpid()}")
+            own.write_text(str(os.getpid()))
+            os.replace(own, self.marker)
             time.sleep(0.2)
         return self.expert.predict(obs, state, episode_start, deterministic)
 
