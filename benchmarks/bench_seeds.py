@@ -1,20 +1,27 @@
 """How reliably the main job succeeds: the default run on several seeds, each judged afresh.
 
-Run: ``python -m benchmarks.bench_seeds [--seeds 0 1 2 3 4] [--quick] [--output-dir DIR]``;
-writes the "Reliability across seeds" section of BENCHMARKS.md. Each seed runs
-``python -m trainers.cegil_dagger --seed S`` as a user runs it (a subprocess, defaults
-otherwise); its final policy is then judged on ``FRESH_SAMPLES`` uniform starts of X0 drawn
-with ``FRESH_SEED``, a set that neither the run's falsifier, its validation nor its
-certificate used, beside the run's own certificate from ``report.json``. With
-``--output-dir``, a seed whose run there went to the end is judged, not run again.
+Run: ``python -m benchmarks.bench_seeds [--seeds 0 1 2 3 4] [--quick] [--output-dir DIR]
+[--trainer-flags FLAGS] [--baseline DIR]``; writes the "Reliability across seeds" section of
+BENCHMARKS.md (on the defaults only). Each seed runs ``python -m trainers.cegil_dagger --seed S``
+as a user runs it (a subprocess, defaults otherwise); its final policy is then judged on
+``FRESH_SAMPLES`` uniform starts of X0 drawn with ``FRESH_SEED``, a set that neither the run's
+falsifier, its validation nor its certificate used, beside the run's own certificate from
+``report.json``. With ``--output-dir``, a seed whose run there went to the end is judged, not
+run again. A second table gives each run's work and its cost (:mod:`benchmarks.work`).
+
+To try a lever: ``--trainer-flags "--neigh-budget 256" --output-dir B --baseline A``, where
+``A`` holds the defaults' runs of the same seeds (an earlier ``--output-dir``); the two sets'
+work is then priced at the unit costs of both together, and their ratio printed.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
+import shlex
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,6 +29,7 @@ from typing import Any
 
 import torch
 
+from benchmarks import work
 from benchmarks.common import (
     QUICK_TRAINER_FLAGS,
     iterations_wall,
@@ -30,8 +38,9 @@ from benchmarks.common import (
     write_section,
 )
 from cegil_gym.problems import make_problem
-from trainers.cegil_dagger import EXIT_CODES
+from trainers.cegil_dagger import EXIT_CODES, config_from_flags
 from trainers.certificate import certify
+from trainers.config import Config
 from trainers.policies import load_policy
 from trainers.run import NO_COUNTER_EXAMPLE
 
@@ -40,14 +49,25 @@ FRESH_SEED = 20261215
 FRESH_SAMPLES = 10_000
 
 
-def finished_run(output: Path, seed: int) -> Path | None:
-    """A run of ``seed`` in ``output`` that went to the end (it has its certificate), if any:
-    an interrupted benchmark goes on from the seeds it has not finished."""
+def finished_run(output: Path, seed: int, flags: Sequence[str] = ()) -> Path | None:
+    """A run of ``seed`` in ``output`` that went to the end (it has its certificate) with the
+    settings that ``flags`` give, if any: an interrupted benchmark goes on from the seeds it has
+    not finished, and a folder holding runs of other settings (a lever's) gives none of them."""
+    wanted = _results_settings(config_from_flags([*flags, "--seed", str(seed)]))
     for run_dir in sorted(output.glob(f"*__cegil__{seed}__*")):
-        report = run_dir / "report.json"
-        if report.exists() and json.loads(report.read_text()).get("certificate"):
+        path = run_dir / "report.json"
+        report = json.loads(path.read_text()) if path.exists() else {}
+        if report.get("certificate") and _results_settings(Config(**report["config"])) == wanted:
             return run_dir
     return None
+
+
+def _results_settings(config: Config) -> dict[str, Any]:
+    """``config`` as JSON gives it back, without the settings that leave the run's results and
+    costs as they are (where it is written, its progress bars)."""
+    settings = dataclasses.asdict(config)
+    del settings["output_dir"], settings["progress"]
+    return json.loads(json.dumps(settings))
 
 
 def judge_run(run_dir: Path, samples: int, code: int | None = None) -> dict[str, Any]:
@@ -76,6 +96,7 @@ def judge_run(run_dir: Path, samples: int, code: int | None = None) -> dict[str,
         "wall": iterations_wall(rows),
         "fresh": fresh,
         "certificate": report.get("certificate"),
+        "report_iterations": rows,
     }
 
 
@@ -102,26 +123,106 @@ def table(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def work_table(rows: Sequence[dict[str, Any]], costs: dict[str, float]) -> str:
+    """Each run's work per phase, its cost at ``costs`` and its wall time (both in s)."""
+    lines = [
+        "| seed | iterations | expert solves | sample-epochs | validation starts | "
+        "falsifier simulations | networks judged | modelled s | wall of the iterations s |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        w = work.run_work(r["report_iterations"])
+        lines.append(
+            f"| {r['seed']} | {r['iterations']} | {w['expert']:,} | {w['training']:,} | "
+            f"{w['validation']:,} | {w['falsification']:,} | {w['judging']} | "
+            f"{work.modelled_seconds(w, costs):.0f} | {r['wall']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def baseline_runs(
+    baseline: Path, seeds: Sequence[int], flags: Sequence[str]
+) -> dict[int, list[dict[str, Any]]]:
+    """The ``report.json`` iterations of each seed's finished run with ``flags`` in ``baseline``.
+
+    :raises SystemExit: a seed without such a run there, naming both.
+    """
+    runs = {}
+    for seed in seeds:
+        run_dir = finished_run(baseline, seed, flags)
+        if run_dir is None:
+            raise SystemExit(
+                f"--baseline {baseline}: no finished run of seed {seed} on the defaults there "
+                "(python -m benchmarks.bench_seeds --output-dir DIR makes them)"
+            )
+        runs[seed] = work.run_iterations(run_dir)
+    return runs
+
+
+def comparison(rows: Sequence[dict[str, Any]], baseline: dict[int, list[dict[str, Any]]]) -> str:
+    """The runs against the baseline's of the same seeds, both priced at the unit costs of all
+    of them: per seed and in total, iterations and modelled seconds, and their ratio."""
+    costs = work.unit_costs([*baseline.values(), *(r["report_iterations"] for r in rows)])
+    lines = [
+        "| seed | iterations, baseline / these | modelled s, baseline | modelled s, these "
+        "| these / baseline |",
+        "|---:|---:|---:|---:|---:|",
+    ]
+    totals = [0.0, 0.0]
+    for r in rows:
+        before = baseline[r["seed"]]
+        seconds = [
+            work.modelled_seconds(work.run_work(its), costs)
+            for its in (before, r["report_iterations"])
+        ]
+        totals = [t + s for t, s in zip(totals, seconds, strict=True)]
+        lines.append(
+            f"| {r['seed']} | {before[-1]['iteration']} / {r['iterations']} | {seconds[0]:.0f} "
+            f"| {seconds[1]:.0f} | {seconds[1] / seconds[0]:.3f} |"
+        )
+    lines.append(f"| all | - | {totals[0]:.0f} | {totals[1]:.0f} | {totals[1] / totals[0]:.3f} |")
+    return "\n".join(lines) + f"\n\nUnit costs over both sets: {work.describe_costs(costs)}."
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--quick", action="store_true", help="tiny runs, no BENCHMARKS.md")
     parser.add_argument("--output-dir", type=Path, help="keep the runs here (default: discard)")
+    parser.add_argument(
+        "--trainer-flags", default="", help="more trainer flags for every seed (a lever to try)"
+    )
+    parser.add_argument(
+        "--baseline", type=Path, help="an --output-dir holding runs of the same seeds to compare"
+    )
     args = parser.parse_args(argv)
+    defaults = QUICK_TRAINER_FLAGS if args.quick else []
+    extra = shlex.split(args.trainer_flags)
+    baseline = baseline_runs(args.baseline, args.seeds, defaults) if args.baseline else None
     samples = 64 if args.quick else FRESH_SAMPLES
     load_before = os.getloadavg()[0]
     rows = []
     with contextlib.ExitStack() as stack:
         output = args.output_dir or Path(stack.enter_context(tempfile.TemporaryDirectory()))
         for seed in args.seeds:
-            run_dir, code = finished_run(output, seed), None
+            flags = [*defaults, *extra]
+            run_dir, code = finished_run(output, seed, flags), None
             if run_dir is None:
-                flags = [*(QUICK_TRAINER_FLAGS if args.quick else []), "--seed", str(seed)]
-                run_dir, code, _ = run_trainer(flags, output)
+                run_dir, code, _ = run_trainer([*flags, "--seed", str(seed)], output)
             rows.append(judge_run(run_dir, samples, code))
             print(table(rows[-1:]).splitlines()[-1], flush=True)
-    body = table(rows)
+    costs = work.unit_costs(r["report_iterations"] for r in rows)
+    work_body = (
+        f"{work_table(rows, costs)}\n\nUnit costs, pooled over these runs' iterations: "
+        f"{work.describe_costs(costs)}."
+    )
+    body = (
+        f"{table(rows)}\n\nThe work of each run, and its cost at these runs' unit costs "
+        f"(modelled s; `benchmarks/work.py`):\n\n{work_body}"
+    )
     print(body)
+    if baseline is not None:
+        print(comparison(rows, baseline))
     succeeded = sum(
         r["code"] == EXIT_CODES[NO_COUNTER_EXAMPLE] and r["fresh"].violations == 0 for r in rows
     )
@@ -130,7 +231,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"the {samples:,} fresh starts (seed {FRESH_SEED}, uniform in X0, used by no run)."
     )
     print(summary)
-    if not args.quick:
+    if not args.quick and not extra:
         write_section(
             "Reliability across seeds",
             f"The default main job on each seed. {summary} The certificate is the run's own, "

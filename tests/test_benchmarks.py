@@ -28,13 +28,14 @@ from benchmarks import (
     bench_main_job,
     bench_seeds,
     bench_stl,
+    work,
 )
 from benchmarks.common import BENCHMARKS_MD
 from cegil_gym.rollout import Policy, rollout
 from trainers.cegil_dagger import _parser as trainer_parser
 from trainers.config import Config
 from trainers.falsify import corners, from_unit
-from trainers.policies import load_policy, make_policy, save_policy
+from trainers.policies import fit_policy, load_policy, make_policy, save_policy
 
 
 @pytest.fixture(scope="module")
@@ -308,14 +309,57 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     for seed in (0, 1):
         assert any(line.startswith(f"| {seed} | ") for line in out.splitlines())
     assert "64 fresh starts (min rho)" in out and "seeds ended" in out
+    assert "| seed | iterations | expert solves | sample-epochs |" in out
     bench_seeds.main(["--quick", "--seeds", "0", "1", "--output-dir", str(tmp_path)])
     assert len(list(tmp_path.iterdir())) == 2  # finished runs are judged, not run again
     again = capsys.readouterr().out
-    assert again.count("| 0 | ") == 2
+    # Seed 0's lines: as it is judged, in the table, in the work table.
+    assert sum(line.startswith("| 0 | ") for line in again.splitlines()) == 3
     # One wall-time definition: a finished run's row, wall included, is the row it had when run.
     rows = [line for line in out.splitlines() if line.startswith(("| 0 | ", "| 1 | "))]
     assert rows == [line for line in again.splitlines() if line.startswith(("| 0 | ", "| 1 | "))]
+    # A lever's runs, in the same folder: the defaults' run is not taken for one of them.
+    lever = ["--trainer-flags", "--neigh-budget 8", "--baseline", str(tmp_path)]
+    bench_seeds.main(["--quick", "--seeds", "0", "--output-dir", str(tmp_path), *lever])
+    assert len(list(tmp_path.iterdir())) == 3
+    compared = capsys.readouterr().out
+    assert "| seed | iterations, baseline / these |" in compared
+    assert any(line.startswith("| all | - | ") for line in compared.splitlines())
+    with pytest.raises(SystemExit, match="no finished run of seed 2 on the defaults"):
+        bench_seeds.main(["--quick", "--seeds", "2", *lever])
     assert BENCHMARKS_MD.read_text() == before
+
+
+def _iteration(epochs: int | None, **phases: float) -> dict[str, object]:
+    """A report.json iteration of 100 samples, 10 solves, 20 simulations, 30 validation starts."""
+    return {"epochs": epochs, "dataset_size": 100, "expert_solves": 10, "simulations": 20,
+            "validation_samples": 30, "phases": phases}  # fmt: skip
+
+
+def test_work_counts_the_sample_epochs_that_fit_policy_trains() -> None:
+    env = gym.make("FlyingRobot-v0")
+    policy = make_policy("imitation", env.observation_space, env.action_space, net_arch=[8])
+    obs = np.zeros((100, env.observation_space.shape[0]), dtype=np.float32)
+    fit = fit_policy(policy, (obs, np.zeros((100, 2))), epochs=3, patience=10)
+    assert fit.epochs_run == 3
+    assert work.iteration_work(_iteration(3))["training"] == 3 * len(fit.train_index) == 270
+    assert work.iteration_work(_iteration(None)) == {
+        "expert": 10, "training": 0, "validation": 30, "falsification": 20, "judging": 0
+    }  # fmt: skip
+
+
+def test_unit_costs_price_the_runs_at_their_own_seconds() -> None:
+    one = [_iteration(2, expert=1.0, training=0.9, judging=0.5), _iteration(None, validation=3.0)]
+    two = [_iteration(4, expert=3.0, training=2.7, falsification=4.0, judging=1.5)]
+    costs = work.unit_costs([one, two])
+    assert costs["expert"] == pytest.approx(4.0 / 30) and costs["judging"] == pytest.approx(1.0)
+    assert costs["training"] == pytest.approx(3.6 / (6 * 90))
+    # Priced together, the runs cost what their phases took.
+    modelled = sum(work.modelled_seconds(work.run_work(run), costs) for run in (one, two))
+    assert modelled == pytest.approx(1.0 + 0.9 + 0.5 + 3.0 + 3.0 + 2.7 + 4.0 + 1.5)
+    nothing = work.unit_costs([[_iteration(1, expert=2.0)]])
+    assert nothing["validation"] == 0.0 and "validation" not in work.describe_costs(nothing)
+    assert "133.33 ms per expert solve, 6.67 ms per sample-epoch" in work.describe_costs(costs)
 
 
 def test_learning_quick_mode_judges_at_equal_cost_and_leaves_no_runs(

@@ -100,6 +100,14 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
     return {**settings, **flags}
 
 
+def config_from_flags(argv: Sequence[str]) -> Config:
+    """The settings that ``python -m trainers.cegil_dagger ARGV`` would train with.
+
+    :raises SystemExit: a flag the trainer does not take (argparse's message and exit code 2).
+    """
+    return configure(_settings(_parser().parse_args(argv)))[0]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the trainer; returns the exit code (see the module docstring)."""
     parser = _parser()

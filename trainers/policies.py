@@ -335,6 +335,10 @@ def rmse(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return torch.sqrt(torch.mean(torch.sum((prediction - target) ** 2, dim=-1)))
 
 
+VAL_FRACTION = 0.1
+"""Share of the samples that :func:`fit_policy` holds out for early stopping by default."""
+
+
 def split_indices(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """A seeded random split of ``range(n)`` into sorted (train, validation) indices."""
     if not 0.0 < val_fraction < 1.0:
@@ -353,7 +357,7 @@ def fit_policy(
     epochs: int = 200,
     batch_size: int = 1024,
     lr: float = 1e-3,
-    val_fraction: float = 0.1,
+    val_fraction: float = VAL_FRACTION,
     patience: int = 20,
     seed: int = 0,
     progress: bool = False,
