@@ -23,7 +23,7 @@ import json
 import os
 import shlex
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +40,6 @@ from benchmarks.common import (
 from cegil_gym.problems import make_problem
 from trainers.cegil_dagger import EXIT_CODES, config_from_flags
 from trainers.certificate import certify
-from trainers.config import Config
 from trainers.policies import load_policy
 from trainers.run import NO_COUNTER_EXAMPLE
 
@@ -53,21 +52,21 @@ def finished_run(output: Path, seed: int, flags: Sequence[str] = ()) -> Path | N
     """A run of ``seed`` in ``output`` that went to the end (it has its certificate) with the
     settings that ``flags`` give, if any: an interrupted benchmark goes on from the seeds it has
     not finished, and a folder holding runs of other settings (a lever's) gives none of them."""
-    wanted = _results_settings(config_from_flags([*flags, "--seed", str(seed)]))
+    config = config_from_flags([*flags, "--seed", str(seed)])
+    wanted = _results_settings(dataclasses.asdict(config))
     for run_dir in sorted(output.glob(f"*__cegil__{seed}__*")):
         path = run_dir / "report.json"
         report = json.loads(path.read_text()) if path.exists() else {}
-        if report.get("certificate") and _results_settings(Config(**report["config"])) == wanted:
+        if report.get("certificate") and _results_settings(report["config"]) == wanted:
             return run_dir
     return None
 
 
-def _results_settings(config: Config) -> dict[str, Any]:
-    """``config`` as JSON gives it back, without the settings that leave the run's results and
-    costs as they are (where it is written, its progress bars)."""
-    settings = dataclasses.asdict(config)
-    del settings["output_dir"], settings["progress"]
-    return json.loads(json.dumps(settings))
+def _results_settings(config: Mapping[str, Any]) -> dict[str, Any]:
+    """A run's settings (``report.json``'s ``config``) as JSON gives them back, without those
+    that leave its results and costs as they are (where it is written, its progress bars)."""
+    ignored = ("output_dir", "progress")
+    return json.loads(json.dumps({k: v for k, v in config.items() if k not in ignored}))
 
 
 def judge_run(run_dir: Path, samples: int, code: int | None = None) -> dict[str, Any]:

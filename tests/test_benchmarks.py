@@ -330,6 +330,16 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     assert BENCHMARKS_MD.read_text() == before
 
 
+def test_a_run_of_other_or_older_settings_is_not_taken_for_a_seed(tmp_path: Path) -> None:
+    run = tmp_path / "FlyingRobot-v0__cegil__0__1"
+    run.mkdir()
+    config = {"env_id": "FlyingRobot-v0", "seed": 0}  # a run made before the problem API
+    (run / "report.json").write_text(
+        json.dumps({"config": config, "certificate": {"samples": 1000}})
+    )
+    assert bench_seeds.finished_run(tmp_path, 0) is None
+
+
 def _iteration(epochs: int | None, **phases: float) -> dict[str, object]:
     """A report.json iteration of 100 samples, 10 solves, 20 simulations, 30 validation starts."""
     return {"epochs": epochs, "dataset_size": 100, "expert_solves": 10, "simulations": 20,
