@@ -198,13 +198,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     defaults = QUICK_TRAINER_FLAGS if args.quick else []
     extra = shlex.split(args.trainer_flags)
     baseline = baseline_runs(args.baseline, args.seeds, defaults) if args.baseline else None
+    flags = [*defaults, *extra]
     samples = 64 if args.quick else FRESH_SAMPLES
     load_before = os.getloadavg()[0]
     rows = []
     with contextlib.ExitStack() as stack:
         output = args.output_dir or Path(stack.enter_context(tempfile.TemporaryDirectory()))
         for seed in args.seeds:
-            flags = [*defaults, *extra]
             run_dir, code = finished_run(output, seed, flags), None
             if run_dir is None:
                 run_dir, code, _ = run_trainer([*flags, "--seed", str(seed)], output)
