@@ -40,6 +40,7 @@ from benchmarks.common import (
 from cegil_gym.problems import make_problem
 from trainers.cegil_dagger import EXIT_CODES, config_from_flags
 from trainers.certificate import certify
+from trainers.config import Config
 from trainers.policies import load_policy
 from trainers.run import NO_COUNTER_EXAMPLE
 
@@ -51,13 +52,18 @@ FRESH_SAMPLES = 10_000
 def finished_run(output: Path, seed: int, flags: Sequence[str] = ()) -> Path | None:
     """A run of ``seed`` in ``output`` that went to the end (it has its certificate) with the
     settings that ``flags`` give, if any: an interrupted benchmark goes on from the seeds it has
-    not finished, and a folder holding runs of other settings (a lever's) gives none of them."""
+    not finished, and a folder holding runs of other settings (a lever's) gives none of them.
+    A setting added since a run was made is read at its default, which is what the code did
+    before the setting existed."""
     config = config_from_flags([*flags, "--seed", str(seed)])
     wanted = _results_settings(dataclasses.asdict(config))
+    defaults = dataclasses.asdict(Config())
     for run_dir in sorted(output.glob(f"*__cegil__{seed}__*")):
         path = run_dir / "report.json"
         report = json.loads(path.read_text()) if path.exists() else {}
-        if report.get("certificate") and _results_settings(report["config"]) == wanted:
+        if not report.get("certificate"):
+            continue
+        if _results_settings({**defaults, **report["config"]}) == wanted:
             return run_dir
     return None
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import os
@@ -33,6 +34,7 @@ from benchmarks import (
 from benchmarks.common import BENCHMARKS_MD
 from cegil_gym.rollout import Policy, rollout
 from trainers.cegil_dagger import _parser as trainer_parser
+from trainers.cegil_dagger import config_from_flags
 from trainers.config import Config
 from trainers.falsify import corners, from_unit
 from trainers.policies import fit_policy, load_policy, make_policy, save_policy
@@ -338,6 +340,18 @@ def test_a_run_of_other_or_older_settings_is_not_taken_for_a_seed(tmp_path: Path
         json.dumps({"config": config, "certificate": {"samples": 1000}})
     )
     assert bench_seeds.finished_run(tmp_path, 0) is None
+
+
+def test_a_run_made_before_a_setting_existed_ran_at_its_default(tmp_path: Path) -> None:
+    run = tmp_path / "FlyingRobot-v0__cegil__0__1"
+    run.mkdir()
+    config = dataclasses.asdict(config_from_flags(["--seed", "0"]))
+    del config["warm_schedule"]
+    (run / "report.json").write_text(
+        json.dumps({"config": config, "certificate": {"samples": 1000}})
+    )
+    assert bench_seeds.finished_run(tmp_path, 0) == run
+    assert bench_seeds.finished_run(tmp_path, 0, ["--warm-schedule", "cosine"]) is None
 
 
 def _iteration(epochs: int | None, **phases: float) -> dict[str, object]:

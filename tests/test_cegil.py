@@ -114,6 +114,23 @@ def test_fix_and_merge_adds_cells_next_to_the_data(tmp_path):
     assert len(run.grid.grid_filter(run.states(merged.obs))) == len(merged)  # one per cell
 
 
+def test_warm_fits_take_their_own_epochs_lr_and_schedule(tmp_path):
+    """The first fit runs ``epochs`` at ``lr`` along ``lr_schedule``; a fit that continues the
+    previous network runs ``warm_epochs`` at ``warm_lr`` along ``warm_schedule``."""
+    settings = dict(epochs=3, lr=2e-3, lr_schedule="constant", patience=100, warm_epochs=4,
+                    warm_lr=5e-4, warm_schedule="cosine", warm_patience=100)  # fmt: skip
+    run = Run(Config(n_jobs=1, progress=False, output_dir=str(tmp_path), **settings), tmp_path)
+    rng = np.random.default_rng(0)
+    n = 400
+    data = Dataset(rng.normal(size=(n, 8)), rng.uniform(-1, 1, (n, 2)), np.arange(n), np.zeros(n))
+    run.policy = run.train(data)
+    np.testing.assert_array_equal(run._fit.lr_history, np.full(3, 2e-3))
+    run.policy = run.train(data)
+    k = np.arange(1, 5)
+    np.testing.assert_allclose(run._fit.lr_history, 5e-4 * (1 + np.cos(np.pi * k / 4)) / 2,
+                               atol=1e-12)  # fmt: skip
+
+
 def test_dagger_baseline_runs(tmp_path):
     code = main(
         [
@@ -272,7 +289,8 @@ def test_ctrl_c_exits_130_keeps_the_data_and_resume_completes(tmp_path: Path) ->
     """SIGINT (Ctrl-C) in iteration 2, in the expert's solves or the training after them: exit
     130, iteration 1 intact, no solve counted as failed, and --resume ends as an uninterrupted
     run does. The solver used to swallow the signal and count a failed solve instead."""
-    flags = [*TINY_RUN, "--epochs", "300", "--patience", "300", "--warm-patience", "300"]
+    flags = [*TINY_RUN, "--epochs", "300", "--patience", "300"]
+    flags += ["--warm-epochs", "300", "--warm-patience", "300"]
     whole = tmp_path / "whole"
     assert main([*flags, "--output-dir", str(whole)]) == EXIT_CODES[NEW_DATA]
     (expected,) = whole.iterdir()

@@ -100,7 +100,7 @@ class Config:
     )
     epochs: int = field(
         default=150,
-        metadata={"help": "most epochs of a fit; the first fit's cosine schedule spans them"},
+        metadata={"help": "most epochs of the first fit; its cosine schedule spans them"},
     )
     lr_schedule: str = field(
         default="cosine",
@@ -117,6 +117,16 @@ class Config:
         default=10,
         metadata={"help": "early-stopping patience when continuing the previous network"},
     )
+    warm_epochs: int = field(
+        default=150,
+        metadata={"help": "most epochs of a fit that continues the previous network; a cosine "
+                  "warm_schedule spans them"},
+    )  # fmt: skip
+    warm_schedule: str = field(
+        default="constant",
+        metadata={"help": f"the warm fits' learning rate: {' or '.join(SCHEDULES)} (cosine: "
+                  "from warm_lr down to 0 over warm_epochs)"},
+    )  # fmt: skip
     warm_start: bool = field(
         default=True, metadata={"help": "continue training the previous network each iteration"}
     )
@@ -160,8 +170,9 @@ class Config:
             local_workers(self.scheduler)  # a bad local:N fails here, with the other settings
         if self.algorithm not in ("cegil", "dagger"):
             raise ValueError(f"algorithm must be 'cegil' or 'dagger', got {self.algorithm!r}")
-        if self.lr_schedule not in SCHEDULES:
-            raise ValueError(f"lr_schedule must be one of {SCHEDULES}, got {self.lr_schedule!r}")
+        for name in ("lr_schedule", "warm_schedule"):
+            if getattr(self, name) not in SCHEDULES:
+                raise ValueError(f"{name} must be one of {SCHEDULES}, got {getattr(self, name)!r}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         for name in ("eps", "state_eps", "fine_eps", "lr", "warm_lr"):
@@ -180,6 +191,7 @@ class Config:
             "epochs",
             "patience",
             "warm_patience",
+            "warm_epochs",
             "batch_size",
             "n_jobs",
             "torch_threads",

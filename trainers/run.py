@@ -297,11 +297,12 @@ class Run:
             else make_policy(self.config.policy, self.observation_space, self.action_space)
         )
         self._fit = fit_policy(
-            policy, data, epochs=self.config.epochs, batch_size=self.config.batch_size,
+            policy, data, batch_size=self.config.batch_size,
             seed=self.config.seed, progress=self.progress, prepare=not warm,
+            epochs=self.config.warm_epochs if warm else self.config.epochs,
             lr=self.config.warm_lr if warm else self.config.lr,
             patience=self.config.warm_patience if warm else self.config.patience,
-            schedule="constant" if warm else self.config.lr_schedule,
+            schedule=self.config.warm_schedule if warm else self.config.lr_schedule,
         )  # fmt: skip
         return policy
 
