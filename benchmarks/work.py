@@ -17,7 +17,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from trainers.policies import VAL_FRACTION, split_indices
+from trainers.policies import VAL_FRACTION
 
 UNITS = {
     "expert": "expert solve",
@@ -35,12 +35,18 @@ Work = dict[str, float]
 def iteration_work(row: Mapping[str, Any]) -> Work:
     """The work of one iteration of ``report.json``, per phase of :data:`UNITS`.
 
-    A trained iteration fitted ``epochs`` passes over the training split of its dataset (the
-    split :func:`~trainers.policies.fit_policy` draws) and judged the new network (sigma and
-    its front); an untrained one did neither.
+    A trained iteration fitted ``epochs`` passes over the ``train_samples`` of its training
+    split and judged the new network (sigma and its front); an untrained one did neither. A
+    report made before it held ``train_samples`` split off exactly ``round(n * VAL_FRACTION)``
+    of its ``n`` samples for validation.
     """
     trained = row["epochs"] is not None
-    train_samples = len(split_indices(row["dataset_size"], VAL_FRACTION, 0)[0]) if trained else 0
+    if not trained:
+        train_samples = 0
+    elif row.get("train_samples") is not None:
+        train_samples = row["train_samples"]
+    else:
+        train_samples = row["dataset_size"] - round(row["dataset_size"] * VAL_FRACTION)
     return {
         "expert": row["expert_solves"],
         "training": row["epochs"] * train_samples if trained else 0,

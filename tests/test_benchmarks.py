@@ -366,7 +366,10 @@ def test_work_counts_the_sample_epochs_that_fit_policy_trains() -> None:
     obs = np.zeros((100, env.observation_space.shape[0]), dtype=np.float32)
     fit = fit_policy(policy, (obs, np.zeros((100, 2))), epochs=3, patience=10)
     assert fit.epochs_run == 3
-    assert work.iteration_work(_iteration(3))["training"] == 3 * len(fit.train_index) == 270
+    row = {**_iteration(3), "train_samples": len(fit.train_index)}
+    assert work.iteration_work(row)["training"] == 3 * len(fit.train_index)
+    # A report made before it held train_samples: its split held out exactly 10 of 100.
+    assert work.iteration_work(_iteration(3))["training"] == 3 * 90
     assert work.iteration_work(_iteration(None)) == {
         "expert": 10, "training": 0, "validation": 30, "falsification": 20, "judging": 0
     }  # fmt: skip

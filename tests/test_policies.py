@@ -20,6 +20,7 @@ from trainers.policies import (
     make_policy,
     rmse,
     save_policy,
+    split_indices,
 )
 
 OBS_SPACE = spaces.Box(-5.0, 5.0, shape=(8,), dtype=np.float32)
@@ -61,6 +62,19 @@ def test_fit_lowers_validation_rmse(name: str) -> None:
     assert report.val_rmse < 0.15
     assert report.epochs_run == len(report.train_history) == len(report.val_history)
     assert report.val_rmse == pytest.approx(report.val_history[report.best_epoch])
+
+
+def test_a_sample_stays_on_its_side_of_the_split_as_the_dataset_grows() -> None:
+    """The split of the first n samples is the start of the split of n + m: a warm fit is not
+    validated on samples that the fit before it trained on."""
+    train, val = split_indices(10_000, 0.1, seed=3)
+    grown_train, grown_val = split_indices(12_345, 0.1, seed=3)
+    np.testing.assert_array_equal(grown_train[: len(train)], train)
+    np.testing.assert_array_equal(grown_val[: len(val)], val)
+    assert 900 < len(val) < 1100 and len(train) + len(val) == 10_000
+    assert not np.array_equal(split_indices(10_000, 0.1, seed=4)[1], val)
+    with pytest.raises(ValueError, match="1 samples cannot be split"):
+        split_indices(1, 0.1, seed=0)
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -340,14 +340,22 @@ VAL_FRACTION = 0.1
 
 
 def split_indices(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """A seeded random split of ``range(n)`` into sorted (train, validation) indices."""
+    """A seeded random split of ``range(n)`` into sorted (train, validation) indices, each index
+    held out with probability ``val_fraction``, and on the same side for every ``n``.
+
+    The trainer's dataset only grows at its end, so a sample keeps its side from one iteration
+    to the next: a network that goes on training is validated on samples that no earlier fit
+    trained on. A fresh permutation of ``range(n)`` each iteration (the split before) held out
+    samples the previous network had fitted, so a warm fit started from a flattered validation
+    RMSE and often stopped with no epoch better than it.
+    """
     if not 0.0 < val_fraction < 1.0:
         raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
-    n_val = round(n * val_fraction)
-    if not 0 < n_val < n:
+    # One double per index, drawn in order: the first m of n draws are the m draws of range(m).
+    held_out = np.random.default_rng(seed).random(n) < val_fraction
+    if held_out.all() or not held_out.any():
         raise ValueError(f"{n} samples cannot be split with val_fraction={val_fraction}")
-    perm = np.random.default_rng(seed).permutation(n)
-    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+    return np.flatnonzero(~held_out), np.flatnonzero(held_out)
 
 
 def fit_policy(

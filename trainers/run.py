@@ -71,6 +71,8 @@ class IterationReport:
     validation_violations: int | None = None
     phases: dict[str, float] = dataclasses.field(default_factory=dict)
     epochs: int | None = None
+    train_samples: int | None = None
+    """Samples of the fit's training split; the rest of ``dataset_size`` validated it."""
 
     def summary(self) -> str:
         rmse = (
@@ -449,6 +451,7 @@ class Run:
             train_rmse=self._fit.train_rmse if trained else None,
             val_rmse=self._fit.val_rmse if trained else None,
             epochs=self._fit.epochs_run if trained else None,
+            train_samples=len(self._fit.train_index) if trained else None,
             simulations=falsified.simulations if falsified else 0,
             counter_examples=len(falsified.counter_examples) if falsified else 0,
             min_robustness=falsified.min_robustness if falsified else None,
