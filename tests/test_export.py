@@ -17,7 +17,13 @@ import cegil_gym  # noqa: F401  (registers the envs)
 from cegil_gym.deploy import BLOCK_ROWS, OPSET, ExportedPolicy, Network
 from cegil_gym.problems import make_problem
 from trainers import evaluate, export
-from trainers.export import ExportCheckError, check_actions, check_closed_loop, network_of
+from trainers.export import (
+    ExportCheckError,
+    check_actions,
+    check_closed_loop,
+    network_of,
+    rho_tolerance,
+)
 from trainers.policies import act, load_policy, make_policy, numpy_form
 
 STANDARD_OPS = {"Sub", "Div", "Gemm", "Relu", "Tanh", "Mul", "Add"}
@@ -123,6 +129,13 @@ def test_a_perturbed_weight_fails_the_checks_with_the_figure(
     with pytest.raises(ExportCheckError, match=r"in closed loop from start \d+ of 32 \(seed 7\), "
                        r"x0 = \[.*\]: rho .* with the wrong export"):  # fmt: skip
         check_closed_loop(policy, wrong, make_problem("FlyingRobot-v0"), samples=32, seed=7)
+
+
+def test_the_closed_loop_tolerance_grows_with_rho_and_matches_infinities_exactly() -> None:
+    # The tiny run's export once differed by 1.07e-3 at rho -23.88: rounding, not a defect.
+    assert rho_tolerance(np.array([0.0, -23.88, 2.0]))[1] > 1.07e-3
+    assert rho_tolerance(0.0) == pytest.approx(1e-3)
+    assert rho_tolerance(np.array([np.inf, -np.inf])).tolist() == [0.0, 0.0]
 
 
 @pytest.mark.parametrize(

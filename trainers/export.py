@@ -8,7 +8,7 @@ byte the file that is then written:
 1. on every observation of the run's ``dataset.npz``, its action against the torch policy's:
    max |difference| <= 1e-5;
 2. in closed loop from 1,000 uniform starts of X0 (the certificate's seed): the same verdict on
-   Phi(p_bar) as the torch policy from every start, and rho within 1e-3.
+   Phi(p_bar) as the torch policy from every start, and rho within 1e-3 + 1e-4 |rho|.
 
 A failed check writes nothing, names the figure (and the start) and exits 1.
 ``python -m trainers.evaluate RUN_DIR --policy PATH`` then certifies the written file itself.
@@ -41,7 +41,11 @@ ACTION_TOLERANCE = 1e-5
 """Max |exported - torch| action on the dataset: float32 rounding of the same matmuls gives
 ~1e-7 (measured on the tiny run: 1.8e-7)."""
 RHO_TOLERANCE = 1e-3
-"""Max |rho exported - rho torch| in closed loop."""
+"""Max |rho exported - rho torch| in closed loop, plus :data:`RHO_RTOL` x |rho torch|."""
+RHO_RTOL = 1e-4
+"""The relative part of the closed-loop tolerance (``numpy.isclose``'s form): float32 rounding
+differences of ~1e-7 per action grow along a closed loop of hundreds of steps with the size of
+the trace (measured on the tiny run: 1.07e-3 at rho -23.88, 4.5e-5 of it)."""
 CLOSED_LOOP_STARTS = 1000
 """Uniform starts of X0 of the closed-loop check (~1 s for both policies)."""
 
@@ -93,6 +97,12 @@ class ClosedLoopCheck:
     max_rho_difference: float
 
 
+def rho_tolerance(reference: np.ndarray | float) -> np.ndarray:
+    """The largest |rho exported - rho torch| allowed where the torch policy's rho is
+    ``reference`` (finite or infinite: an infinite rho must be matched exactly)."""
+    return np.nan_to_num(RHO_TOLERANCE + RHO_RTOL * np.abs(reference), posinf=0.0)
+
+
 def check_closed_loop(
     policy: BasePolicy,
     exported: ExportedPolicy,
@@ -103,16 +113,17 @@ def check_closed_loop(
     """Both policies in closed loop from the same uniform starts of X0.
 
     :raises ExportCheckError: a start where the verdicts differ or rho differs by more than
-        :data:`RHO_TOLERANCE`, naming it.
+        :data:`RHO_TOLERANCE` + :data:`RHO_RTOL` x |rho|, naming it.
     """
     starts = uniform_starts(problem.x0, samples, np.random.default_rng(seed))
     reference = judge(policy, problem, starts).robustness
     robustness = judge(exported, problem, starts).robustness
     # Equal infinities (a window past the trace's end) differ by 0, not NaN.
     difference = np.where(robustness == reference, 0.0, np.abs(robustness - reference))
+    excess = difference - rho_tolerance(reference)
     flipped = np.flatnonzero((robustness < 0) != (reference < 0))
-    bad = flipped[0] if flipped.size else int(np.argmax(difference))
-    if flipped.size or difference[bad] > RHO_TOLERANCE:
+    bad = flipped[0] if flipped.size else int(np.argmax(excess))
+    if flipped.size or excess[bad] > 0:
         raise ExportCheckError(
             f"in closed loop from start {bad} of {samples} (seed {seed}), x0 = "
             f"{np.array2string(starts[bad], precision=4)}: rho {robustness[bad]:+.6f} with "
@@ -120,7 +131,7 @@ def check_closed_loop(
             + (
                 f"(the verdict on Phi(p_bar) differs at {flipped.size} starts)"
                 if flipped.size
-                else f"(|difference| {difference[bad]:.3e} > {RHO_TOLERANCE:g})"
+                else f"(|difference| {difference[bad]:.3e} > {rho_tolerance(reference[bad]):.3e})"
             )
         )
     return ClosedLoopCheck(samples, seed, int((reference < 0).sum()), float(difference.max()))
@@ -163,7 +174,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"closed loop: the same verdict on Phi(p_bar) as the torch policy from all "
         f"{loop.samples:,} uniform starts of X0 (seed {loop.seed}; {loop.violations} violate), "
         f"max |rho difference| = {loop.max_rho_difference:.2e} "
-        f"(tolerance {RHO_TOLERANCE:g})"
+        f"(tolerance {RHO_TOLERANCE:g} + {RHO_RTOL:g} |rho|)"
     )
     with atomic_write(output) as fh:
         fh.write(data)
