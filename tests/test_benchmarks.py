@@ -284,6 +284,8 @@ def test_main_job_quick_mode_keeps_and_judges_the_run(
     assert BENCHMARKS_MD.read_text() == before
 
 
+@pytest.mark.slow  # ~85 s on a fresh machine, the most of any test; the ladder's own tests
+# (tests/test_expert.py) stay in the default suite
 def test_expert_quick_mode_tables_the_failure_rate(capsys: pytest.CaptureFixture[str]) -> None:
     """Solve times, then cold solves at two tiny learners' states and in a box, without and
     with the ladder, and each candidate rung (~50 s; a machine without the JIT libraries
