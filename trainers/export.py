@@ -120,7 +120,8 @@ def check_closed_loop(
     robustness = judge(exported, problem, starts).robustness
     # Equal infinities (a window past the trace's end) differ by 0, not NaN.
     difference = np.where(robustness == reference, 0.0, np.abs(robustness - reference))
-    excess = difference - rho_tolerance(reference)
+    tolerance = rho_tolerance(reference)
+    excess = difference - tolerance
     flipped = np.flatnonzero((robustness < 0) != (reference < 0))
     bad = flipped[0] if flipped.size else int(np.argmax(excess))
     if flipped.size or excess[bad] > 0:
@@ -131,7 +132,7 @@ def check_closed_loop(
             + (
                 f"(the verdict on Phi(p_bar) differs at {flipped.size} starts)"
                 if flipped.size
-                else f"(|difference| {difference[bad]:.3e} > {rho_tolerance(reference[bad]):.3e})"
+                else f"(|difference| {difference[bad]:.3e} > {tolerance[bad]:.3e})"
             )
         )
     return ClosedLoopCheck(samples, seed, int((reference < 0).sum()), float(difference.max()))
