@@ -421,3 +421,11 @@ def test_ctrl_c_in_the_tear_down_after_the_last_line_is_ignored(tiny_run, tmp_pa
     )
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert done.returncode == 0 and "KeyboardInterrupt" not in done.stderr, done.stderr
+
+
+def test_the_flying_robot_replays_more_counter_examples_than_the_generic_default():
+    # Its falsifier finds hundreds of violating traces an iteration (case_studies.ROBOT_SETTINGS);
+    # a flag still overrides the problem's setting, and other plants keep Config's default.
+    assert configure({})[0].neigh_budget == 256
+    assert configure({"neigh_budget": 32})[0].neigh_budget == 32
+    assert configure({"problem": "AdaptiveCruise-v0"})[0].neigh_budget == Config().neigh_budget

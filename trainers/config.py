@@ -92,8 +92,10 @@ class Config:
         default=0.95, metadata={"help": "confidence 1 - delta of the certificate's bound"}
     )
     neigh_budget: int = field(
-        default=128, metadata={"help": "selectNeigh: most new nominal traces per iteration"}
-    )
+        default=128,
+        metadata={"help": "selectNeigh: most new nominal traces per iteration "
+                  "(FlyingRobot-v0: 256)"},
+    )  # fmt: skip
     policy: str = field(
         default="imitation",
         metadata={"help": "learner: imitation, ppo, td3 or package.module:Class"},
