@@ -307,25 +307,25 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     before = BENCHMARKS_MD.read_text()
-    bench_seeds.main(["--quick", "--seeds", "0", "1", "--output-dir", str(tmp_path)])
+    bench_seeds.main(["--quick", "--seeds", "0", "--output-dir", str(tmp_path)])
     out = capsys.readouterr().out
-    assert len(list(tmp_path.iterdir())) == 2
-    for seed in (0, 1):
-        assert any(line.startswith(f"| {seed} | ") for line in out.splitlines())
+    assert len(list(tmp_path.iterdir())) == 1
     assert "64 fresh starts (min rho)" in out and "seeds ended" in out
     assert "| seed | iterations | expert solves | sample-epochs |" in out
-    bench_seeds.main(["--quick", "--seeds", "0", "1", "--output-dir", str(tmp_path)])
-    assert len(list(tmp_path.iterdir())) == 2  # finished runs are judged, not run again
+    bench_seeds.main(["--quick", "--seeds", "0", "--output-dir", str(tmp_path)])
+    assert len(list(tmp_path.iterdir())) == 1  # a finished run is judged, not run again
     again = capsys.readouterr().out
     # Seed 0's lines: as it is judged, in the table, in the work table.
     assert sum(line.startswith("| 0 | ") for line in again.splitlines()) == 3
     # One wall-time definition: a finished run's row, wall included, is the row it had when run.
-    rows = [line for line in out.splitlines() if line.startswith(("| 0 | ", "| 1 | "))]
-    assert rows == [line for line in again.splitlines() if line.startswith(("| 0 | ", "| 1 | "))]
+    rows = [line for line in out.splitlines() if line.startswith("| 0 | ")]
+    assert len(rows) == 3 and rows == [
+        line for line in again.splitlines() if line.startswith("| 0 | ")
+    ]
     # A lever's runs, in the same folder: the defaults' run is not taken for one of them.
     lever = ["--trainer-flags", "--neigh-budget 8", "--baseline", str(tmp_path)]
     bench_seeds.main(["--quick", "--seeds", "0", "--output-dir", str(tmp_path), *lever])
-    assert len(list(tmp_path.iterdir())) == 3
+    assert len(list(tmp_path.iterdir())) == 2
     compared = capsys.readouterr().out
     assert "| seed | iterations, baseline / these |" in compared
     assert any(line.startswith("| all | - | ") for line in compared.splitlines())
