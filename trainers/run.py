@@ -283,7 +283,10 @@ class Run:
         relearnt the whole map and often broke somewhere new (min rho -30 after -2.7 one
         iteration before), a warm one keeps what it got right. The first fit decays its lr
         along a cosine (``lr_schedule``): on seed 0's epsilon-net data 150 epochs reached a
-        validation RMSE of 0.106, 300 at constant lr 0.110 in twice the time. A warm fit runs at
+        validation RMSE of 0.106, 300 at constant lr 0.110 in twice the time. Fewer epochs fit
+        as well by that measure (0.178-0.180 at 50-100 epochs against 0.177 at 150, seed 0's
+        first fit on the prefix-stable split), but their networks violated Phi(p_bar) from
+        825-1,076 of 20,000 uniform starts of X0 against 310. A warm fit runs at
         ``warm_lr`` with ``warm_patience``: at the first fit's lr 1e-3, Adam's first steps
         threw the fitted network off (validation RMSE 0.056 -> 0.088), so a patience of 20
         epochs gave back the untrained network; at 3e-4 the fit of seed 0's second
