@@ -26,7 +26,12 @@ from cegil_gym.experts import (
     Rung,
     jit_available,
 )
-from cegil_gym.experts.nmpc import _interrupts_kept
+from cegil_gym.experts.nmpc import (
+    SUCCESS_STATUSES,
+    _interrupts_kept,
+    block_layout,
+    stage_layout,
+)
 from cegil_gym.specs import flying_robot_requirement
 from cegil_gym.stl import robustness
 
@@ -155,7 +160,7 @@ def test_buffered_solver_gives_the_plain_calls_numbers(expert: FlyingRobotMPC) -
     plain = solvers.cold.function(**cold)
     for name, value in plain.items():
         np.testing.assert_array_equal(buffered[name], np.asarray(value).ravel(), err_msg=name)
-    assert solvers.cold.stats()["return_status"] == "Solve_Succeeded"
+    assert solvers.cold.status() in SUCCESS_STATUSES
 
     warm = {**cold, "x0": buffered["x"], "lam_g0": buffered["lam_g"], "lam_x0": buffered["lam_x"]}
     again = solvers.warm(**warm)
@@ -190,6 +195,30 @@ def test_wrong_observation_shape_raises(expert: FlyingRobotMPC, shape: tuple[int
         expert.predict(np.zeros(shape))
 
 
+def test_block_layout_shifts_each_block_by_one_step() -> None:
+    # w = (x_1, x_2, x_3, u_0, u_1, u_2) with 2 states and 1 input: values are positions.
+    layout = block_layout((2, 1), (2,), horizon=3)
+    w = np.arange(9.0)
+    np.testing.assert_array_equal(w[layout.x_shift], [2, 3, 4, 5, 4, 5, 7, 8, 8])
+    np.testing.assert_array_equal(np.arange(6.0)[layout.g_shift], [2, 3, 4, 5, 4, 5])
+    assert layout.states.tolist() == [[0, 1], [2, 3], [4, 5]]
+    assert layout.inputs.tolist() == [[6], [7], [8]]
+
+
+def test_stage_layout_shifts_by_one_stage() -> None:
+    # w = (z_0, u_0, z_1, u_1, z_2, u_2, z_3), z of 3 entries whose first 2 are x.
+    layout = stage_layout(n_z=3, n_u=1, n_state=2, horizon=3)
+    w = np.arange(15.0)
+    z = [w[4 * k : 4 * k + 3] for k in range(4)]
+    u = [w[4 * k + 3] for k in range(3)]
+    expected = np.r_[z[1], u[1], z[2], u[2], z[3], u[2], z[3]]
+    np.testing.assert_array_equal(w[layout.x_shift], expected)
+    # g = (z_0 - start, gap_0, gap_1, gap_2): the first gap's multipliers pin z_0 next.
+    np.testing.assert_array_equal(np.arange(12.0)[layout.g_shift], np.r_[3:12, 9:12])
+    assert layout.states.tolist() == [[4, 5], [8, 9], [12, 13]]
+    assert layout.inputs.tolist() == [[3], [7], [11]]
+
+
 STALLING_OBSERVATION = np.array(
     [-0.0102, -0.2921, -0.0106, 0.0086, 0.0427, 0.0049, -0.0095, 0.0137]
 )
@@ -198,11 +227,11 @@ its cold solve stalls at max_iter = 200 (from the coasting guess it needs 273 it
 
 
 def test_ladder_rescues_a_stalled_solve() -> None:
-    alone = FlyingRobotMPC(ladder=(), on_failure="flag")
+    alone = FlyingRobotMPC(ladder=(), on_failure="flag", solver="ipopt")
     alone.predict(STALLING_OBSERVATION)
     assert alone.last_status == ["Maximum_Iterations_Exceeded"]
 
-    expert = FlyingRobotMPC()
+    expert = FlyingRobotMPC(solver="ipopt")
     action, _ = expert.predict(STALLING_OBSERVATION)
     ((cold, retry),) = expert.last_attempts
     assert (cold.name, cold.status, cold.iterations) == ("cold", "Maximum_Iterations_Exceeded", 200)
@@ -211,8 +240,31 @@ def test_ladder_rescues_a_stalled_solve() -> None:
     assert expert.stats.solves == 1 and expert.stats.failures == 0
     assert np.all(np.abs(action) <= 1)
     # A valid solve: the optimum that IPOPT reaches at a tighter tolerance from scratch.
-    tight, _ = FlyingRobotMPC(tol=1e-10, max_iter=3000, ladder=()).predict(STALLING_OBSERVATION)
-    np.testing.assert_allclose(action, tight, atol=1e-4)
+    tight = FlyingRobotMPC(tol=1e-10, max_iter=3000, ladder=(), solver="ipopt")
+    np.testing.assert_allclose(action, tight.predict(STALLING_OBSERVATION)[0], atol=1e-4)
+
+
+def test_fatrop_solves_the_state_where_ipopt_stalls() -> None:
+    fatrop = FlyingRobotMPC(solver="fatrop")
+    action, _ = fatrop.predict(STALLING_OBSERVATION)
+    ((cold,),) = fatrop.last_attempts
+    assert cold.status == "SOLVER_RET_SUCCESS" and cold.iterations < 200
+    tight = FlyingRobotMPC(tol=1e-10, max_iter=3000, ladder=(), solver="ipopt")
+    np.testing.assert_allclose(action, tight.predict(STALLING_OBSERVATION)[0], atol=1e-4)
+
+
+def test_a_failed_fatrop_solve_goes_down_the_ladder_to_ipopt() -> None:
+    """A rung runs IPOPT with its options on fatrop's stage-wise NLP (here fatrop is starved
+    of iterations so that it fails), and reaches the optimum of a tight IPOPT solve."""
+    rung = Rung("ipopt", "cold", (("max_iter", 200),))
+    expert = FlyingRobotMPC(solver="fatrop", max_iter=3, ladder=(rung,))
+    action, _ = expert.predict(observation())
+    ((cold, retry),) = expert.last_attempts
+    assert cold.status.startswith("SOLVER_RET_") and cold.status not in SUCCESS_STATUSES
+    assert (retry.name, retry.status) == ("ipopt", "Solve_Succeeded")
+    assert expert.stats.rescues == {"ipopt": 1} and expert.stats.failures == 0
+    tight = FlyingRobotMPC(tol=1e-10, max_iter=3000, ladder=(), solver="ipopt")
+    np.testing.assert_allclose(action, tight.predict(observation())[0], atol=1e-4)
 
 
 class _Interrupting(ca.Callback):
@@ -276,7 +328,9 @@ def test_solver_failure_names_every_attempt(make: type[NMPC], batch: np.ndarray)
         Rung("restart", "last"),
         Rung("zero, adaptive", "zero", (("mu_strategy", "adaptive"),)),
     )
-    expert = make(tol=1e-12, max_iter=1, ladder=ladder)
+    # IPOPT's statuses throughout (fatrop's: test_a_failed_fatrop_solve_goes_down_the_ladder...).
+    kwargs = {"solver": "ipopt"} if make is FlyingRobotMPC else {}
+    expert = make(tol=1e-12, max_iter=1, ladder=ladder, **kwargs)
     obs = batch[0]
     with pytest.raises(ExpertFailure) as caught:
         expert.predict(obs)

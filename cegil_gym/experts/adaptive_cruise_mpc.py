@@ -17,6 +17,7 @@ from cegil_gym.experts.nmpc import (
     NLPSolvers,
     OnFailure,
     Rung,
+    block_layout,
     build_solvers,
     hold_trajectory,
 )
@@ -162,9 +163,7 @@ class AdaptiveCruiseMPC(NMPC):
             ubx=np.r_[np.full(n_x, np.inf), np.full(horizon, high), np.full(horizon, np.inf)],
             lbg=np.zeros(n_x + horizon),
             ubg=np.r_[np.zeros(n_x), np.full(horizon, np.inf)],
-            blocks=(n, 1, 1),
-            g_blocks=(n, 1),
-            horizon=horizon,
+            layout=block_layout((n, 1, 1), (n, 1), horizon),
             plant=PLANT,
             tol=tol,
             max_iter=max_iter,

@@ -1,8 +1,9 @@
-"""The expert: a nonlinear MPC of the flying robot in CasADi/IPOPT (docs/design.md, "Experts")."""
+"""The expert: a nonlinear MPC of the flying robot in CasADi, solved by fatrop or IPOPT
+(docs/design.md, "Experts")."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -13,12 +14,18 @@ from cegil_gym.envs import dynamics as dyn
 from cegil_gym.envs.flying_robot import PLANT
 from cegil_gym.experts.nmpc import (
     LADDER,
+    NLP_SOLVERS,
     NMPC,
+    Layout,
+    NLPSolver,
     NLPSolvers,
     OnFailure,
     Rung,
+    block_layout,
     build_solvers,
+    default_nlp_solver,
     hold_trajectory,
+    stage_layout,
 )
 
 OBS_NAMES: tuple[str, ...] = (
@@ -34,6 +41,8 @@ OBS_NAMES: tuple[str, ...] = (
 OBS_DIM = len(OBS_NAMES)
 NLP_SUBSTEPS = 4
 """RK4 substeps per control period inside the NLP (the simulator uses 8)."""
+LIFT = np.r_[np.ones(dyn.STATE_DIM), np.full(dyn.ACTION_DIM, dyn.U_MAX)]
+"""``obs * LIFT`` is the lifted start z_0 = (x, u_{-1}) of an observation (x, a_prev)."""
 
 
 class FlyingRobotMPC(NMPC):
@@ -49,11 +58,14 @@ class FlyingRobotMPC(NMPC):
               -3 <= u_i <= 3,   no terminal constraint,
 
     with horizon N = 30 (12 s). It is written in multiple shooting (the states x_1..x_N are
-    decision variables, which keeps the NLP well conditioned over a long unstable horizon),
-    expanded to SX and solved by IPOPT; the first thrust u_0 is applied. Successive solves of
-    one closed loop start from the shifted previous solution, primal and dual, which cuts
-    IPOPT from ~25 iterations to ~3 (:class:`~cegil_gym.experts.nmpc.NMPC`, which also keeps
-    one plan per row of a batch).
+    decision variables, which keeps the NLP well conditioned over a long unstable horizon) and
+    solved by fatrop or IPOPT (``solver``); the first thrust u_0 is applied. Successive solves
+    of one closed loop start from the shifted previous solution, which cuts the solver from
+    ~25 iterations to ~3-5 (:class:`~cegil_gym.experts.nmpc.NMPC`, which also keeps one plan
+    per row of a batch). For fatrop, whose stage-wise structure needs a cost that couples no
+    two stages, the state is lifted to z_k = (x_k, u_{k-1}), so that the thrust-rate term is a
+    stage cost; the NLP's optimum is the same, but the two solvers may settle in different
+    local minima from the same cold guess (docs/design.md, "Experts").
 
     :meth:`predict` has stable-baselines3's signature and returns normalised actions
     (thrust / 3) as float32. A failed solve goes down ``ladder``, retries from another start
@@ -82,6 +94,9 @@ class FlyingRobotMPC(NMPC):
     :param expand: build the NLP in SX (True) or as an MX graph calling the SX RK4 period
         (False); None (the default): MX when compiled, SX when interpreted. Interpreted, SX is
         ~2.5x faster; compiled, both run alike, and MX's smaller C code compiles ~3x faster.
+    :param solver: the NLP solver of the cold and warm solves, ``"fatrop"`` or ``"ipopt"``
+        (the ladder's retries run IPOPT either way); None (the default): fatrop where CasADi
+        has it, which halves the expert's time in closed loop (``benchmarks/bench_expert.py``).
     """
 
     obs_names = OBS_NAMES
@@ -99,6 +114,7 @@ class FlyingRobotMPC(NMPC):
         jit: bool | None = None,
         cache_dir: str | Path | None = None,
         expand: bool | None = None,
+        solver: NLPSolver | None = None,
     ) -> None:
         self._configure(
             {
@@ -113,6 +129,7 @@ class FlyingRobotMPC(NMPC):
                 "jit": jit,
                 "cache_dir": None if cache_dir is None else str(cache_dir),
                 "expand": expand,
+                "solver": default_nlp_solver() if solver is None else solver,
             }
         )
         self._solvers = self._build()
@@ -123,6 +140,10 @@ class FlyingRobotMPC(NMPC):
             raise ValueError(
                 f"state_weights needs {dyn.STATE_DIM} numbers, got {config['state_weights']}"
             )
+        if config["solver"] not in NLP_SOLVERS:
+            raise ValueError(f"solver must be one of {NLP_SOLVERS}, got {config['solver']!r}")
+        if not ca.has_nlpsol(config["solver"]):
+            raise ValueError(f"this CasADi build has no NLP solver {config['solver']!r}")
         self.dynamics: dyn.Dynamics = config["dynamics"]
 
     @classmethod
@@ -137,35 +158,40 @@ class FlyingRobotMPC(NMPC):
         jit: bool,
         cache_dir: str | None,
         expand: bool | None,
+        solver: NLPSolver,
     ) -> NLPSolvers:
-        """IPOPT on the NMPC's NLP: states free, thrusts within +-U_MAX."""
+        """The NMPC's NLP and its solvers: states free, thrusts within +-U_MAX."""
         expand = not jit if expand is None else expand
-        nlp = _build_nlp(horizon, state_weights, rate_weight, dynamics, expand)
-        period = dyn.casadi_period(dynamics, dyn.TS, NLP_SUBSTEPS)
-        coast = hold_trajectory(period, horizon)
-        n_u = dyn.ACTION_DIM * horizon
+        nlp, layout = _build_nlp(horizon, state_weights, rate_weight, dynamics, expand, solver)
+        coast = hold_trajectory(dyn.casadi_period(dynamics, dyn.TS, NLP_SUBSTEPS), horizon)
 
         def guess(obs: np.ndarray) -> np.ndarray:
-            states = np.asarray(coast(obs[: dyn.STATE_DIM], np.zeros(dyn.ACTION_DIM)))
-            return np.r_[states.T.ravel(), np.zeros(n_u)]
+            """Coasting: no thrust, and the states that it leads to (the lifted start z_0 is
+            the observation's, with fatrop)."""
+            w = np.zeros(len(layout.x_shift))
+            w[layout.states] = np.asarray(coast(obs[: dyn.STATE_DIM], np.zeros(dyn.ACTION_DIM))).T
+            if solver == "fatrop":
+                w[:OBS_DIM] = obs * LIFT
+            return w
 
-        bound = np.r_[np.full(dyn.STATE_DIM * horizon, np.inf), np.full(n_u, dyn.U_MAX)]
+        bound = np.full(len(layout.x_shift), np.inf)
+        bound[layout.inputs] = dyn.U_MAX
+        n_g = nlp["g"].numel()
         return build_solvers(
             "flying_robot_nmpc",
             nlp,
             guess=guess,
             lbx=-bound,
             ubx=bound,
-            lbg=np.zeros(dyn.STATE_DIM * horizon),
-            ubg=np.zeros(dyn.STATE_DIM * horizon),
-            blocks=(dyn.STATE_DIM, dyn.ACTION_DIM),
-            g_blocks=(dyn.STATE_DIM,),
-            horizon=horizon,
+            lbg=np.zeros(n_g),
+            ubg=np.zeros(n_g),
+            layout=layout,
             plant=PLANT,
             tol=tol,
             max_iter=max_iter,
             jit=jit,
             cache_dir=cache_dir,
+            solver=solver,
         )
 
 
@@ -175,11 +201,25 @@ def _build_nlp(
     rate_weight: float,
     dynamics: dyn.Dynamics,
     expand: bool,
-) -> dict[str, Any]:
-    """The OCP as CasADi's ``{x, p, f, g}``: x = (vec(X), vec(U)), p = observation."""
+    solver: NLPSolver,
+) -> tuple[dict[str, Any], Layout]:
+    """The OCP as CasADi's ``{x, p, f, g}`` with p the observation, in the layout that
+    ``solver`` needs: per-step blocks for IPOPT, stage-wise for fatrop."""
     sym = ca.SX.sym if expand else ca.MX.sym
     period = dyn.casadi_period(dynamics, dyn.TS, NLP_SUBSTEPS)
     weights = np.asarray(state_weights, dtype=float)
+    build = _stage_nlp if solver == "fatrop" else _block_nlp
+    return build(sym, lambda x, u: period(x, u)[:, -1], weights, rate_weight, horizon)
+
+
+Step = Callable[[Any, Any], Any]
+"""(x, u) -> the state one control period on (RK4)."""
+
+
+def _block_nlp(
+    sym: Callable[..., Any], step: Step, weights: np.ndarray, rate_weight: float, horizon: int
+) -> tuple[dict[str, Any], Layout]:
+    """x = (vec(X), vec(U)), g the N gaps ``RK4(x_i, u_i) - x_{i+1}``."""
     states = sym("X", dyn.STATE_DIM, horizon)
     thrusts = sym("U", dyn.ACTION_DIM, horizon)
     obs = sym("obs", OBS_DIM)
@@ -187,12 +227,32 @@ def _build_nlp(
     cost, gaps = 0, []
     for i in range(horizon):
         x_i, u_i = states[:, i], thrusts[:, i]
-        gaps.append(period(x_prev, u_i)[:, -1] - x_i)
+        gaps.append(step(x_prev, u_i) - x_i)
         cost += ca.sumsqr(weights * x_i) + ca.sumsqr(rate_weight * (u_i - u_prev))
         x_prev, u_prev = x_i, u_i
-    return {
-        "x": ca.vertcat(ca.vec(states), ca.vec(thrusts)),
-        "p": obs,
-        "f": cost,
-        "g": ca.vertcat(*gaps),
-    }
+    nlp = {"x": ca.vertcat(ca.vec(states), ca.vec(thrusts)), "p": obs, "f": cost}
+    nlp["g"] = ca.vertcat(*gaps)
+    return nlp, block_layout((dyn.STATE_DIM, dyn.ACTION_DIM), (dyn.STATE_DIM,), horizon)
+
+
+def _stage_nlp(
+    sym: Callable[..., Any], step: Step, weights: np.ndarray, rate_weight: float, horizon: int
+) -> tuple[dict[str, Any], Layout]:
+    """x = (z_0, u_0, z_1, ..., u_{N-1}, z_N) with the lifted state z_k = (x_k, u_{k-1}), so
+    that each stage's cost depends on (z_k, u_k) only (fatrop's structure);
+    ``g = (z_0 - (x, U_MAX a_prev), z_{k+1} - (RK4(x_k, u_k), u_k) for k < N)``."""
+    obs = sym("obs", OBS_DIM)
+    z = sym("z_0", OBS_DIM)
+    variables, gaps, cost = [z], [z - obs * LIFT], 0
+    for i in range(horizon):
+        u = sym(f"u_{i}", dyn.ACTION_DIM)
+        x, u_prev = z[: dyn.STATE_DIM], z[dyn.STATE_DIM :]
+        cost += ca.sumsqr(rate_weight * (u - u_prev))
+        if i > 0:
+            cost += ca.sumsqr(weights * x)
+        z = sym(f"z_{i + 1}", OBS_DIM)
+        gaps.append(z - ca.vertcat(step(x, u), u))
+        variables += [u, z]
+    cost += ca.sumsqr(weights * z[: dyn.STATE_DIM])
+    nlp = {"x": ca.vertcat(*variables), "p": obs, "f": cost, "g": ca.vertcat(*gaps)}
+    return nlp, stage_layout(OBS_DIM, dyn.ACTION_DIM, dyn.STATE_DIM, horizon)

@@ -1,11 +1,12 @@
 """What the NMPC experts share: SB3's predict row by row, warm starts, failures, pickling.
 
 An expert is an :class:`NMPC` subclass that builds its NLP (:meth:`NMPC._build_solvers`) in
-CasADi's ``{x, p, f, g}`` form with p the observation and the decision vector made of
-per-step blocks, states x_1..x_N first and inputs u_0..u_{N-1} second (then, say, slacks):
-``x = (vec(X), vec(U), ...)`` with X of shape (n, N). That layout is all the warm start needs
-to shift a solution by one step; :func:`build_solvers` makes IPOPT's cold and warm solvers
-and compiles them on request.
+CasADi's ``{x, p, f, g}`` form with p the observation, and says where the NLP keeps its steps
+(a :class:`Layout`): that is all the warm start needs to shift a solution by one step, and
+the action to read u_0. Two layouts are built in: per-step blocks, states x_1..x_N first and
+inputs u_0..u_{N-1} second (:func:`block_layout`, any NLP solver), and stage-wise, as fatrop's
+structure detection needs it (:func:`stage_layout`). :func:`build_solvers` makes the cold and
+warm solvers, IPOPT's or fatrop's, and compiles them on request.
 """
 
 from __future__ import annotations
@@ -30,7 +31,10 @@ import numpy as np
 
 from cegil_gym.envs.plant import Plant
 
-SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "SOLVER_RET_SUCCESS")
+"""IPOPT's two successes, and fatrop's (CasADi's unified status: fatrop has no names of its own)."""
+NLPSolver = Literal["ipopt", "fatrop"]
+NLP_SOLVERS: tuple[NLPSolver, ...] = ("ipopt", "fatrop")
 OnFailure = Literal["raise", "flag"]
 Guess = Literal["last", "cold", "zero"]
 GUESSES: tuple[Guess, ...] = ("last", "cold", "zero")
@@ -44,6 +48,10 @@ _WARM_OPTIONS = {
     "warm_start_mult_bound_push": 1e-6,
     "mu_init": 1e-4,
 }
+# fatrop ignores the multipliers it is given; a small initial barrier and a start kept close to
+# the bounds are what its warm start is (measured: 3 iterations from the previous optimum at
+# mu_init 1e-4 against 9 at its default 0.1).
+_FATROP_WARM_OPTIONS = {"mu_init": 1e-4, "bound_push": 1e-6, "bound_frac": 1e-6}
 # MUMPS' scaling and IPOPT's gradient scaling cost more than they save on this small,
 # well-scaled NLP (measured: about 0.4 ms of a 2.5 ms warm solve).
 _COMMON_OPTIONS = {"nlp_scaling_method": "none", "mumps_scaling": 0, "mumps_permuting_scaling": 0}
@@ -129,7 +137,7 @@ states of its X0 and previous actions failed; 11 iterations median, 19 at most).
 
 @dataclass(frozen=True)
 class Attempt:
-    """One IPOPT call of a solve: ``"warm"``, ``"cold"`` or a rung's name, and its outcome."""
+    """One NLP solver call of a solve: ``"warm"``, ``"cold"`` or a rung's name, and its outcome."""
 
     name: str
     status: str
@@ -140,7 +148,7 @@ class Attempt:
 
 
 class ExpertFailure(RuntimeError):
-    """IPOPT did not solve the NMPC's NLP; carries the observation and every attempt."""
+    """The NLP solver did not solve the NMPC's NLP; carries the observation and every attempt."""
 
     def __init__(self, observation: np.ndarray, attempts: Sequence[Attempt]) -> None:
         self.observation = np.array(observation, dtype=float)
@@ -154,7 +162,7 @@ class ExpertFailure(RuntimeError):
 
     @property
     def status(self) -> str:
-        """IPOPT's return status of the last attempt."""
+        """The NLP solver's return status of the last attempt (:meth:`Solver.status`)."""
         return self.attempts[-1].status
 
     def __reduce__(self) -> tuple[type, tuple[np.ndarray, tuple[Attempt, ...]]]:
@@ -215,21 +223,67 @@ class _Plan:
     next_observation: np.ndarray
 
 
-def _shift(vector: np.ndarray, blocks: Sequence[int], horizon: int) -> np.ndarray:
-    """Drop the first step of each per-step block and repeat the last one (receding horizon).
+@dataclass(frozen=True)
+class Layout:
+    """Where an NLP keeps its steps: what the warm start shifts, the guess and bounds fill, and
+    where the action lies.
 
-    :param vector: concatenated blocks, block j of ``blocks[j] * horizon`` entries, step-major.
+    :param x_shift: indices such that ``w[x_shift]`` is the decision vector w one step on
+        (receding horizon: every step takes the next one's values, the last keeps its own);
+        it shifts the bounds' multipliers too.
+    :param g_shift: the same for the constraints, to shift their multipliers.
+    :param states: indices of the states x_1..x_N in w, shape (N, n).
+    :param inputs: indices of the inputs u_0..u_{N-1} in w, shape (N, m).
     """
+
+    x_shift: np.ndarray
+    g_shift: np.ndarray
+    states: np.ndarray
+    inputs: np.ndarray
+
+
+def _block_shift(blocks: Sequence[int], horizon: int) -> np.ndarray:
+    """Shift indices of concatenated per-step blocks, block j of ``blocks[j] * horizon``
+    entries, step-major: each block drops its first step and repeats its last."""
     parts, start = [], 0
     for size in blocks:
-        steps = vector[start : start + size * horizon].reshape(horizon, size)
+        steps = np.arange(start, start + size * horizon).reshape(horizon, size)
         parts.append(np.concatenate([steps[1:], steps[-1:]]).ravel())
         start += size * horizon
     return np.concatenate(parts)
 
 
+def block_layout(blocks: Sequence[int], g_blocks: Sequence[int], horizon: int) -> Layout:
+    """``w = (vec(X), vec(U), ...)``, X of shape (n, N): per-step blocks, states x_1..x_N
+    first, inputs u_0..u_{N-1} second (then, say, slacks); ``g`` is per-step blocks too.
+
+    :param blocks: per-step sizes of the decision vector's blocks: (n states, m inputs, ...).
+    :param g_blocks: per-step sizes of the constraint blocks.
+    """
+    n, m = blocks[:2]
+    return Layout(
+        x_shift=_block_shift(blocks, horizon),
+        g_shift=_block_shift(g_blocks, horizon),
+        states=np.arange(n * horizon).reshape(horizon, n),
+        inputs=n * horizon + np.arange(m * horizon).reshape(horizon, m),
+    )
+
+
+def stage_layout(n_z: int, n_u: int, n_state: int, horizon: int) -> Layout:
+    """``w = (z_0, u_0, z_1, u_1, ..., u_{N-1}, z_N)``, fatrop's stage-wise order, with the
+    state z_k of n_z entries whose first n_state are the plant's x_k; ``g = (z_0 - start,
+    gap_0, ..., gap_{N-1})``, N + 1 blocks of n_z."""
+    steps = n_z + np.arange(horizon * (n_u + n_z)).reshape(horizon, n_u + n_z)  # (u_k, z_k+1)
+    return Layout(
+        x_shift=np.concatenate([steps[0, n_u:], steps[1:].ravel(), steps[-1]]),
+        g_shift=_block_shift((n_z,), horizon + 1),
+        states=steps[:, n_u : n_u + n_state],
+        inputs=steps[:, :n_u],
+    )
+
+
 class Solver:
-    """An IPOPT ``nlpsol`` called on NumPy arrays through CasADi's ``FunctionBuffer``.
+    """An ``nlpsol`` (IPOPT's or fatrop's) called on NumPy arrays through ``FunctionBuffer``.
 
     Calling the Function itself converts its eight inputs to DM and its six outputs back, which
     took 0.6 ms of a 3.4 ms warm solve of the flying robot (2026-12-17, AMD EPYC); here the
@@ -266,30 +320,41 @@ class Solver:
         return {name: array.copy() for name, array in self._outputs.items()}
 
     def stats(self) -> dict[str, Any]:
-        """IPOPT's statistics of the last solve (``return_status``, ``iter_count``, ...)."""
+        """The solver's statistics of the last solve (``return_status``, ``iter_count``, ...)."""
         return self._buffer.stats()
+
+    def status(self) -> str:
+        """The last solve's return status: IPOPT's name, or fatrop's success or failure code as
+        CasADi's unified status (``"SOLVER_RET_SUCCESS"``, ``"SOLVER_RET_UNKNOWN (fatrop 1)"``)."""
+        info = self.stats()
+        if isinstance(info["return_status"], str):
+            return info["return_status"]
+        if info["success"]:
+            return info["unified_return_status"]
+        return f"{info['unified_return_status']} (fatrop {info['return_status']})"
 
 
 @dataclass(frozen=True)
 class NLPSolvers:
     """The CasADi functions of one configuration and the layout of its NLP.
 
-    :param cold: IPOPT with its defaults, for a start from ``guess``.
-    :param warm: IPOPT tuned for a start from the shifted previous solution.
+    :param cold: the NLP solver with its defaults, for a start from ``guess``.
+    :param warm: the NLP solver tuned for a start from the shifted previous solution.
     :param guess: observation -> a cold-start decision vector.
     :param lbx: lower bounds of the decision vector (the inputs' box in its input block).
     :param ubx: upper bounds of the decision vector.
     :param lbg: lower bounds of the constraints.
     :param ubg: upper bounds of the constraints.
-    :param blocks: per-step sizes of the decision vector's blocks: (n states, m inputs, ...).
-    :param g_blocks: per-step sizes of the constraint blocks.
-    :param horizon: N, the steps of every block.
+    :param layout: where the NLP keeps its steps.
     :param plant: the plant, whose affine map between inputs and normalised actions the
         expert inverts.
     :param name: the solvers' CasADi name.
-    :param source: the NLP, as CasADi's dict or a compiled library's path.
-    :param ipopt: the cold solver's IPOPT options.
-    :param variants: cold solvers with other options (the ladder's), by those options.
+    :param source: the NLP that the ladder's IPOPT reads, as CasADi's dict or a compiled
+        library's path (the dict under fatrop, whose library holds fatrop's derivatives).
+    :param ipopt: IPOPT's options at the expert's tolerance and iteration limit, which the
+        ladder's rungs change (a rung runs IPOPT whichever solver the cold and warm solves use).
+    :param solver: the cold and warm solvers' NLP solver.
+    :param variants: IPOPT solvers with a rung's options, by those options.
     """
 
     cold: Solver
@@ -299,19 +364,19 @@ class NLPSolvers:
     ubx: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
-    blocks: tuple[int, ...]
-    g_blocks: tuple[int, ...]
-    horizon: int
+    layout: Layout
     plant: Plant
     name: str
     source: dict[str, Any] | str
     ipopt: dict[str, Any]
+    solver: NLPSolver
     variants: dict[tuple[tuple[str, Any], ...], Solver] = field(default_factory=dict)
 
     def with_options(self, options: tuple[tuple[str, Any], ...]) -> Solver:
-        """The cold solver with ``options`` changed. Built at the first call: building one
-        takes 0.1-0.2 s, and most experts never retry (5 in 20,000 cold solves fail)."""
-        if not options:
+        """IPOPT with ``options`` changed (IPOPT's cold solver if there are none). Built at
+        the first call: building one takes 0.1-0.2 s, and most experts never retry (5 in 20,000
+        cold solves fail)."""
+        if not options and self.solver == "ipopt":
             return self.cold
         if options not in self.variants:
             ipopt = {**self.ipopt, **dict(options)}
@@ -320,8 +385,7 @@ class NLPSolvers:
 
     def first_states_and_input(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """x_1 and u_0 of a decision vector."""
-        n_x = self.blocks[0] * self.horizon
-        return w[: self.blocks[0]], w[n_x : n_x + self.blocks[1]]
+        return w[self.layout.states[0]], w[self.layout.inputs[0]]
 
 
 def build_solvers(
@@ -333,35 +397,48 @@ def build_solvers(
     ubx: np.ndarray,
     lbg: np.ndarray,
     ubg: np.ndarray,
-    blocks: tuple[int, ...],
-    g_blocks: tuple[int, ...],
-    horizon: int,
+    layout: Layout,
     plant: Plant,
     tol: float,
     max_iter: int,
     jit: bool,
     cache_dir: str | None,
+    solver: NLPSolver = "ipopt",
 ) -> NLPSolvers:
-    """IPOPT cold and warm on ``nlp``; with ``jit``, on its functions compiled by gcc."""
+    """Cold and warm ``solver`` on ``nlp``; with ``jit``, on its functions compiled by gcc.
+
+    fatrop needs ``nlp`` in :func:`stage_layout`'s order, and is told which constraints are
+    equalities (``lbg == ubg``).
+    """
     source: dict[str, Any] | str = nlp
     ipopt = {"tol": tol, "max_iter": max_iter, "print_level": 0, "sb": "yes", **_COMMON_OPTIONS}
-    cold = _ipopt(name, source, ipopt)
+    if solver == "fatrop":
+        equality = [bool(e) for e in np.asarray(lbg) == np.asarray(ubg)]
+        fatrop = {"tol": tol, "max_iter": max_iter, "print_level": 0}
+
+        def make(source: dict[str, Any] | str, warm: bool) -> ca.Function:
+            options = {**fatrop, **(_FATROP_WARM_OPTIONS if warm else {})}
+            return _fatrop(name, source, options, equality)
+    else:
+
+        def make(source: dict[str, Any] | str, warm: bool) -> ca.Function:
+            return _ipopt(name, source, {**ipopt, **(_WARM_OPTIONS if warm else {})})
+
+    cold = make(source, warm=False)
     if jit:
         source = str(_compiled_library(cold, Path(cache_dir or _default_cache())))
-        cold = _ipopt(name, source, ipopt)
-    warm = _ipopt(name, source, {**ipopt, **_WARM_OPTIONS})
+        cold = make(source, warm=False)
     return NLPSolvers(
         Solver(cold),
-        Solver(warm),
+        Solver(make(source, warm=True)),
         guess,
         *(np.asarray(b, dtype=float) for b in (lbx, ubx, lbg, ubg)),
-        blocks=blocks,
-        g_blocks=g_blocks,
-        horizon=horizon,
+        layout=layout,
         plant=plant,
         name=name,
-        source=source,
+        source=source if solver == "ipopt" else nlp,
         ipopt=ipopt,
+        solver=solver,
     )
 
 
@@ -369,6 +446,27 @@ def _ipopt(name: str, source: dict[str, Any] | str, ipopt: dict[str, Any]) -> ca
     """IPOPT with these options on the NLP (a CasADi dict, or a compiled library's path)."""
     options = {"print_time": False, "error_on_fail": False, "ipopt": ipopt}
     return ca.nlpsol(name, "ipopt", source, options)
+
+
+def _fatrop(
+    name: str, source: dict[str, Any] | str, fatrop: dict[str, Any], equality: list[bool]
+) -> ca.Function:
+    """fatrop on a stage-wise NLP, whose structure CasADi detects (``equality`` flags each
+    constraint)."""
+    options = {
+        "print_time": False,
+        "error_on_fail": False,
+        "structure_detection": "auto",
+        "equality": equality,
+        "fatrop": fatrop,
+    }
+    return ca.nlpsol(name, "fatrop", source, options)
+
+
+def default_nlp_solver() -> NLPSolver:
+    """fatrop where this CasADi build has it (it exploits the OCP's stage structure; measured
+    ~2x faster than IPOPT on the flying robot's closed loops), else IPOPT."""
+    return "fatrop" if ca.has_nlpsol("fatrop") else "ipopt"
 
 
 def hold_trajectory(period: ca.Function, horizon: int) -> ca.Function:
@@ -495,7 +593,7 @@ class NMPC:
             starts = np.broadcast_to(np.asarray(episode_start, dtype=bool), (len(batch),))
             for row in np.flatnonzero(starts):
                 self._plans.pop(int(row), None)
-        actions = np.empty((len(batch), self._solvers.blocks[1]), dtype=np.float32)
+        actions = np.empty((len(batch), self._solvers.layout.inputs.shape[1]), dtype=np.float32)
         self.last_failed = np.zeros(len(batch), dtype=bool)
         self.last_attempts = []
         for row, ob in enumerate(batch):
@@ -510,10 +608,11 @@ class NMPC:
         # local minimum and make the action depend on the call history.
         if plan is not None and np.allclose(obs, plan.next_observation, rtol=1e-3, atol=1e-3):
             name, solver = "warm", solvers.warm
+            layout = solvers.layout
             guess = {
-                "x0": _shift(plan.w, solvers.blocks, solvers.horizon),
-                "lam_g0": _shift(plan.lam_g, solvers.g_blocks, solvers.horizon),
-                "lam_x0": _shift(plan.lam_x, solvers.blocks, solvers.horizon),
+                "x0": plan.w[layout.x_shift],
+                "lam_g0": plan.lam_g[layout.g_shift],
+                "lam_x0": plan.lam_x[layout.x_shift],
             }
             self.stats.warm_solves += 1
         else:
@@ -570,13 +669,13 @@ class NMPC:
         guess: dict[str, Any],
         attempts: list[Attempt],
     ) -> dict[str, np.ndarray]:
-        """One IPOPT call from ``guess``; appends its :class:`Attempt` and counts iterations."""
+        """One solver call from ``guess``; appends its :class:`Attempt` and counts iterations."""
         s = self._solvers
         with _interrupts_kept():
             result = solver(p=obs, lbx=s.lbx, ubx=s.ubx, lbg=s.lbg, ubg=s.ubg, **guess)
-        info = solver.stats()
-        attempts.append(Attempt(name, info["return_status"], info["iter_count"]))
-        self.stats.iterations += info["iter_count"]
+        iterations = solver.stats()["iter_count"]
+        attempts.append(Attempt(name, solver.status(), iterations))
+        self.stats.iterations += iterations
         return result
 
     def __getstate__(self) -> dict[str, Any]:
@@ -624,7 +723,8 @@ def _default_cache() -> Path:
 
 
 def _nlp_source(solver: ca.Function) -> str:
-    """C source of the NLP functions that IPOPT calls, as ``nlpsol`` loads them from a library."""
+    """C source of the NLP functions that the solver calls, as ``nlpsol`` loads them from a
+    library."""
     gen = ca.CodeGenerator("nmpc.c", {"with_header": False})
     gen.add(solver.oracle())
     for name in _NLP_FUNCTIONS:
