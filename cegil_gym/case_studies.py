@@ -30,12 +30,12 @@ ROBOT_SETTINGS = {"settle": 2, "neigh_budget": 256}
 """The flying robot's expert traces end once the robot holds still (0.8 s within one 0.2 cell,
 :class:`cegil_gym.rollout.Settle`): the NMPC stabilises it near the origin, where every later
 state falls in cells already visited. Measured on seed 0's epsilon-net (972 traces of 38
-steps): 19,469 instead of 36,936 expert solves, and gridFilter keeps the same 11,224 cells. The
-ACC gets whole episodes: its cars drive on, so a slow stretch is no equilibrium.
+steps, IPOPT's expert): 19,469 instead of 36,936 expert solves, and gridFilter keeps the same
+11,224 cells. The ACC gets whole episodes: its cars drive on, so a slow stretch is no equilibrium.
 
 selectNeigh replays up to 256 counter-example states an iteration, not 128: the falsifier's
 first iterations find hundreds of violating traces, and at 128 the run crept through a tail of
-iterations that each fixed a little. Seeds 0-4 (BENCHMARKS.md, "Reliability across seeds"):
+iterations that each fixed a little. Seeds 0-4 with IPOPT's expert (BENCHMARKS.md at 13f64bf):
 7, 9, 9, 10 and 7 iterations, each "No counter-example found.", against 13, 11, 9, 13 and 12 at
 128 on another host, for 0.95x the work at the same unit costs; on one host, seed 0 (the
 main job) ended clean after 7 iterations, where at 128 it reached k_max = 15 with 1.45x the
