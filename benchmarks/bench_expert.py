@@ -1,6 +1,6 @@
-"""Solve times of the NMPC expert, closed-loop traces per minute (SX/MX, with/without JIT), and
-how often a cold solve fails at the states that imitation asks about, without and with the
-expert's ladder of retries.
+"""Solve times of the NMPC expert, closed-loop traces per minute (fatrop/IPOPT, SX/MX, with and
+without JIT), how often a cold solve fails at the states that imitation asks about, without
+and with the expert's ladder of retries, and how often fatrop's action is IPOPT's there.
 
 Run: ``python -m benchmarks.bench_expert``; writes the "Expert (NMPC)" section of BENCHMARKS.md.
 Targets on a 2-core machine: warm median <= 3 ms per step, one 15 s trace (38 steps) <= 0.2 s;
@@ -216,12 +216,15 @@ def failure_states(n: int, learners: dict[str, list[str]]) -> dict[str, np.ndarr
     return {**states, "box around the origin and X0": box}
 
 
-def failure_tables(n: int, learners: dict[str, list[str]], n_jobs: int) -> tuple[str, str, int]:
-    """Cold solves at the failure benchmark's states without and with the ladder, and each
-    candidate rung alone on the solves that failed; (the two tables, failures with ladder).
+def failure_tables(
+    n: int, learners: dict[str, list[str]], n_jobs: int
+) -> tuple[str, str, str, int]:
+    """Cold solves at the failure benchmark's states without and with the ladder, each
+    candidate rung alone on the solves that failed, and the default expert's actions against
+    IPOPT's; (the three tables, failures with ladder).
 
     One pass solves every state with the ladder. A solve that succeeds at its first attempt
-    is the same IPOPT call as without the ladder, so only the retried states are solved again
+    is the same solver call as without the ladder, so only the retried states are solved again
     with ``ladder=()`` to give the figures without it.
     """
     states = failure_states(n, learners)
@@ -231,6 +234,7 @@ def failure_tables(n: int, learners: dict[str, list[str]], n_jobs: int) -> tuple
     alone = solve_cold(FlyingRobotMPC(ladder=(), on_failure="flag"), observations[rows])
     assert alone.failed.all(), "a retried state solved without the ladder"
     before = after.with_rows(rows, alone)
+    ipopt = cold_solves(FlyingRobotMPC(on_failure="flag", solver="ipopt"), observations, n_jobs)
 
     table = [
         "| states | solves | expert | failures | retried, rescued by | iterations median / p99 / "
@@ -239,8 +243,11 @@ def failure_tables(n: int, learners: dict[str, list[str]], n_jobs: int) -> tuple
     ]
     bounds = np.cumsum([0, *(len(s) for s in states.values())])
     sets = {name: slice(a, b) for name, a, b in zip(states, bounds[:-1], bounds[1:], strict=True)}
-    for name, part in {**sets, "all": slice(None)}.items():
-        for label, solves in (("no ladder", before), ("ladder", after)):
+    sets["all"] = slice(None)
+    solver = FlyingRobotMPC()._config["solver"]
+    passes = {f"{solver}, no ladder": before, f"{solver}, ladder": after, "ipopt, ladder": ipopt}
+    for name, part in sets.items():
+        for label, solves in passes.items():
             retried = solves.retried[part]
             rescued = ", ".join(f"{k}: {v}" for k, v in solves.rescues(part).items())
             count = len(solves.iterations[part])
@@ -256,7 +263,8 @@ def failure_tables(n: int, learners: dict[str, list[str]], n_jobs: int) -> tuple
             )
             print(table[-1], flush=True)
 
-    tight = solve_cold(FlyingRobotMPC(tol=1e-10, max_iter=3000, ladder=()), observations[rows])
+    tight = FlyingRobotMPC(tol=1e-10, max_iter=3000, ladder=(), solver="ipopt")
+    tight = solve_cold(tight, observations[rows])
     candidates = [
         "| rung, alone | start | IPOPT options | rescued | its iterations median / max "
         "| max abs action error |",
@@ -267,14 +275,39 @@ def failure_tables(n: int, learners: dict[str, list[str]], n_jobs: int) -> tuple
         ok = ~solves.failed
         its = [a[-1].iterations for a, good in zip(solves.attempts, ok, strict=True) if good]
         error = np.abs(solves.actions - tight.actions)[ok]
-        options = ", ".join(f"{k} {v}" for k, v in rung.ipopt) or "the cold solver's"
+        options = ", ".join(f"{k} {v}" for k, v in rung.ipopt) or "the expert's tol, max_iter"
         kept = " (the ladder)" if rung in LADDER else ""
         candidates.append(
             f"| {rung.name}{kept} | {rung.guess} | {options} | {int(ok.sum())} / {len(rows)} | "
             + (f"{np.median(its):.0f} / {max(its)} | {error.max():.1e} |" if its else "- | - |")
         )
         print(candidates[-1], flush=True)
-    return "\n".join(table), "\n".join(candidates), int(after.failed.sum())
+    return (
+        "\n".join(table),
+        "\n".join(candidates),
+        agreement_table(after, ipopt, sets),
+        int(after.failed.sum()),
+    )
+
+
+def agreement_table(default: ColdSolves, ipopt: ColdSolves, sets: dict[str, slice]) -> str:
+    """How often the default expert's cold action is IPOPT's at the same state, per set."""
+    table = [
+        "| states | solves | same action as IPOPT's (max abs difference <= 1e-4) "
+        "| largest difference | ms median, default / IPOPT (wall) |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    difference = np.abs(default.actions - ipopt.actions).max(axis=1)
+    for name, part in sets.items():
+        same = int((difference[part] <= 1e-4).sum())
+        count = len(difference[part])
+        table.append(
+            f"| {name} | {count:,} | {same:,} ({same / count:.2%}) | "
+            f"{difference[part].max():.2g} | {np.median(default.ms[0, part]):.1f} / "
+            f"{np.median(ipopt.ms[0, part]):.1f} |"
+        )
+        print(table[-1], flush=True)
+    return "\n".join(table)
 
 
 def measure(expert_kwargs: dict, n_traces: int) -> VariantResult:
@@ -325,11 +358,14 @@ def traces_per_minute(expert: FlyingRobotMPC, n_jobs: int, n_traces: int) -> flo
     return 60 * done / (time.perf_counter() - start)
 
 
+DEFAULT = "fatrop, MX + JIT (the default where gcc is)"
+
+
 def trainer_expert() -> str:
     """What the trainer's expert (``FlyingRobotMPC()``) runs on this machine."""
     config = FlyingRobotMPC()._config
     compiled = "MX + JIT" if config["jit"] else "SX, interpreted: no gcc"
-    return f"{compiled}, max_iter {config['max_iter']}"
+    return f"{config['solver']}, {compiled}, max_iter {config['max_iter']}"
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -341,11 +377,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     n_traces = 3 if args.quick else 10
     n_states = 200 if args.quick else 20_000
     variants = {
-        "SX": {"expand": True, "jit": False},
-        "SX without ladder": {"expand": True, "jit": False, "ladder": ()},
-        "SX + JIT": {"expand": True, "jit": True},
-        "MX": {"expand": False, "jit": False},
-        "MX + JIT (the default where gcc is)": {"expand": False, "jit": True},
+        "IPOPT, SX": {"solver": "ipopt", "expand": True, "jit": False},
+        "IPOPT, SX without ladder": {"solver": "ipopt", "expand": True, "jit": False, "ladder": ()},
+        "IPOPT, SX + JIT": {"solver": "ipopt", "expand": True, "jit": True},
+        "IPOPT, MX": {"solver": "ipopt", "expand": False, "jit": False},
+        "IPOPT, MX + JIT": {"solver": "ipopt", "expand": False, "jit": True},
+        "fatrop, SX": {"solver": "fatrop", "expand": True, "jit": False},
+        DEFAULT: {"solver": "fatrop", "expand": False, "jit": True},
     }
     load_before = os.getloadavg()[0]
     table = [
@@ -372,7 +410,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(table[-1], flush=True)
 
     rates = ["| variant | n_jobs | traces/min |", "|---|---:|---:|"]
-    for name in ("SX", "MX + JIT (the default where gcc is)"):
+    for name in ("IPOPT, SX", "IPOPT, MX + JIT", DEFAULT):
         expert = FlyingRobotMPC(**variants[name])
         for n_jobs in (1, 2):
             rate = traces_per_minute(expert, n_jobs, 4 * n_traces)
@@ -380,14 +418,15 @@ def main(argv: Sequence[str] | None = None) -> None:
             print(rates[-1], flush=True)
 
     learners = QUICK_LEARNERS if args.quick else LEARNERS
-    failures, candidates, remaining = failure_tables(n_states, learners, n_jobs=2)
+    failures, candidates, agreement, remaining = failure_tables(n_states, learners, n_jobs=2)
 
     body = (
         f"{n_traces} closed loops from seeded random starts in X0 through "
         '`gymnasium.make("FlyingRobot-v0")`, horizon 30, tol 1e-6. Warm: steps 2-38 of each '
-        "loop, warm-started from the shifted previous solution (primal and dual). Cold: the same "
-        "states solved again without a warm start (IPOPT defaults, coasting guess). Solve times "
-        "are wall / CPU time of the solver call (`stats.solve_times`, `stats.solve_cpu_times`); "
+        "loop, warm-started from the shifted previous solution (primal and dual; fatrop ignores "
+        "the dual). Cold: the same states solved again without a warm start (the solver's "
+        "defaults, coasting guess). Solve times are wall / CPU time of the solver call "
+        "(`stats.solve_times`, `stats.solve_cpu_times`); "
         "a trace is the wall time of the whole 38-step loop (solves, env steps, Python). JIT "
         "libraries come from the disk cache (build s: loading it). Targets: "
         "warm median <= 3 ms, trace <= 0.2 s.\n\n"
@@ -407,16 +446,22 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"solved cold (`episode_start=True`) by the trainer's expert ({trainer_expert()}) in 2 "
         "loky workers, so wall times include sharing the cores. Ladder: the default "
         f"`LADDER` ({', '.join(r.name for r in LADDER)}); a solve that succeeds at its first "
-        "attempt is the same IPOPT call without it, so the figures without the ladder are "
+        "attempt is the same solver call without it, so the figures without the ladder are "
         "that pass with the retried states solved again with `ladder=()`. Iterations and times "
-        "of a solve count all its attempts.\n\n"
+        "of a solve count all its attempts; the IPOPT rows solve the same states with "
+        '`solver="ipopt"` (its ladder, the same).\n\n'
         + failures
-        + "\n\nEach rung alone after the failed first attempt, on those states; its iterations "
-        "over the rescued ones; the action error against a tol 1e-10 solve (max_iter 3000) "
+        + "\n\nThe default expert's cold actions against IPOPT's at the same states (both local "
+        "solvers of the same NLP, from the same coasting guess; where they differ, they settled "
+        "in different local minima):\n\n"
+        + agreement
+        + "\n\nEach rung alone after the default expert's failed first attempt, on those states "
+        "(a rung runs IPOPT with its options); its iterations "
+        "over the rescued ones; the action error against an IPOPT tol 1e-10 solve (max_iter 3000) "
         "of the same state:\n\n"
         + candidates
         + "\n\nThe shifted plan is not a candidate: a cold solve has none (`episode_start` drops "
-        "it). The SX rows above with and without the ladder time the same solves: none of "
+        "it). The IPOPT SX rows above with and without the ladder time the same solves: none of "
         "those failed, so the ladder never ran there."
         + f"\n\nWarm median <= 3 ms (wall): {', '.join(meets_solve) or 'none'}. "
         f"Trace <= 0.2 s: {', '.join(meets_trace) or 'none'}. "

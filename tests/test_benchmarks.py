@@ -288,17 +288,18 @@ def test_main_job_quick_mode_keeps_and_judges_the_run(
 # (tests/test_expert.py) stay in the default suite
 def test_expert_quick_mode_tables_the_failure_rate(capsys: pytest.CaptureFixture[str]) -> None:
     """Solve times, then cold solves at two tiny learners' states and in a box, without and
-    with the ladder, and each candidate rung (~50 s; a machine without the JIT libraries
-    cached first compiles them, ~20-40 s each)."""
+    with the ladder, by IPOPT too, and each candidate rung (~50 s; a machine without the JIT
+    libraries cached first compiles them, ~20-40 s each)."""
     before = BENCHMARKS_MD.read_text()
     bench_expert.main(["--quick"])
     out = capsys.readouterr().out
     assert "| states | solves | expert | failures | retried, rescued by " in out
     lines = out.splitlines()
     for states in ("early learner", "final learner", "box around the origin and X0", "all"):
-        for expert in ("no ladder", "ladder"):
+        for expert in ("fatrop, no ladder", "fatrop, ladder", "ipopt, ladder"):
             assert any(line.startswith(f"| {states} | ") and f" | {expert} | " in line
                        for line in lines), (states, expert)  # fmt: skip
+    assert "| states | solves | same action as IPOPT's (max abs difference <= 1e-4) " in out
     assert any(line.startswith("| accept after 4 (the ladder) | cold |") for line in lines)
     assert BENCHMARKS_MD.read_text() == before
 
