@@ -35,7 +35,7 @@ from joblib import Parallel, delayed
 
 from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, write_section
 from cegil_gym import EPISODE_STEPS
-from cegil_gym.experts import LADDER, Attempt, FlyingRobotMPC, Rung
+from cegil_gym.experts import FATROP_LADDER, LADDER, Attempt, FlyingRobotMPC, Rung
 from cegil_gym.experts.nmpc import SUCCESS_STATUSES
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import rollout
@@ -60,7 +60,7 @@ starts it would draw without one (~5 s)."""
 QUICK_LEARNERS = {"early learner": LEARNERS["early learner"], "final learner": QUICK_TRAINER_FLAGS}
 """``--quick``: the final learner of the quick two-iteration run instead."""
 CANDIDATES: tuple[Rung, ...] = (
-    Rung("restart", "last"),
+    FATROP_LADDER[0],
     Rung("zero guess", "zero"),
     Rung("1000 iterations", "cold", (("max_iter", 1000),)),
     Rung("adaptive mu", "cold", (("mu_strategy", "adaptive"),)),
@@ -69,7 +69,7 @@ CANDIDATES: tuple[Rung, ...] = (
 )
 """Retries tried alone on the failed cold solves: another start (the last iterate, zero; the
 cold, coasting guess is the first attempt's), more iterations, IPOPT's other settings, the
-ladder's."""
+ladders'."""
 
 
 @dataclass(frozen=True)
@@ -270,13 +270,14 @@ def failure_tables(
         "| max abs action error |",
         "|---|---|---|---:|---:|---:|",
     ]
+    default_ladder = FlyingRobotMPC()._config["ladder"]
     for rung in CANDIDATES:
         solves = solve_cold(FlyingRobotMPC(ladder=(rung,), on_failure="flag"), observations[rows])
         ok = ~solves.failed
         its = [a[-1].iterations for a, good in zip(solves.attempts, ok, strict=True) if good]
         error = np.abs(solves.actions - tight.actions)[ok]
         options = ", ".join(f"{k} {v}" for k, v in rung.ipopt) or "the expert's tol, max_iter"
-        kept = " (the ladder)" if rung in LADDER else ""
+        kept = " (in the default ladder)" if rung in default_ladder else ""
         candidates.append(
             f"| {rung.name}{kept} | {rung.guess} | {options} | {int(ok.sum())} / {len(rows)} | "
             + (f"{np.median(its):.0f} / {max(its)} | {error.max():.1e} |" if its else "- | - |")
@@ -444,12 +445,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"and {n_states // 2:,} uniform observations in the box centred on the origin that "
         "reaches X0 (x1, x2 within +-3.8, X0's angle and rates, any previous action). Each is "
         f"solved cold (`episode_start=True`) by the trainer's expert ({trainer_expert()}) in 2 "
-        "loky workers, so wall times include sharing the cores. Ladder: the default "
-        f"`LADDER` ({', '.join(r.name for r in LADDER)}); a solve that succeeds at its first "
+        "loky workers, so wall times include sharing the cores. Ladder: the solver's default "
+        f"(fatrop: `FATROP_LADDER`, {', '.join(r.name for r in FATROP_LADDER)}; IPOPT: `LADDER`, "
+        f"{', '.join(r.name for r in LADDER)}); a solve that succeeds at its first "
         "attempt is the same solver call without it, so the figures without the ladder are "
         "that pass with the retried states solved again with `ladder=()`. Iterations and times "
         "of a solve count all its attempts; the IPOPT rows solve the same states with "
-        '`solver="ipopt"` (its ladder, the same).\n\n'
+        '`solver="ipopt"` and its ladder.\n\n'
         + failures
         + "\n\nThe default expert's cold actions against IPOPT's at the same states (both local "
         "solvers of the same NLP, from the same coasting guess; where they differ, they settled "

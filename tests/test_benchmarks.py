@@ -300,7 +300,9 @@ def test_expert_quick_mode_tables_the_failure_rate(capsys: pytest.CaptureFixture
             assert any(line.startswith(f"| {states} | ") and f" | {expert} | " in line
                        for line in lines), (states, expert)  # fmt: skip
     assert "| states | solves | same action as IPOPT's (max abs difference <= 1e-4) " in out
-    assert any(line.startswith("| accept after 4 (the ladder) | cold |") for line in lines)
+    assert any(
+        line.startswith("| accept after 4 (in the default ladder) | cold |") for line in lines
+    )
     assert BENCHMARKS_MD.read_text() == before
 
 

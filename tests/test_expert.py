@@ -17,6 +17,7 @@ import pytest
 from cegil_gym import EPISODE_STEPS
 from cegil_gym.envs import dynamics as dyn
 from cegil_gym.experts import (
+    FATROP_LADDER,
     LADDER,
     NMPC,
     AdaptiveCruiseMPC,
@@ -379,9 +380,15 @@ def test_solver_failure_flagged() -> None:
     assert actions.shape == (2, dyn.ACTION_DIM) and np.all(np.abs(actions) <= 1)
     np.testing.assert_array_equal(expert.last_failed, [True, True])
     assert expert.last_status == ["Maximum_Iterations_Exceeded"] * 2
-    names = [["cold", *(rung.name for rung in LADDER)]] * 2
+    names = [["cold", *(rung.name for rung in FATROP_LADDER)]] * 2
     assert [[a.name for a in row] for row in expert.last_attempts] == names
     assert expert.stats.failures == 2 and expert.stats.retried == 2
+
+
+def test_each_solver_gets_its_default_ladder() -> None:
+    assert FlyingRobotMPC(solver="fatrop")._config["ladder"] == FATROP_LADDER
+    assert FlyingRobotMPC(solver="ipopt")._config["ladder"] == LADDER
+    assert FlyingRobotMPC(solver="fatrop", ladder=())._config["ladder"] == ()
 
 
 def test_batch_equals_rows(expert: FlyingRobotMPC) -> None:

@@ -3,6 +3,7 @@
 from cegil_gym.experts.adaptive_cruise_mpc import AdaptiveCruiseMPC
 from cegil_gym.experts.mpc import FlyingRobotMPC
 from cegil_gym.experts.nmpc import (
+    FATROP_LADDER,
     LADDER,
     NMPC,
     Attempt,
@@ -13,6 +14,7 @@ from cegil_gym.experts.nmpc import (
 )
 
 __all__ = [
+    "FATROP_LADDER",
     "LADDER",
     "NMPC",
     "AdaptiveCruiseMPC",

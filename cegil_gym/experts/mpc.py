@@ -13,7 +13,6 @@ import numpy as np
 from cegil_gym.envs import dynamics as dyn
 from cegil_gym.envs.flying_robot import PLANT
 from cegil_gym.experts.nmpc import (
-    LADDER,
     NLP_SOLVERS,
     NMPC,
     Layout,
@@ -23,6 +22,7 @@ from cegil_gym.experts.nmpc import (
     Rung,
     block_layout,
     build_solvers,
+    default_ladder,
     default_nlp_solver,
     hold_trajectory,
     stage_layout,
@@ -81,8 +81,8 @@ class FlyingRobotMPC(NMPC):
     :param dynamics: model variant, the same as the env's (see :mod:`cegil_gym.envs.dynamics`).
     :param tol: IPOPT's convergence tolerance.
     :param max_iter: IPOPT's iteration limit per attempt.
-    :param ladder: the retries of a failed solve, in order (``()``: none); see
-        :data:`~cegil_gym.experts.nmpc.LADDER` for the default's measured reasons.
+    :param ladder: the retries of a failed solve, in order (``()``: none); None (the default):
+        the solver's (:func:`~cegil_gym.experts.nmpc.default_ladder`, whose ladders say why).
     :param on_failure: ``"raise"`` raises :class:`ExpertFailure` when every attempt fails;
         ``"flag"`` returns the last attempt's first thrust and sets ``last_failed`` for that
         row (a non-finite iterate raises in both modes, there is no action to return).
@@ -109,13 +109,14 @@ class FlyingRobotMPC(NMPC):
         dynamics: dyn.Dynamics = "differential",
         tol: float = 1e-6,
         max_iter: int = 200,
-        ladder: Sequence[Rung] = LADDER,
+        ladder: Sequence[Rung] | None = None,
         on_failure: OnFailure = "raise",
         jit: bool | None = None,
         cache_dir: str | Path | None = None,
         expand: bool | None = None,
         solver: NLPSolver | None = None,
     ) -> None:
+        solver = default_nlp_solver() if solver is None else solver
         self._configure(
             {
                 "horizon": horizon,
@@ -124,12 +125,12 @@ class FlyingRobotMPC(NMPC):
                 "dynamics": dynamics,
                 "tol": float(tol),
                 "max_iter": int(max_iter),
-                "ladder": tuple(ladder),
+                "ladder": tuple(default_ladder(solver) if ladder is None else ladder),
                 "on_failure": on_failure,
                 "jit": jit,
                 "cache_dir": None if cache_dir is None else str(cache_dir),
                 "expand": expand,
-                "solver": default_nlp_solver() if solver is None else solver,
+                "solver": solver,
             }
         )
         self._solvers = self._build()

@@ -123,16 +123,30 @@ class Rung:
 
 
 LADDER: tuple[Rung, ...] = (Rung("accept after 4", "cold", (("accept_after_max_steps", 4),)),)
-"""The default retries, measured on the flying robot. Its cold solves that fail (1 in 1,000 of a
-trained learner's states, all near the origin; none of 10,000 uniform states around the origin
-and X0) stall in IPOPT's filter line search: 10-12 backtracks to steps of ~5e-4 each iteration
-until max_iter, within 0.2% of the optimal cost. Accepting a trial step after 4 backtracks, from
-the same coasting guess, rescued every failure of the benchmark in 25-34 iterations, with the
-action of a tol 1e-10 solve (BENCHMARKS.md, "Expert (NMPC)"). Of the other rungs tried, the zero
-guess and adaptive mu rescue fewer, 1000 iterations takes ~370, and restarting from the last
-iterate fails at the state of ``tests/test_expert.py``. The ACC expert gets the same ladder,
-which costs it nothing until a solve fails (measured: none of 2,000 cold solves at uniform
-states of its X0 and previous actions failed; 11 iterations median, 19 at most)."""
+"""IPOPT's default retries, measured on the flying robot's IPOPT expert. Its cold solves that fail
+(1 in 1,000 of a trained learner's states, all near the origin; none of 10,000 uniform states
+around the origin and X0) stall in IPOPT's filter line search: 10-12 backtracks to steps of
+~5e-4 each iteration until max_iter, within 0.2% of the optimal cost. Accepting a trial step
+after 4 backtracks, from the same coasting guess, rescued every failure of the benchmark in
+25-34 iterations, with the action of a tol 1e-10 solve (BENCHMARKS.md at 6e2b7cd). Of the
+other rungs tried, the zero guess and adaptive mu rescue fewer, 1000 iterations takes ~370, and
+restarting from the last iterate fails at the state of ``tests/test_expert.py``. The ACC expert
+gets the same ladder, which costs it nothing until a solve fails (measured: none of 2,000 cold
+solves at uniform states of its X0 and previous actions failed; 11 iterations median, 19 at
+most)."""
+FATROP_LADDER: tuple[Rung, ...] = (Rung("ipopt from the last iterate", "last"), *LADDER)
+"""The default retries when the cold and warm solves run fatrop: IPOPT from where fatrop
+stopped (with the expert's tol and max_iter), then :data:`LADDER`. Measured on the flying
+robot (BENCHMARKS.md, "Expert (NMPC)"): fatrop failed 1 of 20,000 cold solves at the states
+that imitation asks about (a trained learner's), which accept after 4 from the coasting guess
+did not rescue and IPOPT from fatrop's last iterate did, in 29 iterations, to the action of a
+tol 1e-10 IPOPT solve."""
+
+
+def default_ladder(solver: NLPSolver) -> tuple[Rung, ...]:
+    """The retries an expert gets unless told otherwise: :data:`FATROP_LADDER` or
+    :data:`LADDER`."""
+    return FATROP_LADDER if solver == "fatrop" else LADDER
 
 
 @dataclass(frozen=True)
