@@ -385,8 +385,12 @@ def test_resuming_a_run_that_ended_says_there_is_nothing_to_continue(
 
 @pytest.mark.parametrize(
     "interrupt",
-    [KeyboardInterrupt(), SystemError("CasADi's callback")],
-    ids=["KeyboardInterrupt", "SystemError"],
+    [
+        KeyboardInterrupt(),
+        SystemError("CasADi's callback"),
+        RuntimeError("Error calling __set_name__ on 'Field' instance"),
+    ],
+    ids=["KeyboardInterrupt", "SystemError", "RuntimeError"],
 )
 def test_ctrl_c_in_the_report_exits_130_and_says_the_run_is_saved(
     tiny_run, tmp_path, capsys, monkeypatch, interrupt

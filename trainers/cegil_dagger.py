@@ -112,6 +112,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the trainer; returns the exit code (see the module docstring)."""
     parser = _parser()
     args = parser.parse_args(argv)
+    _import_torch_dynamo()
     with ExitStack() as cluster:  # a --scheduler's client (and LocalCluster) closes on the way out
         try:
             settings = _settings(args)
@@ -132,6 +133,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(str(e))
         with _sigterm_as_interrupt():
             return _train(run, resumed=args.resume is not None)
+
+
+def _import_torch_dynamo() -> None:
+    """Import ``torch._dynamo`` (~2 s) before the run, not where torch does: at the first
+    optimizer, in iteration 1. Its import runs dataclass code through ``exec``, and a Ctrl-C
+    landing there leaves CPython 3.11 flagged to kill itself by SIGINT at exit, whatever the
+    trainer did with the interrupt (seen in CI: exit -2 instead of 130, the run's message
+    printed). Here, nothing of a run exists yet to lose."""
+    import torch._dynamo  # noqa: F401
 
 
 def _train(run: Run, resumed: bool) -> int:
@@ -197,18 +207,21 @@ def _stop_code() -> int:
 
 @contextmanager
 def _interrupts() -> Iterator[None]:
-    """Ctrl-C as a KeyboardInterrupt, also where C code turned it into a SystemError."""
+    """Ctrl-C as a KeyboardInterrupt, also where C code or Python's own machinery turned it
+    into a SystemError or a RuntimeError."""
     try:
         yield
-    except SystemError as e:
+    except (SystemError, RuntimeError) as e:
         if not _from_interrupt(e):
             raise
         raise KeyboardInterrupt from e
 
 
 def _from_interrupt(error: BaseException | None) -> bool:
-    """Whether ``error`` comes from Ctrl-C: a KeyboardInterrupt raised while C code (CasADi's
-    array conversion, measured in CI) called back into Python surfaces as a SystemError."""
+    """Whether ``error`` comes from Ctrl-C. A KeyboardInterrupt raised while C code (CasADi's
+    array conversion, measured in CI) called back into Python surfaces as a SystemError; one
+    raised in a class body that an import creates (torch imports ``torch._dynamo`` at the
+    first optimizer, in iteration 1) surfaces as a RuntimeError from ``__set_name__``."""
     while error is not None:
         if isinstance(error, KeyboardInterrupt):
             return True
