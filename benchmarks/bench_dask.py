@@ -19,6 +19,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from benchmarks.common import load_note, median_time, write_section
+from cegil_gym.case_studies import ROBOT_SETTINGS
 from cegil_gym.executors import DaskExecutor, Executor, connect
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.rollout import Trajectory, rollout
@@ -26,8 +27,8 @@ from trainers.grid import get_init_samples
 
 LOCAL_WORKERS = 2
 MACHINES = (1, 2, 4, 8, 16)
-NEIGH_BATCH = 128
-"""Traces of one fixAndMerge at the default ``--neigh-budget``."""
+NEIGH_BATCH = ROBOT_SETTINGS["neigh_budget"]
+"""Traces of one fixAndMerge at the flying robot's default ``--neigh-budget``."""
 
 
 def _no_op(*task: object) -> list[Trajectory]:

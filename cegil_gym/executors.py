@@ -119,10 +119,11 @@ class DaskExecutor:
     ``allowed-failures``); a KeyboardInterrupt while waiting cancels the tasks not yet done.
     """
 
-    task_size: ClassVar[int] = 2
+    task_size: ClassVar[int] = 4
     """Measured (``benchmarks/bench_dask.py``): on a LocalCluster a no-op task carrying a
-    chunk's arguments costs ~11-17 ms one at a time and ~5-6 ms queued, a trace ~160-230 ms;
-    two traces a task keep that under 4%, and 4 tasks per worker still balance the load."""
+    chunk's arguments costs ~11-22 ms one at a time and ~5-9 ms queued. A trace took ~160-230 ms
+    on IPOPT's expert, when two traces a task kept that under 4%; on fatrop's it takes ~130 ms,
+    and two traces a task came to 8.7%, so four; 4 tasks per worker still balance the load."""
 
     def __init__(self, client: Client) -> None:
         self.client = client
