@@ -11,6 +11,7 @@ warm solvers, IPOPT's or fatrop's, and compiles them on request.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import shutil
@@ -428,23 +429,18 @@ def build_solvers(
     ipopt = {"tol": tol, "max_iter": max_iter, "print_level": 0, "sb": "yes", **_COMMON_OPTIONS}
     if solver == "fatrop":
         equality = [bool(e) for e in np.asarray(lbg) == np.asarray(ubg)]
-        fatrop = {"tol": tol, "max_iter": max_iter, "print_level": 0}
-
-        def make(source: dict[str, Any] | str, warm: bool) -> ca.Function:
-            options = {**fatrop, **(_FATROP_WARM_OPTIONS if warm else {})}
-            return _fatrop(name, source, options, equality)
+        options = {"tol": tol, "max_iter": max_iter, "print_level": 0}
+        warm_options = {**options, **_FATROP_WARM_OPTIONS}
+        make: Callable[..., ca.Function] = functools.partial(_fatrop, equality=equality)
     else:
-
-        def make(source: dict[str, Any] | str, warm: bool) -> ca.Function:
-            return _ipopt(name, source, {**ipopt, **(_WARM_OPTIONS if warm else {})})
-
-    cold = make(source, warm=False)
+        options, warm_options, make = ipopt, {**ipopt, **_WARM_OPTIONS}, _ipopt
+    cold = make(name, source, options)
     if jit:
         source = str(_compiled_library(cold, Path(cache_dir or _default_cache())))
-        cold = make(source, warm=False)
+        cold = make(name, source, options)
     return NLPSolvers(
         Solver(cold),
-        Solver(make(source, warm=True)),
+        Solver(make(name, source, warm_options)),
         guess,
         *(np.asarray(b, dtype=float) for b in (lbx, ubx, lbg, ubg)),
         layout=layout,
