@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import re
 import shutil
 import signal
@@ -11,6 +12,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import psutil
@@ -27,6 +29,7 @@ from trainers.config import Config, configure
 from trainers.dataset import Dataset
 from trainers.evaluate import main as evaluate_main
 from trainers.grid import StateGrid
+from trainers.policies import fit_policy as real_fit_policy
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Run
 
 from .conftest import TINY_RUN, monitored_episode
@@ -355,6 +358,34 @@ def test_ctrl_c_before_the_first_iteration_leaves_nothing_to_resume(tmp_path: Pa
     with pytest.raises(SystemExit) as stop:
         main(["--resume", str(run)])
     assert stop.value.code == 2
+
+
+class _SignalsWhenCollected:
+    """An object whose finalizer sends this process SIGINT: Python prints the KeyboardInterrupt
+    raised there as "Exception ignored in" and drops it (measured in CI: tqdm's ``__del__``)."""
+
+    def __del__(self) -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+
+
+def test_a_ctrl_c_that_a_finalizer_swallows_still_stops_the_run(tmp_path, capsys, monkeypatch):
+    """Ctrl-C landing in a finalizer during iteration 2's training: exit 130 with iteration 1
+    kept, not a run that goes on to k_max as if nothing had happened."""
+    trainings = itertools.count(1)
+
+    def fit_policy(*args: object, **kwargs: object) -> object:
+        if next(trainings) == 2:
+            _SignalsWhenCollected()  # collected at once, its interrupt swallowed
+        return real_fit_policy(*args, **kwargs)
+
+    monkeypatch.setattr("trainers.run.fit_policy", fit_policy)
+    swallowed: list[Any] = []
+    monkeypatch.setattr(sys, "unraisablehook", swallowed.append)
+    assert main([*TINY_RUN, "--output-dir", str(tmp_path)]) == EXIT_INTERRUPTED
+    assert [s.exc_type for s in swallowed] == [KeyboardInterrupt]
+    assert "iteration 1 is the last finished one" in capsys.readouterr().err
+    rows = json.loads((run_dir(tmp_path) / "report.json").read_text())["iterations"]
+    assert [r["iteration"] for r in rows] == [1]
 
 
 def _ended(tiny_run: tuple[Path, int], tmp_path: Path, status: str) -> Path:

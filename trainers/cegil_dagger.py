@@ -29,7 +29,6 @@ import json
 import shutil
 import signal
 import sys
-import threading
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import ExitStack, contextmanager
@@ -38,6 +37,7 @@ from typing import Any
 
 from cegil_gym.executors import connect
 from cegil_gym.problems import check_problem
+from trainers import stops
 from trainers.cegil import cegil
 from trainers.config import Config, configure, load_toml, parse_eps
 from trainers.dagger import dagger
@@ -48,8 +48,6 @@ from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Run
 EXIT_CODES = {NO_COUNTER_EXAMPLE: 0, NO_NEW_DATA: 3, NEW_DATA: 4}
 EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 143
-_TERMINATED: list[int] = []
-"""SIGTERMs received by :func:`_terminate`, which this process turns into KeyboardInterrupt."""
 
 
 # -- command line ---------------------------------------------------------------------------
@@ -131,7 +129,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 run.executor = executor
         except (ValueError, TypeError, OSError, ImportError) as e:
             parser.error(str(e))
-        with _sigterm_as_interrupt():
+        with stops.stop_signals():
             return _train(run, resumed=args.resume is not None)
 
 
@@ -160,12 +158,14 @@ def _train(run: Run, resumed: bool) -> int:
             status = (cegil if run.config.algorithm == "cegil" else dagger)(run)
             if run.needs_certificate():
                 run.certify()
+            stops.check()
     except KeyboardInterrupt:
         return _interrupted(run, resumed)
     elapsed = time.perf_counter() - started
     try:
         with _interrupts():
             report(run.dir, n_jobs=run.config.n_jobs, executor=run.executor)
+            stops.check()
     except KeyboardInterrupt:
         return _interrupted_report(run)
     print(
@@ -176,33 +176,6 @@ def _train(run: Run, resumed: bool) -> int:
     if run.certificate is not None:
         print(f"certificate: {run.certificate.summary()}", flush=True)
     return EXIT_CODES[status]
-
-
-@contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM ends the run as Ctrl-C does: the last whole iteration kept, the expert's worker
-    pool shut down (Python's default death by SIGTERM left the joblib workers running), exit
-    143. Only the main thread can set a handler; elsewhere SIGTERM keeps its own."""
-    _TERMINATED.clear()
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGTERM, _terminate)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _terminate(signum: int, frame: Any) -> None:
-    """The SIGTERM handler: a KeyboardInterrupt, remembered as a termination."""
-    _TERMINATED.append(signum)
-    raise KeyboardInterrupt
-
-
-def _stop_code() -> int:
-    """The exit code of a stop by signal: 143 after a SIGTERM, else 130 (Ctrl-C)."""
-    return EXIT_TERMINATED if _TERMINATED else EXIT_INTERRUPTED
 
 
 @contextmanager
@@ -250,9 +223,14 @@ def _interrupted(run: Run, resumed: bool) -> int:
     return _stop_code()
 
 
+def _stop_code() -> int:
+    """The exit code of a stop by signal: 143 after a SIGTERM, else 130 (Ctrl-C)."""
+    return EXIT_TERMINATED if stops.terminated() else EXIT_INTERRUPTED
+
+
 def _stopped() -> str:
     """How the stop reads in its message."""
-    return "terminated (SIGTERM)" if _TERMINATED else "interrupted"
+    return "terminated (SIGTERM)" if stops.terminated() else "interrupted"
 
 
 def _interrupted_report(run: Run) -> int:

@@ -29,6 +29,7 @@ from cegil_gym.executors import Executor, JoblibExecutor
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.rollout import Policy, Settle, Trajectory, rollout
 from cegil_gym.stl.mining import similarity_from_fronts
+from trainers import stops
 from trainers.certificate import Certificate, Judgement, certify, validate
 from trainers.config import Config
 from trainers.dataset import Dataset
@@ -319,13 +320,15 @@ class Run:
 
     @contextmanager
     def timed(self, phase: str) -> Iterator[None]:
-        """Add the wall time of the block to this iteration's ``phase`` (report.json, the line)."""
+        """Add the wall time of the block to this iteration's ``phase`` (report.json, the line),
+        then stop if a Ctrl-C came in the block and something swallowed it (:mod:`.stops`)."""
         started = time.perf_counter()
         try:
             yield
         finally:
             elapsed = time.perf_counter() - started
             self._phases[phase] = self._phases.get(phase, 0.0) + elapsed
+        stops.check()
 
     def save(self) -> None:
         """Checkpoint the run all or nothing (:func:`trainers.storage.commit`): dataset, policy,
