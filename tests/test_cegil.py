@@ -386,6 +386,10 @@ def test_a_ctrl_c_that_a_finalizer_swallows_still_stops_the_run(tmp_path, capsys
     assert "iteration 1 is the last finished one" in capsys.readouterr().err
     rows = json.loads((run_dir(tmp_path) / "report.json").read_text())["iterations"]
     assert [r["iteration"] for r in rows] == [1]
+    try:
+        Run.resume(run_dir(tmp_path), {}).save()
+    except KeyboardInterrupt:
+        pytest.fail("the stop outlived its run: a later run in this process was stopped too")
 
 
 def _ended(tiny_run: tuple[Path, int], tmp_path: Path, status: str) -> Path:

@@ -20,7 +20,7 @@ from typing import Any
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 """The signals that stop a run: Ctrl-C, and SIGTERM (``kill``, ``timeout``, a batch system)."""
 _RECEIVED: list[int] = []
-"""The stop signals received since :func:`stop_signals` began, in order."""
+"""The stop signals received in the current :func:`stop_signals`, in order."""
 
 
 @contextmanager
@@ -29,7 +29,8 @@ def stop_signals() -> Iterator[None]:
     SIGTERM then ends the run as Ctrl-C does: the last whole iteration kept, the expert's
     worker pool shut down (Python's default death by SIGTERM left the joblib workers running).
     A signal ignored when the run starts (SIGINT of a ``nohup`` job) stays ignored. Only the
-    main thread can set handlers; elsewhere both signals keep theirs."""
+    main thread can set handlers; elsewhere both signals keep theirs. What was received is
+    forgotten on exit, so a run used afterwards in the same process is not stopped by it."""
     _RECEIVED.clear()
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -44,6 +45,7 @@ def stop_signals() -> Iterator[None]:
         for s, handler in previous.items():
             if handler is not signal.SIG_IGN:
                 signal.signal(s, handler)
+        _RECEIVED.clear()
 
 
 def _stop(signum: int, frame: Any) -> None:
