@@ -122,8 +122,8 @@ def train_imitation(
 
     One env, so that every expert query labels a kept transition (imitation drops the partial
     episodes of the other envs at the end of a round, and queries the expert for them too).
-    The NMPC flags instead of raising on an IPOPT failure: imitation cannot drop a trace, a
-    failed solve keeps IPOPT's last iterate as the label and is counted.
+    The NMPC flags instead of raising on a failed solve: imitation cannot drop a trace, a
+    failed solve keeps the solver's last iterate as the label and is counted.
 
     :param net_arch: hidden layers of the policy's mean (the value head gets none: BC does
         not train it).
@@ -195,6 +195,7 @@ def train_imitation(
             "stable_baselines3": stable_baselines3.__version__,
             "rounds": trainer.round_num,
             "expert_solves": stats.solves,
+            "expert_solver": expert.expert.solver,
             "expert_failures": stats.failures,
             "warm_solves": stats.warm_solves,
             "expert_seconds": sum(stats.solve_times),
@@ -295,9 +296,9 @@ def section(
         f"trained by BC's Gaussian log-likelihood (plus {info['ent_weight']:g} x entropy), not "
         'by our RMSE. It is judged like the learners of "Learning": violations of '
         "Phi(p_bar) out of 100,000 held-out uniform starts of X0, sigma against the expert on "
-        f"the held-out judging starts. Expert failures (IPOPT, flagged and kept "
-        f"as labels): {info['expert_failures']}. Wall: DAgger's `train` call (imitation), of "
-        f"which the NMPC's solves took {info['expert_seconds']:.0f} s "
+        f"the held-out judging starts. Expert failures ({info['expert_solver']} with its "
+        f"ladder, flagged and kept as labels): {info['expert_failures']}. Wall: DAgger's "
+        f"`train` call (imitation), of which the NMPC's solves took {info['expert_seconds']:.0f} s "
         f"({info['warm_solves'] / info['expert_solves']:.0%} warm-started: an executed learner "
         f"action breaks the NMPC's plan); the run's iterations (CEGIL). {load}.\n\n" + table(rows)
     )

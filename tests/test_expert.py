@@ -391,6 +391,11 @@ def test_each_solver_gets_its_default_ladder() -> None:
     assert FlyingRobotMPC(solver="fatrop", ladder=())._config["ladder"] == ()
 
 
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_an_expert_says_which_solver_it_runs_also_once_unpickled(solver: str) -> None:
+    assert pickle.loads(pickle.dumps(FlyingRobotMPC(solver=solver))).solver == solver
+
+
 def test_batch_equals_rows(expert: FlyingRobotMPC) -> None:
     batch = np.stack([observation(seed) for seed in range(4)])
     expert.reset()

@@ -538,8 +538,13 @@ class NMPC:
         self._plans: dict[int, _Plan] = {}
 
     @property
+    def solver(self) -> NLPSolver:
+        """The NLP solver of the cold and warm solves (the ladder's rungs run IPOPT)."""
+        return self._solvers.solver
+
+    @property
     def last_status(self) -> list[str]:
-        """IPOPT's return status of each row's last attempt in the last :meth:`predict`."""
+        """The NLP solver's return status of each row's last attempt in the last :meth:`predict`."""
         return [attempts[-1].status for attempts in self.last_attempts]
 
     def _check_config(self, config: dict[str, Any]) -> None:
