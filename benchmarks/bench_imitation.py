@@ -14,8 +14,8 @@ the project (gymnasium >= 1.2, SB3 >= 2.7), so the benchmark has two halves:
   learner an SB3 ``ActorCriticPolicy`` with the paper's hidden layers, stopped once the expert
   has solved about N NLPs; it exports the policy's weights as plain tensors (:func:`export`);
 * judging, in the project's venv: :func:`load` rebuilds the policy, which is judged like
-  ``bench_learning``'s learners (violations of Phi(p_bar) from 10,000 uniform starts in X0 plus
-  its corners, min robustness, sigma against the expert on the CEGIL run's judging starts).
+  ``bench_learning``'s learners (violations of Phi(p_bar) from the trainer's held-out uniform
+  starts of X0, min robustness, sigma against the expert on the CEGIL run's judging starts).
 
 Only modules that import under both gymnasium 0.29 and 1.x are imported at the top; each half
 imports its own side (imitation, or the trainers) inside its functions. With ``IMITATION_PYTHON``
