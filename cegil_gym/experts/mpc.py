@@ -231,8 +231,8 @@ def _block_nlp(
         gaps.append(step(x_prev, u_i) - x_i)
         cost += ca.sumsqr(weights * x_i) + ca.sumsqr(rate_weight * (u_i - u_prev))
         x_prev, u_prev = x_i, u_i
-    nlp = {"x": ca.vertcat(ca.vec(states), ca.vec(thrusts)), "p": obs, "f": cost}
-    nlp["g"] = ca.vertcat(*gaps)
+    x = ca.vertcat(ca.vec(states), ca.vec(thrusts))
+    nlp = {"x": x, "p": obs, "f": cost, "g": ca.vertcat(*gaps)}
     return nlp, block_layout((dyn.STATE_DIM, dyn.ACTION_DIM), (dyn.STATE_DIM,), horizon)
 
 
