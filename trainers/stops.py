@@ -17,8 +17,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-SIGNALS = (signal.SIGINT, signal.SIGTERM)
-"""The signals that stop a run: Ctrl-C, and SIGTERM (``kill``, ``timeout``, a batch system)."""
+from cegil_gym.experts.nmpc import STOP_SIGNALS
+
 _RECEIVED: list[int] = []
 """The stop signals received in the current :func:`stop_signals`, in order."""
 
@@ -35,7 +35,7 @@ def stop_signals() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = {s: signal.getsignal(s) for s in SIGNALS}
+    previous = {s: signal.getsignal(s) for s in STOP_SIGNALS}
     for s, handler in previous.items():
         if handler is not signal.SIG_IGN:
             signal.signal(s, _stop)
