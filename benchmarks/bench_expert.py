@@ -36,7 +36,7 @@ from joblib import Parallel, delayed
 from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, write_section
 from cegil_gym import EPISODE_STEPS
 from cegil_gym.experts import FATROP_LADDER, LADDER, Attempt, FlyingRobotMPC, Rung
-from cegil_gym.experts.nmpc import SUCCESS_STATUSES
+from cegil_gym.experts.nmpc import SUCCESS_STATUSES, default_ladder, default_nlp_solver
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import rollout
 
@@ -244,7 +244,7 @@ def failure_tables(
     bounds = np.cumsum([0, *(len(s) for s in states.values())])
     sets = {name: slice(a, b) for name, a, b in zip(states, bounds[:-1], bounds[1:], strict=True)}
     sets["all"] = slice(None)
-    solver = FlyingRobotMPC()._config["solver"]
+    solver = default_nlp_solver()
     passes = {f"{solver}, no ladder": before, f"{solver}, ladder": after, "ipopt, ladder": ipopt}
     for name, part in sets.items():
         for label, solves in passes.items():
@@ -263,21 +263,21 @@ def failure_tables(
             )
             print(table[-1], flush=True)
 
-    tight = FlyingRobotMPC(tol=1e-10, max_iter=3000, ladder=(), solver="ipopt")
-    tight = solve_cold(tight, observations[rows])
+    reference = FlyingRobotMPC(tol=1e-10, max_iter=3000, ladder=(), solver="ipopt")
+    tight = solve_cold(reference, observations[rows])
     candidates = [
         "| rung, alone | start | IPOPT options | rescued | its iterations median / max "
         "| max abs action error |",
         "|---|---|---|---:|---:|---:|",
     ]
-    default_ladder = FlyingRobotMPC()._config["ladder"]
+    ladder = default_ladder(solver)
     for rung in CANDIDATES:
         solves = solve_cold(FlyingRobotMPC(ladder=(rung,), on_failure="flag"), observations[rows])
         ok = ~solves.failed
         its = [a[-1].iterations for a, good in zip(solves.attempts, ok, strict=True) if good]
         error = np.abs(solves.actions - tight.actions)[ok]
         options = ", ".join(f"{k} {v}" for k, v in rung.ipopt) or "the expert's tol, max_iter"
-        kept = " (in the default ladder)" if rung in default_ladder else ""
+        kept = " (in the default ladder)" if rung in ladder else ""
         candidates.append(
             f"| {rung.name}{kept} | {rung.guess} | {options} | {int(ok.sum())} / {len(rows)} | "
             + (f"{np.median(its):.0f} / {max(its)} | {error.max():.1e} |" if its else "- | - |")
