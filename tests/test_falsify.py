@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import trace_robustness
 from cegil_gym.specs import PSTLParameter, PSTLSpec
 from cegil_gym.stl import parse
-from trainers.falsify import METHODS, falsify, nelder_mead
+from trainers.falsify import DEFAULT_METHOD, METHODS, falsify, nelder_mead
 
 FLYING_ROBOT = make_problem("FlyingRobot-v0")
 X0 = FLYING_ROBOT.x0
@@ -44,6 +45,21 @@ BALL = dataclasses.replace(
 )
 
 
+def funnel(radius: float, flat: float) -> PSTLSpec:
+    """Violated within ``radius`` of TARGET; rho = min(distance, ``flat``) - ``radius``: flat
+    (no hint where to look) farther than ``flat`` from TARGET, descending inside."""
+
+    def signals(states: np.ndarray) -> dict[str, np.ndarray]:
+        return {"y": np.minimum(distance_signals(states)["y"], flat)}
+
+    return PSTLSpec(parse("always(y >= r)"), (PSTLParameter("r", radius, -1, 1, -1),), signals)
+
+
+# A ball of 6.4e-5 of X0 (pi^2 r^4 / 2) in a funnel of 1.9% (r = 0.25) on a plateau.
+RARE = dataclasses.replace(FLYING_ROBOT, spec=funnel(0.06, 0.25))
+RARE_SHARE = np.pi**2 / 2 * 0.06**4
+
+
 def ball_robustness(starts: np.ndarray) -> np.ndarray:
     """rho of BALL by hand: the distance of each start from TARGET (X0 scaled), less RADIUS."""
     return np.linalg.norm((starts[:, FREE] - X0.low[FREE]) / SPAN - TARGET, axis=1) - RADIUS
@@ -62,6 +78,32 @@ def test_finds_a_small_interior_region(method):
     assert rho == sorted(rho) and len(rho) == len(inside)
     found = {tuple(t.initial_state) for t in result.counter_examples}
     assert found == {tuple(s) for s in inside}
+
+
+def test_cross_entropy_finds_a_rare_region_that_uniform_sampling_misses():
+    """600 uniform starts meet the ball with probability 1 - (1 - 6.4e-5)^600 = 4%; the
+    kernels around the lowest-rho starts lead into the funnel, then down it, into the ball."""
+    assert 1 - (1 - RARE_SHARE) ** 600 < 0.04
+    for seed in range(3):
+        result = falsify(Coast(), RARE, budget=600, method="cross-entropy", seed=seed)
+        assert result.simulations == 600
+        assert len(result.counter_examples) >= 5, f"seed {seed}: {result.min_robustness}"
+        inside = ball_robustness(result.starts) + RADIUS < 0.06  # within the ball
+        assert inside.sum() == len(result.counter_examples)
+    uniform = falsify(Coast(), RARE, budget=600, method="random", seed=0)
+    assert not uniform.counter_examples  # as likely as 96%: seed 0 is one such
+
+
+def test_cross_entropy_keeps_exploring_a_loop_that_never_violates():
+    """With no violation to find, the kernels go down to rho's minimum and the defensive
+    uniform share keeps sampling the rest of X0."""
+    safe = dataclasses.replace(FLYING_ROBOT, spec=funnel(-0.01, 0.25))  # rho >= 0.01
+    result = falsify(Coast(), safe, budget=3000, method="cross-entropy", seed=0)
+    assert result.simulations == 3000 and not result.counter_examples
+    assert result.min_robustness < 0.05  # down the funnel: 0.26 at its rim, 0.01 at its bottom
+    u = (result.starts[:, FREE] - X0.low[FREE]) / SPAN
+    far = np.linalg.norm(u - TARGET, axis=1) > 0.5
+    assert 0.1 < far.mean() < 0.5  # and looked elsewhere too, a quarter of the batch uniform
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -142,3 +184,49 @@ def test_nelder_mead_takes_scipys_steps(minimum, x0):
     best = points[np.argmin([fun(p) for p in points])]
     np.testing.assert_allclose(best, reference.x, atol=1e-12)
     np.testing.assert_allclose(best, np.clip(minimum, 0, 1), atol=2e-3)
+
+
+def test_command_line_falsifies_a_run_and_a_policy_file(tiny_run, capsys):
+    """``python -m trainers.falsify``: the JSON of a run directory, and the same search of its
+    ``policy.pt`` given as a file, with exit 1 iff a counter-example was found."""
+    from trainers.falsify.__main__ import main
+
+    directory, _ = tiny_run
+    flags = ["--budget", "128", "--seed", "3", "--json"]
+    code = main([str(directory), *flags])
+    found = json.loads(capsys.readouterr().out)
+    keys = {"method", "budget", "simulations", "simulations_to_first", "counter_examples",
+            "cells", "min_robustness", "worst_start"}  # fmt: skip
+    assert keys <= found.keys() and found["method"] == DEFAULT_METHOD
+    assert found["budget"] == found["simulations"] == 128
+    assert code == (1 if found["counter_examples"] else 0)
+    assert (found["simulations_to_first"] is None) == (found["counter_examples"] == 0)
+    assert 0 < found["cells"] <= found["counter_examples"] or found["counter_examples"] == 0
+    assert found["min_robustness"] < 0 or found["counter_examples"] == 0
+    assert main([str(directory / "policy.pt"), "--problem", "FlyingRobot-v0", *flags]) == code
+    assert json.loads(capsys.readouterr().out) == found
+    assert main([str(directory), "--budget", "128", "--seed", "3"]) == code
+    assert f"counter-examples: {found['counter_examples']:,}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["{run}/nothing.pt"], "no such run directory or policy file"),
+        (["{run}", "--method", "breach"], "invalid choice: 'breach'"),
+        (["{run}", "--problem", "FlyingRobot-v0"], "a run directory says its own problem"),
+        (["{run}/policy.pt", "--problem", "AdaptiveCruise-v0"], "does not take"),
+        (["{run}/report.json"], "is not a policy"),
+        (["{run}", "--budget", "0"], "--budget and --stop-after must be >= 1"),
+    ],
+)
+def test_command_line_bad_input_exits_2_before_simulating(
+    tiny_run, capsys, monkeypatch, args, message
+):
+    from trainers.falsify import __main__ as cli
+
+    monkeypatch.setattr(cli, "falsify", lambda *a, **k: pytest.fail("it simulated"))
+    with pytest.raises(SystemExit) as exit_:
+        cli.main([a.format(run=tiny_run[0]) for a in args])
+    assert exit_.value.code == 2
+    assert message in capsys.readouterr().err
