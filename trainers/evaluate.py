@@ -22,6 +22,7 @@ import torch
 
 from cegil_gym.deploy import ExportedPolicy
 from cegil_gym.problems import Box, make_problem
+from cegil_gym.rollout import Policy
 from trainers.certificate import HELD_OUT_SEED, Judgement, certify, judge
 from trainers.config import Config
 from trainers.falsify import corners, from_unit
@@ -31,6 +32,15 @@ from trainers.policies import load_policy, numpy_form
 def corner_starts(x0: Box) -> np.ndarray:
     """Every corner of X0 over its free dimensions, (2^d, dim)."""
     return from_unit(x0, corners(int((~x0.fixed).sum())))
+
+
+def load_controller(path: Path) -> Policy:
+    """A saved policy as the trainer judged it: a ``.pt`` in its NumPy form, an ``.onnx`` or
+    ``.npz`` export as it is (:class:`~cegil_gym.deploy.ExportedPolicy`).
+
+    :raises OSError, KeyError, ValueError: no such file, or not a policy.
+    """
+    return numpy_form(load_policy(path)) if path.suffix == ".pt" else ExportedPolicy.load(path)
 
 
 def worst(judgement: Judgement) -> str:
@@ -58,9 +68,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     path = args.policy or args.run_dir / "policy.pt"
     try:
         config = json.loads((args.run_dir / "report.json").read_text())["config"]
-        # A .pt as the trainer judged it (its NumPy form), an export as it is.
-        is_pt = path.suffix == ".pt"
-        policy = numpy_form(load_policy(path)) if is_pt else ExportedPolicy.load(path)
+        policy = load_controller(path)
     except (OSError, KeyError, ValueError) as e:
         parser.error(f"{args.run_dir} is not a finished run directory or {path} no policy: {e}")
     samples = args.samples
