@@ -33,7 +33,7 @@ from trainers.certificate import (
 from trainers.config import Config
 from trainers.evaluate import main as evaluate_main
 from trainers.policies import make_policy
-from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, Run
+from trainers.run import FINAL_SEARCH, NEW_DATA, NO_COUNTER_EXAMPLE, VALIDATION, Run
 
 
 @pytest.mark.parametrize(("k", "n"), [(0, 10_000), (0, 37), (3, 1000), (12, 100_000)])
@@ -77,7 +77,7 @@ def _norm_spec(threshold: float) -> PSTLSpec:
 def _trained_run(tmp_path: Path, threshold: float, **settings: object) -> Run:
     """A run after iteration 1 (the epsilon-net traces, one network), judged by ``_norm_spec``."""
     tiny = dict(eps=1.2, n_jobs=1, progress=False, epochs=5, budget=1, method="random",
-                neigh_budget=4, validation=512, certificate=256)  # fmt: skip
+                neigh_budget=4, validation=512, final_search=256, certificate=256)  # fmt: skip
     config = Config(**{**tiny, **settings, "output_dir": str(tmp_path)})
     run = Run(config, tmp_path)
     run.problem = dataclasses.replace(run.problem, spec=_norm_spec(threshold))
@@ -172,6 +172,26 @@ def test_validation_turns_a_missed_violation_into_new_data(tmp_path: Path) -> No
     row = run.record(status, 0.0, trained=False)
     assert (row.validation_samples, row.validation_violations) == (512, violations)
     assert f"validation {violations} of 512 violate" in row.summary()
+    assert row.source == VALIDATION and row.final_search_counter_examples is None
+
+
+def test_the_final_search_finds_what_the_validation_missed(tmp_path: Path) -> None:
+    """A region of ~5e-5 of X0 (the far corners, ||x0|| > 6.33): 512 uniform starts miss it
+    with probability 97%; the final search (cross-entropy) finds it in 1,024."""
+    threshold = 6.33
+    run = _trained_run(tmp_path, threshold, method="cross-entropy", final_search=1024, seed=1)
+    assert _violating_share(run, threshold) < 1e-4
+    run.iteration = 2
+    data, status = get_new_data(run)
+    assert run._falsified.counter_examples == [] and run._validated.violations == 0
+    found = run._final_searched.counter_examples
+    assert found and all(np.linalg.norm(t.initial_state) > threshold for t in found)
+    assert run.cex_source == FINAL_SEARCH
+    assert status == NEW_DATA and len(data) > len(run.dataset)  # fixAndMerge used them
+    row = run.record(status, 0.0, trained=False)
+    assert (row.final_search_simulations, row.final_search_counter_examples) == (1024, len(found))
+    assert row.source == FINAL_SEARCH and row.final_search_min_robustness < 0
+    assert f"final search {len(found)} cex in 1,024 | cex from final search" in row.summary()
 
 
 def test_validation_zero_is_the_papers_loop(tmp_path: Path) -> None:
@@ -179,6 +199,7 @@ def test_validation_zero_is_the_papers_loop(tmp_path: Path) -> None:
     run.iteration = 2
     data, status = get_new_data(run)
     assert status == NO_COUNTER_EXAMPLE and data is run.dataset and run._validated is None
+    assert run._final_searched is None  # the paper's loop has no final search either
 
 
 def test_validation_starts_are_a_stream_of_their_own(tmp_path: Path) -> None:
@@ -200,6 +221,9 @@ def test_k_max_checks_the_last_network(tmp_path: Path) -> None:
     assert cegil(clean) == NO_COUNTER_EXAMPLE
     assert [r.iteration for r in clean.history] == [2]  # iteration 1 was run by the helper
     assert clean.history[-1].validation_violations == 0
+    assert clean.history[-1].final_search_counter_examples == 0
+    assert clean.history[-1].final_search_simulations == 256
+    assert clean.history[-1].source is None
 
     dirty = _trained_run(tmp_path / "dirty", 6.1, k_max=1)
     assert cegil(dirty) == NEW_DATA  # the check found violations: k_max, nothing recorded

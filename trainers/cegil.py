@@ -3,12 +3,13 @@
 * Algorithm 1 is :func:`cegil`: ``getNewData`` then ``Train`` until no new data or k > k_max;
 * Algorithm 2 is :func:`get_new_data`: epsilon-net traces of the expert first (``simNominal``
   then ``gridFilter``), afterwards ``falsify`` the current network, and when that finds
-  nothing, ``validation`` i.i.d. uniform starts of X0 (beyond the paper: their violations are
-  counter-examples too; :mod:`trainers.certificate`);
+  nothing, ``validation`` i.i.d. uniform starts of X0, and when they are clean, a ``final
+  search``, the falsifier with a larger budget (beyond the paper: their violations are
+  counter-examples too; :mod:`trainers.certificate`, :mod:`trainers.falsify`);
 * Algorithm 3 is :func:`fix_and_merge`: ``gridFilter`` the counter-example traces minus
   ``Cover(D)``, ``selectNeigh``, ``simNominal`` from those states, ``gridFilter(D ∪ Fixed)``.
 
-At k_max the last network is falsified and validated too (:func:`check_last_network`). The
+At k_max the last network is checked the same way (:func:`check_last_network`). The
 helpers ``simNominal``, ``gridFilter``, ``Cover``, ``falsify`` and ``Train`` are methods of
 :class:`trainers.run.Run`, bound to the run's problem and settings.
 """
@@ -34,7 +35,7 @@ def get_new_data(run: Run) -> tuple[Dataset, str]:
         run.starts = np.concatenate([run.starts, init_samples])
         init_traces = run.sim_nominal(init_samples)
         return run.grid_filter(run.to_dataset(init_traces)), NEW_DATA
-    cex_traces = run.counter_examples()  # search for counter-examples (then validate)
+    cex_traces = run.counter_examples()  # search for counter-examples (then validate, search)
     if cex_traces:
         return fix_and_merge(run, run.dataset, cex_traces)
     return run.dataset, NO_COUNTER_EXAMPLE  # success
@@ -103,9 +104,10 @@ def cegil(run: Run) -> str:
 
 
 def check_last_network(run: Run) -> str:
-    """At k_max, falsify and validate N_{k_max}, which the loop trained but never checked.
+    """At k_max, check N_{k_max} (falsify, validate, final search), which the loop trained but
+    never checked.
 
-    If both find nothing, iteration k_max + 1 is recorded as the loop would have recorded it,
+    If none finds anything, iteration k_max + 1 is recorded as the loop would have recorded it,
     "No counter-example found."; otherwise nothing is recorded (no expert time is spent on
     data that no network would be trained on) and the status stays "New data available",
     so that ``--resume DIR --k-max K`` goes on from iteration k_max + 1 as usual.
@@ -116,10 +118,8 @@ def check_last_network(run: Run) -> str:
     if not cex:
         run.end_iteration(NO_COUNTER_EXAMPLE, started, trained=False)
         return NO_COUNTER_EXAMPLE
-    validated = run._validated
-    found = validated.violations if validated else len(cex)
-    source = f"of {len(validated.starts):,} validation starts" if validated else "falsification"
-    print(f"k_max reached; the last network still fails: {found} counter-examples ({source})")
+    print(f"k_max reached; the last network still fails: {len(cex)} counter-examples "
+          f"(found by the {run.cex_source})")  # fmt: skip
     run.iteration -= 1
-    run._falsified, run._validated, run._phases = None, None, {}
+    run.discard_checks()
     return NEW_DATA

@@ -15,7 +15,7 @@ import numpy as np
 import cegil_gym  # noqa: F401  (registers the problems)
 from cegil_gym.executors import local_workers
 from cegil_gym.problems import Problem, list_problems, make_problem
-from trainers.falsify import METHODS
+from trainers.falsify import DEFAULT_METHOD, METHODS
 from trainers.policies import SCHEDULES
 
 Eps = float | list[float]
@@ -63,7 +63,7 @@ class Config:
     k_max: int = field(default=15, metadata={"help": "most iterations of Algorithm 1"})
     budget: int = field(default=2000, metadata={"help": "falsification budget, simulations"})
     method: str = field(
-        default="global-nelder-mead", metadata={"help": f"falsifier: {', '.join(METHODS)}"}
+        default=DEFAULT_METHOD, metadata={"help": f"falsifier: {', '.join(METHODS)}"}
     )
     validation: int = field(
         default=100_000,
@@ -76,6 +76,11 @@ class Config:
         default=True,
         metadata={"help": "end a validation at the first round of batches (2,048 starts each, "
                   "two per worker) that holds a violation; a clean one judges every start"},
+    )  # fmt: skip
+    final_search: int = field(
+        default=20_000,
+        metadata={"help": "simulations of a last falsification after a clean validation, "
+                  "before 'No counter-example found.' (0: none)"},
     )  # fmt: skip
     certificate: int = field(
         default=100_000,
@@ -180,7 +185,7 @@ class Config:
         for name in ("eps", "state_eps", "fine_eps", "lr", "warm_lr"):
             if not np.all(np.asarray(getattr(self, name)) > 0):
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("validation", "certificate", "settle"):
+        for name in ("validation", "final_search", "certificate", "settle"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.confidence < 1:

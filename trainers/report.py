@@ -457,7 +457,8 @@ def report(
     numbers = {
         "status": f"{last['status']} (after {last['iteration']} iterations)",
         "learner": f"{config.policy} ({config.algorithm}; eps {config.eps}, k_max {config.k_max}, "
-        f"falsification budget {config.budget}, validation {config.validation:,} starts)",
+        f"falsification {config.method}, budget {config.budget}, validation "
+        f"{config.validation:,} starts, final search {config.final_search:,})",
         "sigma(C, N), whole box": f"{sigma:.4f}",
         "what sigma means": "vol False(N) / vol False(C), the volume of the parameter "
         "valuations the learner N violates over the expert C's: 1 is the expert's, larger is "

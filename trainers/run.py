@@ -47,6 +47,10 @@ VALIDATION_STREAM = 1
 """Third word of the validation starts' seed, (seed, k, VALIDATION_STREAM)."""
 DAGGER_STREAM = 2
 """Third word of the seed of DAgger's rollout starts in iteration k, (seed, k, DAGGER_STREAM)."""
+FINAL_SEARCH_STREAM = 3
+"""Third word of the seed of the final search in iteration k, (seed, k, FINAL_SEARCH_STREAM)."""
+FALSIFICATION, VALIDATION, FINAL_SEARCH = "falsification", "validation", "final search"
+"""Where an iteration's counter-examples came from (``IterationReport.source``)."""
 
 
 @dataclass
@@ -70,6 +74,11 @@ class IterationReport:
     front: dict[str, Any] | None = None
     validation_samples: int = 0
     validation_violations: int | None = None
+    final_search_simulations: int = 0
+    final_search_counter_examples: int | None = None
+    final_search_min_robustness: float | None = None
+    source: str | None = None
+    """Which check found the counter-examples: falsification, validation or final search."""
     phases: dict[str, float] = dataclasses.field(default_factory=dict)
     epochs: int | None = None
     train_samples: int | None = None
@@ -88,12 +97,18 @@ class IterationReport:
             if self.validation_violations is None
             else f"{self.validation_violations} of {self.validation_samples:,} violate"
         )
+        searched = (
+            "-"
+            if self.final_search_counter_examples is None
+            else f"{self.final_search_counter_examples} cex in {self.final_search_simulations:,}"
+        )
         times = ", ".join(f"{name} {seconds:.0f}" for name, seconds in self.phases.items())
         return (
             f"iter {self.iteration} | data {self.dataset_size} | rmse train/val {rmse} | "
             f"sims {self.simulations} | expert failures {self.expert_failures} | "
             f"cex {self.counter_examples} | min rho {rho} | "
-            f"validation {validated} | "
+            f"validation {validated} | final search {searched} | "
+            f"cex from {self.source or '-'} | "
             f"coverage {100 * self.coverage_x0:.1f}% of X0, {self.visited_cells} cells | "
             f"sigma {sigma} | {self.wall_time:.0f} s ({times}) | {self.status}"
         )
@@ -140,6 +155,8 @@ class Run:
         self._expert_failures = 0
         self._falsified: FalsificationResult | None = None
         self._validated: Judgement | None = None
+        self._final_searched: FalsificationResult | None = None
+        self._source: str | None = None
         self._reference: ExpertReference | None = None
         self._phases: dict[str, float] = {}
         self.certificate: Certificate | None = None
@@ -253,12 +270,48 @@ class Run:
         )  # fmt: skip
         return self._validated.counter_examples
 
+    @_phase("final search")
+    def final_search(self) -> list[Trajectory]:
+        """The falsifier again with ``final_search`` simulations, on a seed stream of its own
+        (seed, k, FINAL_SEARCH_STREAM): the last look for rare violations before "No
+        counter-example found." that the falsifier's budget and the validation can miss."""
+        result = falsify(
+            self.controller(),
+            self.problem,
+            budget=self.config.final_search,
+            method=self.config.method,
+            seed=(self.config.seed, self.iteration, FINAL_SEARCH_STREAM),
+            progress=self.progress,
+        )
+        self._final_searched = result
+        self.starts = np.concatenate([self.starts, result.starts])
+        return result.counter_examples
+
     def counter_examples(self) -> list[Trajectory]:
-        """``falsify(N)``, then, if it finds nothing, the validation's uniform starts."""
-        cex = self.falsify()
-        if not cex and self.config.validation:
-            cex = self.validate()
-        return cex
+        """``falsify(N)``; if it finds nothing, the validation's uniform starts; if they are
+        clean too, the final search. The first check that finds any is the iteration's
+        ``source``."""
+        checks = [(FALSIFICATION, self.falsify)]
+        if self.config.validation:
+            checks.append((VALIDATION, self.validate))
+            if self.config.final_search:
+                checks.append((FINAL_SEARCH, self.final_search))
+        for source, check in checks:
+            if cex := check():
+                self._source = source
+                return cex
+        return []
+
+    @property
+    def cex_source(self) -> str | None:
+        """Which check found this iteration's counter-examples (None: none has yet)."""
+        return self._source
+
+    def discard_checks(self) -> None:
+        """Forget this iteration's falsification, validation, final search and phase times:
+        what :meth:`record` would have written, for an iteration that is not recorded."""
+        self._falsified, self._validated, self._final_searched = None, None, None
+        self._source, self._phases = None, {}
 
     def certify(self) -> Certificate:
         """The final policy's certificate on the held-out starts; its rho kept for the report."""
@@ -449,7 +502,7 @@ class Run:
                 sigma, front = self.judge()
         else:
             sigma, front = None, None
-        falsified, validated = self._falsified, self._validated
+        falsified, validated, searched = self._falsified, self._validated, self._final_searched
         report = IterationReport(
             iteration=self.iteration,
             status=status,
@@ -470,11 +523,16 @@ class Run:
             front=front,
             validation_samples=len(validated.starts) if validated else 0,
             validation_violations=validated.violations if validated else None,
+            final_search_simulations=searched.simulations if searched else 0,
+            final_search_counter_examples=len(searched.counter_examples) if searched else None,
+            final_search_min_robustness=searched.min_robustness if searched else None,
+            source=self._source,
         )
         self.history.append(report)
         self.certificate = None  # it was for the previous network
         self._expert_solves, self._expert_failures = 0, 0
-        self._falsified, self._validated = None, None
+        self._falsified, self._validated, self._final_searched = None, None, None
+        self._source = None
         return report
 
 
