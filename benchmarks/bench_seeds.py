@@ -1,17 +1,25 @@
 """How reliably the main job succeeds: the default run on several seeds, each judged afresh.
 
 Run: ``python -m benchmarks.bench_seeds [--seeds 0 1 2 3 4] [--quick] [--output-dir DIR]
-[--trainer-flags FLAGS] [--baseline DIR]``; writes the "Reliability across seeds" section of
-BENCHMARKS.md (on the defaults only). Each seed runs ``python -m trainers.cegil_dagger --seed S``
-as a user runs it (a subprocess, defaults otherwise); its final policy is then judged on
-``FRESH_SAMPLES`` uniform starts of X0 drawn with ``FRESH_SEED``, a set that neither the run's
-falsifier, its validation nor its certificate used, beside the run's own certificate from
+[--trainer-flags FLAGS] [--baseline DIR [--baseline-flags FLAGS]] [--fresh N]``; writes the
+"Reliability across seeds" section of BENCHMARKS.md (on the defaults only). Each seed runs
+``python -m trainers.cegil_dagger --seed S`` as a user runs it (a subprocess, defaults
+otherwise); its final policy is then judged on ``FRESH_SAMPLES`` uniform starts of X0 drawn
+with ``FRESH_SEED``, a set that neither the run's falsifier, its validation nor its
+certificate used, beside the run's own certificate from
 ``report.json``. With ``--output-dir``, a seed whose run there went to the end is judged, not
 run again. A second table gives each run's work and its cost (:mod:`benchmarks.work`).
 
+The table counts, per run, the iterations whose counter-examples the falsifier missed (found
+by the validation, or by the final search), and gives what the final search of the final
+network found.
+
 To try a lever: ``--trainer-flags "--neigh-budget 256" --output-dir B --baseline A``, where
 ``A`` holds the defaults' runs of the same seeds (an earlier ``--output-dir``); the two sets'
-work is then priced at the unit costs of both together, and their ratio printed.
+work is then priced at the unit costs of both together, and their ratio printed. The
+defaults against an old setting: ``--output-dir B --baseline A --baseline-flags FLAGS``, where
+``A`` holds the runs of ``--trainer-flags FLAGS``; the comparison then goes to BENCHMARKS.md
+too.
 """
 
 from __future__ import annotations
@@ -46,15 +54,20 @@ from trainers.run import NO_COUNTER_EXAMPLE
 
 FRESH_SEED = 20261215
 """Seed of the judging starts: not the held-out certificate's (12345), nor a run's streams."""
-FRESH_SAMPLES = 10_000
+FRESH_SAMPLES = 1_000_000
+"""Fresh uniform starts that judge each final network: ten times the certificate's, to see
+violating sets of ~1e-5 of X0 that a clean certificate of 100,000 can miss."""
+BEFORE = {"final_search": 0}
+"""Settings added since some runs were made, at the value that does what the code did before
+they existed."""
 
 
 def finished_run(output: Path, seed: int, flags: Sequence[str] = ()) -> Path | None:
     """A run of ``seed`` in ``output`` that went to the end (it has its certificate) with the
     settings that ``flags`` give, if any: an interrupted benchmark goes on from the seeds it has
     not finished, and a folder holding runs of other settings (a lever's) gives none of them.
-    A setting added since a run was made is read at its default, which is what the code did
-    before the setting existed."""
+    A setting added since a run was made is read at its :data:`BEFORE` value if it has one,
+    else at its default: what the code did before the setting existed."""
     config = config_from_flags([*flags, "--seed", str(seed)])
     wanted = _results_settings(dataclasses.asdict(config))
     defaults = dataclasses.asdict(Config())
@@ -63,7 +76,7 @@ def finished_run(output: Path, seed: int, flags: Sequence[str] = ()) -> Path | N
         report = json.loads(path.read_text()) if path.exists() else {}
         if not report.get("certificate"):
             continue
-        if _results_settings({**defaults, **report["config"]}) == wanted:
+        if _results_settings({**defaults, **BEFORE, **report["config"]}) == wanted:
             return run_dir
     return None
 
@@ -100,18 +113,42 @@ def judge_run(run_dir: Path, samples: int, code: int | None = None) -> dict[str,
         "solves": sum(r["expert_solves"] for r in rows),
         "wall": iterations_wall(rows),
         "fresh": fresh,
+        "missed": missed_by_the_falsifier(rows),
+        "final_search": final_search(rows),
         "certificate": report.get("certificate"),
         "report_iterations": rows,
     }
 
 
+def missed_by_the_falsifier(rows: Sequence[Mapping[str, Any]]) -> dict[str, int]:
+    """The iterations whose counter-examples the falsifier missed: found by the validation
+    (which runs only when the falsifier found nothing), and found by the final search."""
+    return {
+        "validation": sum(bool(r.get("validation_violations")) for r in rows),
+        "final search": sum(bool(r.get("final_search_counter_examples")) for r in rows),
+    }
+
+
+def final_search(rows: Sequence[Mapping[str, Any]]) -> str:
+    """What the final search of the run's last iteration found, "-" if it had none."""
+    last = rows[-1]
+    if not last.get("final_search_simulations"):
+        return "-"
+    rho = last["final_search_min_robustness"]
+    return (
+        f"{last['final_search_counter_examples']} of {last['final_search_simulations']:,} "
+        f"({rho:+.3f})"
+    )
+
+
 def table(rows: Sequence[dict[str, Any]]) -> str:
     samples = rows[0]["fresh"].samples
     lines = [
-        "| seed | final status | exit | iterations | expert solves | wall of the iterations | "
-        "violations, "
+        "| seed | final status | exit | iterations | missed by the falsifier: found by the "
+        "validation / final search | expert solves | wall of the iterations | final search "
+        "of the final network: cex (min rho) | violations, "
         f"{samples:,} fresh starts (min rho) | certificate: violations, bound (95%) |",
-        "|---:|---|---:|---:|---:|---:|---:|---:|",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         cert = r["certificate"]
@@ -120,11 +157,15 @@ def table(rows: Sequence[dict[str, Any]]) -> str:
             if cert is None
             else f"{cert['violations']} of {cert['samples']:,}, {cert['upper_bound']:.1e}"
         )
+        missed = r["missed"]
         lines.append(
             f"| {r['seed']} | {r['status']} | {r['code']} | {r['iterations']} | "
-            f"{r['solves']:,} | {r['wall'] / 60:.1f} min | {r['fresh'].violations} "
-            f"({r['fresh'].rho_min:+.3f}) | {certified} |"
+            f"{missed['validation']} / {missed['final search']} | "
+            f"{r['solves']:,} | {r['wall'] / 60:.1f} min | {r['final_search']} | "
+            f"{r['fresh'].violations} ({r['fresh'].rho_min:+.3f}) | {certified} |"
         )
+    total = [sum(r["missed"][k] for r in rows) for k in ("validation", "final search")]
+    lines.append(f"| all | | | | {total[0]} / {total[1]} | | | | | |")
     return "\n".join(lines)
 
 
@@ -157,8 +198,9 @@ def baseline_runs(
         run_dir = finished_run(baseline, seed, flags)
         if run_dir is None:
             raise SystemExit(
-                f"--baseline {baseline}: no finished run of seed {seed} on the defaults there "
-                "(python -m benchmarks.bench_seeds --output-dir DIR makes them)"
+                f"--baseline {baseline}: no finished run of seed {seed} with the baseline's "
+                f"flags {list(flags)} there (python -m benchmarks.bench_seeds --output-dir DIR "
+                "--trainer-flags FLAGS makes them)"
             )
         runs[seed] = work.run_iterations(run_dir)
     return runs
@@ -169,11 +211,12 @@ def comparison(rows: Sequence[dict[str, Any]], baseline: dict[int, list[dict[str
     of them: per seed and in total, iterations and modelled seconds, and their ratio."""
     costs = work.unit_costs([*baseline.values(), *(r["report_iterations"] for r in rows)])
     lines = [
-        "| seed | iterations, baseline / these | modelled s, baseline | modelled s, these "
+        "| seed | iterations, baseline / these | missed by the falsifier (found by the "
+        "validation), baseline / these | modelled s, baseline | modelled s, these "
         "| these / baseline |",
-        "|---:|---:|---:|---:|---:|",
+        "|---:|---:|---:|---:|---:|---:|",
     ]
-    totals = [0.0, 0.0]
+    totals, missed = [0.0, 0.0], [0, 0]
     for r in rows:
         before = baseline[r["seed"]]
         seconds = [
@@ -181,11 +224,16 @@ def comparison(rows: Sequence[dict[str, Any]], baseline: dict[int, list[dict[str
             for its in (before, r["report_iterations"])
         ]
         totals = [t + s for t, s in zip(totals, seconds, strict=True)]
+        pair = [missed_by_the_falsifier(before)["validation"], r["missed"]["validation"]]
+        missed = [m + n for m, n in zip(missed, pair, strict=True)]
         lines.append(
-            f"| {r['seed']} | {before[-1]['iteration']} / {r['iterations']} | {seconds[0]:.0f} "
-            f"| {seconds[1]:.0f} | {seconds[1] / seconds[0]:.3f} |"
+            f"| {r['seed']} | {before[-1]['iteration']} / {r['iterations']} | {pair[0]} / "
+            f"{pair[1]} | {seconds[0]:.0f} | {seconds[1]:.0f} | {seconds[1] / seconds[0]:.3f} |"
         )
-    lines.append(f"| all | - | {totals[0]:.0f} | {totals[1]:.0f} | {totals[1] / totals[0]:.3f} |")
+    lines.append(
+        f"| all | - | {missed[0]} / {missed[1]} | {totals[0]:.0f} | {totals[1]:.0f} "
+        f"| {totals[1] / totals[0]:.3f} |"
+    )
     return "\n".join(lines) + f"\n\nUnit costs over both sets: {work.describe_costs(costs)}."
 
 
@@ -200,12 +248,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument(
         "--baseline", type=Path, help="an --output-dir holding runs of the same seeds to compare"
     )
+    parser.add_argument(
+        "--baseline-flags", default="", help="the trainer flags of the baseline's runs"
+    )
+    parser.add_argument(
+        "--fresh", type=int, default=FRESH_SAMPLES, help="fresh uniform starts per final network"
+    )
     args = parser.parse_args(argv)
     defaults = QUICK_TRAINER_FLAGS if args.quick else []
     extra = shlex.split(args.trainer_flags)
-    baseline = baseline_runs(args.baseline, args.seeds, defaults) if args.baseline else None
+    baseline_flags = [*defaults, *shlex.split(args.baseline_flags)]
+    baseline = baseline_runs(args.baseline, args.seeds, baseline_flags) if args.baseline else None
     flags = [*defaults, *extra]
-    samples = 64 if args.quick else FRESH_SAMPLES
+    samples = 64 if args.quick else args.fresh
     load_before = os.getloadavg()[0]
     rows = []
     with contextlib.ExitStack() as stack:
@@ -225,9 +280,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"{table(rows)}\n\nThe work of each run, and its cost at these runs' unit costs "
         f"(modelled s; `benchmarks/work.py`):\n\n{work_body}"
     )
-    print(body)
     if baseline is not None:
-        print(comparison(rows, baseline))
+        body += (
+            f'\n\nAgainst the runs of `--trainer-flags "{args.baseline_flags}"` in '
+            f"{args.baseline}, the same seeds:\n\n{comparison(rows, baseline)}"
+        )
+    print(body)
     succeeded = sum(
         r["code"] == EXIT_CODES[NO_COUNTER_EXAMPLE] and r["fresh"].violations == 0 for r in rows
     )
@@ -250,7 +308,13 @@ def main(argv: Sequence[str] | None = None) -> None:
                 if args.seeds != [0, 1, 2, 3, 4]
                 else ""
             )
-            + (f" --output-dir {args.output_dir}" if args.output_dir else ""),
+            + (f" --output-dir {args.output_dir}" if args.output_dir else "")
+            + (f" --fresh {args.fresh}" if args.fresh != FRESH_SAMPLES else "")
+            + (
+                f' --baseline {args.baseline} --baseline-flags "{args.baseline_flags}"'
+                if args.baseline
+                else ""
+            ),
         )
 
 

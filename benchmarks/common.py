@@ -20,7 +20,8 @@ import numpy as np
 BENCHMARKS_MD = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
 QUICK_TRAINER_FLAGS = ["--eps", "1.2", "--budget", "24", "--epochs", "10", "--neigh-budget", "4",
                        "--k-max", "2", "--n-jobs", "1", "--validation", "256",
-                       "--certificate", "1000", "--judging", "8"]  # fmt: skip
+                       "--final-search", "256", "--certificate", "1000",
+                       "--judging", "8"]  # fmt: skip
 """Flags of a real trainer run that takes seconds (20 expert traces, two iterations): the
 benchmarks' quick modes and the tests' shared run."""
 
@@ -37,8 +38,18 @@ def machine() -> str:
         pass
     return (
         f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
-        f"Python {platform.python_version()}"
+        f"Python {platform.python_version()}; float32 4096 x 256 x 256 products at "
+        f"{matmul_gflops():.0f} GFLOP/s now"
     )
+
+
+def matmul_gflops() -> float:
+    """The host's speed at the learner's hot path as it is now (shared hosts vary by the
+    hour): float32 products of a 4,096 x 256 batch by a 256 x 256 layer, GFLOP/s."""
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((4096, 256), dtype=np.float32)
+    b = rng.standard_normal((256, 256), dtype=np.float32)
+    return 2 * 4096 * 256 * 256 / median_time(lambda: a @ b, repeats=21) / 1e9
 
 
 def median_time(fn: Callable[[], object], repeats: int = 5, number: int = 1) -> float:

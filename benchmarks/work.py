@@ -1,11 +1,12 @@
 """The work a trainer run did, and what it cost: judge a lever by work, not by the host's wall.
 
 The trainer is deterministic, so the work of a run (expert solves, sample-epochs trained,
-validation starts and falsifier simulations judged, networks judged) is the same on any host,
-while its wall time is not: the default run took 4.9 to 6.5 minutes on the same 2-core machine
-at different hours. Runs of two settings are therefore compared on their work, each phase
-priced at the seconds per unit that all the compared runs took together (:func:`unit_costs`):
-the host's drift over the hours between them is shared by both, not credited to a lever.
+validation starts, falsifier and final-search simulations judged, networks judged) is the
+same on any host, while its wall time is not: the default run took 4.9 to 6.5 minutes on the
+same 2-core machine at different hours. Runs of two settings are therefore compared on their
+work, each phase priced at the seconds per unit that all the compared runs took together
+(:func:`unit_costs`): the host's drift over the hours between them is shared by both, not
+credited to a lever.
 
 Everything is read from the runs' ``report.json`` (:func:`iteration_work`).
 """
@@ -24,6 +25,7 @@ UNITS = {
     "training": "sample-epoch",
     "validation": "validation start",
     "falsification": "falsifier simulation",
+    "final search": "final-search simulation",
     "judging": "network judged",
 }
 """Each timed phase of an iteration (``report.json``'s ``phases``) and its unit of work. The
@@ -52,6 +54,7 @@ def iteration_work(row: Mapping[str, Any]) -> Work:
         "training": row["epochs"] * train_samples if trained else 0,
         "validation": row["validation_samples"],
         "falsification": row["simulations"],
+        "final search": row.get("final_search_simulations", 0),
         "judging": int(trained),
     }
 

@@ -53,7 +53,8 @@ ID = "DoubleIntegrator-v0"
 TS, SUBSTEPS, STEPS = 0.2, 4, 50  # control period (s), RK4 substeps per period, 10 s episodes
 F_MAX = 1.0  # the force (N) of action +1 on the unit mass
 TRAINER_FLAGS = ["--eps", "0.25", "--state-eps", "0.05", "--fine-eps", "0.05", "--n-jobs", "1",
-                 "--validation", "10000", "--certificate", "10000"]  # fmt: skip
+                 "--validation", "10000", "--final-search", "2000",
+                 "--certificate", "10000"]  # fmt: skip
 """Grid half sides in this plant's units (16 expert starts, 0.1 x 0.1 state cells), one process
 (an LQR action costs microseconds: worker processes would only add start-up time), and fewer
 validation and certificate starts than the trainer's 100,000 to keep the run near a minute."""

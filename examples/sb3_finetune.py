@@ -46,7 +46,7 @@ from cegil_gym.wrappers import STLMonitor
 from trainers import cegil_dagger, load_policy
 
 TRAINER_FLAGS = ["--policy", "ppo", "--eps", "1.2", "--budget", "200", "--k-max", "3",
-                 "--neigh-budget", "32", "--validation", "1000",
+                 "--neigh-budget", "32", "--validation", "1000", "--final-search", "1000",
                  "--certificate", "1000"]  # fmt: skip
 """Small settings of step 1 (12 expert traces, three iterations, about 25 s): a rough
 imitation, which leaves PPO something to improve."""

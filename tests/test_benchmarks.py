@@ -32,6 +32,7 @@ from benchmarks import (
     work,
 )
 from benchmarks.common import BENCHMARKS_MD
+from cegil_gym.problems import make_problem
 from cegil_gym.rollout import Policy, rollout
 from trainers.cegil_dagger import _parser as trainer_parser
 from trainers.cegil_dagger import config_from_flags
@@ -56,7 +57,7 @@ def tiny_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
     ("bench", "row"),
     [
         # The untrained network violates from every start: the first corner falsifies.
-        (bench_falsify, f"| {bench_falsify.CORNER_ROW} | 1/1 | 1/1 | 1.0 | 1.0 |"),
+        (bench_falsify, f"| {bench_falsify.CORNER_ROW} | 1 | 1.00 | 1/1 | 1.0 | 1.0 |"),
         (bench_controller, "| learner, NumPy"),
     ],
 )
@@ -150,21 +151,23 @@ def test_psy_taliro_adapter_drives_our_closed_loop() -> None:
     samples are starts in X0, their costs our rho from them, and a counter-example ends the
     search."""
     pytest.importorskip("staliro", reason="psy-taliro is in the bench extra")
-    problem = bench_falsify.PROBLEM
+    problem = make_problem("FlyingRobot-v0")
     expert = Recording(problem.make_expert())
-    costs = bench_falsify.psy_taliro("UniformRandom")(expert, 3, 0)
+    search = bench_falsify.psy_taliro("UniformRandom")(expert, problem, 3, 0, True)
+    costs = search.robustness
     states, previous = problem.split(np.concatenate(expert.observations))
     starts = states[(previous == 0).all(axis=1)]  # the NMPC's u_{-1} is 0 only at a start
     assert len(costs) == len(starts) == len({tuple(s) for s in starts}) == 3
     assert problem.x0.contains(starts).all()
+    np.testing.assert_array_equal(search.starts, starts)
     fresh = problem.make_expert()
     expected = [rollout(fresh, problem, s[None], robustness=True)[0].robustness for s in starts]
     np.testing.assert_allclose(costs, expected, rtol=0, atol=1e-9)
     assert (costs > 0).all()  # the expert satisfies Phi: the whole budget is spent
 
-    assert len(bench_falsify.psy_taliro("UniformRandom")(Coast(), 5, 0)) == 1
+    assert len(bench_falsify.psy_taliro("UniformRandom")(Coast(), problem, 5, 0, True).starts) == 1
     for name in ("UniformRandom", "DualAnnealing"):
-        trials = bench_falsify.run_trials(bench_falsify.psy_taliro(name), Coast(), 5, 2)
+        trials = bench_falsify.run_trials(bench_falsify.psy_taliro(name), Coast(), problem, 5, 2)
         np.testing.assert_array_equal(trials.first, [1, 1])  # the first simulation falsifies
 
 
@@ -189,24 +192,37 @@ class HeadingPD:
 def test_corner_row_is_the_first_violating_corner() -> None:
     """The corner row's sims: the position of the first violating corner of X0 in
     trainers.falsify's corner order, from rollouts of our own."""
-    problem = bench_falsify.PROBLEM
-    starts = from_unit(problem.x0, corners(len(bench_falsify.FREE)))
+    problem = make_problem("FlyingRobot-v0")
+    starts = from_unit(problem.x0, corners(int((~problem.x0.fixed).sum())))
     traces = rollout(HeadingPD(), problem, starts, robustness=True)
     violating = np.flatnonzero([t.robustness < 0 for t in traces])
     assert violating.size and violating[0] > 0  # not the first corner: the order counts
-    trials = bench_falsify.corner_phase(HeadingPD())
+    trials = bench_falsify.corner_phase(HeadingPD(), problem)
     np.testing.assert_array_equal(trials.first, [violating[0] + 1])
 
 
 def test_from_corners_counts_first_counter_examples_within_the_corners() -> None:
-    first = np.array([0, 1, bench_falsify.CORNERS, bench_falsify.CORNERS + 1])
-    assert bench_falsify.from_corners(bench_falsify.Trials(first, np.zeros(4))) == 2
+    problem = make_problem("FlyingRobot-v0")
+    n = bench_falsify.corner_count(problem)
+    assert n == 16  # theta, x1dot, x2dot, thetadot are free
+    first = np.array([0, 1, n, n + 1])
+    trials = bench_falsify.Trials(first, 100, np.zeros(4))
+    assert bench_falsify.from_corners(trials, problem) == 2
+    np.testing.assert_array_equal(trials.sims, [100, 1, n, n + 1])
+    assert trials.fr_at(n) == 0.5 and trials.fr_at(100) == 0.75
 
 
 def test_default_loops_are_seeded_trainer_commands_named_in_the_docstring() -> None:
     """Each default closed loop is built by valid trainer flags that give its seed, and the
     module docstring names that command."""
-    assert set(bench_falsify.LOOPS) == {"early_learner", "iteration_3", "final"}
+    assert set(bench_falsify.LOOPS) == {
+        "early_learner",
+        "iteration_3",
+        "iteration_5",
+        "iteration_6",
+        "final",
+        "acc_iteration_1",
+    }
     for name, flags in bench_falsify.LOOPS.items():
         settings = vars(trainer_parser().parse_args(flags))  # flags not given stay unset
         command = bench_falsify.trainer_command(flags)
@@ -247,8 +263,8 @@ def test_falsify_quick_mode_builds_the_quick_run_in_a_temporary_directory(
     bench_falsify.main(["--quick"])
     out = capsys.readouterr().out
     command = bench_falsify.trainer_command(bench_falsify.QUICK_LOOPS["quick_run"])
-    assert f"Closed loop `quick_run`, the last network of `{command}`: " in out
-    assert f"| {bench_falsify.CORNER_ROW} | 1/1 | " in out
+    assert f"Closed loop `quick_run` (FlyingRobot-v0), the last network of `{command}`: " in out
+    assert f"| {bench_falsify.CORNER_ROW} | 1 | " in out
     assert loaded == [(tiny_run[0] / "policy.pt").read_bytes()]
     assert list(scratch.iterdir()) == []
     assert (sorted(cache.iterdir()) if cache.exists() else None) == cached
@@ -332,7 +348,7 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     compared = capsys.readouterr().out
     assert "| seed | iterations, baseline / these |" in compared
     assert any(line.startswith("| all | - | ") for line in compared.splitlines())
-    with pytest.raises(SystemExit, match="no finished run of seed 2 on the defaults"):
+    with pytest.raises(SystemExit, match="no finished run of seed 2 with the baseline's"):
         bench_seeds.main(["--quick", "--seeds", "2", *lever])
     assert BENCHMARKS_MD.read_text() == before
 
@@ -359,6 +375,33 @@ def test_a_run_made_before_a_setting_existed_ran_at_its_default(tmp_path: Path) 
     assert bench_seeds.finished_run(tmp_path, 0, ["--warm-schedule", "cosine"]) is None
 
 
+def test_a_run_made_before_the_final_search_had_none(tmp_path: Path) -> None:
+    """A setting whose default changed what the code does (the final search) is read at the
+    value that did what the code did before it existed: none."""
+    run = tmp_path / "FlyingRobot-v0__cegil__0__1"
+    run.mkdir()
+    config = dataclasses.asdict(config_from_flags(["--seed", "0"]))
+    del config["final_search"]
+    (run / "report.json").write_text(
+        json.dumps({"config": config, "certificate": {"samples": 1000}})
+    )
+    assert bench_seeds.finished_run(tmp_path, 0) is None
+    assert bench_seeds.finished_run(tmp_path, 0, ["--final-search", "0"]) == run
+
+
+def test_seeds_count_the_iterations_the_falsifier_missed() -> None:
+    rows = [
+        {"validation_violations": None},  # the falsifier found them: no validation
+        {"validation_violations": 5, "final_search_counter_examples": None},
+        {"validation_violations": 0, "final_search_counter_examples": 3},
+        {"validation_violations": 0, "final_search_counter_examples": 0,
+         "final_search_simulations": 20_000, "final_search_min_robustness": 0.25},
+    ]  # fmt: skip
+    assert bench_seeds.missed_by_the_falsifier(rows) == {"validation": 1, "final search": 1}
+    assert bench_seeds.final_search(rows) == "0 of 20,000 (+0.250)"
+    assert bench_seeds.final_search(rows[:1]) == "-"
+
+
 def _iteration(epochs: int | None, **phases: float) -> dict[str, object]:
     """A report.json iteration of 100 samples, 10 solves, 20 simulations, 30 validation starts."""
     return {"epochs": epochs, "dataset_size": 100, "expert_solves": 10, "simulations": 20,
@@ -376,8 +419,11 @@ def test_work_counts_the_sample_epochs_that_fit_policy_trains() -> None:
     # A report made before it held train_samples: its split held out exactly 10 of 100.
     assert work.iteration_work(_iteration(3))["training"] == 3 * 90
     assert work.iteration_work(_iteration(None)) == {
-        "expert": 10, "training": 0, "validation": 30, "falsification": 20, "judging": 0
+        "expert": 10, "training": 0, "validation": 30, "falsification": 20,
+        "final search": 0, "judging": 0,
     }  # fmt: skip
+    searched = {**_iteration(None), "final_search_simulations": 40}
+    assert work.iteration_work(searched)["final search"] == 40
 
 
 def test_unit_costs_price_the_runs_at_their_own_seconds() -> None:
@@ -495,14 +541,22 @@ def test_acc_benchmark_quick_mode(capsys: pytest.CaptureFixture[str]) -> None:
     assert BENCHMARKS_MD.read_text() == before
 
 
-def test_falsification_goal_of_a_loop_nothing_falsifies_is_not_a_ratio() -> None:
-    """A loop that uniform random never falsifies has no ratio: the note says so instead of
-    printing 'infx', and a loop where it does gets the ratio and the corner verdict."""
-    tools = (bench_falsify.GOAL_TOOL, bench_falsify.CORNER_ROW, bench_falsify.BASELINE)
-    never = {name: bench_falsify.Trials(np.zeros(10), np.ones(10)) for name in tools}
-    assert bench_falsify.goal_note(never).startswith("Goal: not applicable")
-    found = dict(never)
-    found[bench_falsify.BASELINE] = bench_falsify.Trials(np.full(10, 100), np.ones(10))
-    found[bench_falsify.GOAL_TOOL] = bench_falsify.Trials(np.full(10, 20), np.ones(10))
-    note = bench_falsify.goal_note(found)
-    assert "met, 0.20x" in note and "the ratio measures the search" in note
+def test_falsification_goal_applies_where_uniform_needs_100_and_asks_for_both() -> None:
+    """The goal applies where uniform random needs >= 100 simulations on average (a failed
+    trial counted as the budget), and asks for <= 0.3x its mean and an FR at least its."""
+
+    def trials(first: list[int]) -> bench_falsify.Trials:
+        return bench_falsify.Trials(np.array(first), 2000, np.ones(len(first)))
+
+    easy = {bench_falsify.BASELINE: trials([5] * 10), bench_falsify.GOAL_TOOL: trials([1] * 10)}
+    assert not bench_falsify.goal(easy, 2000).applies
+    never = {bench_falsify.BASELINE: trials([0] * 10), bench_falsify.GOAL_TOOL: trials([20] * 10)}
+    verdict = bench_falsify.goal(never, 2000)
+    assert verdict.applies and verdict.met and "met, 0.01x, FR 1.00 against 0.00" in verdict.text
+    # Fast where it finds, but it finds less often than uniform: not met.
+    worse = {
+        bench_falsify.BASELINE: trials([1000] * 10),
+        bench_falsify.GOAL_TOOL: trials([10] * 8 + [0, 0]),
+    }
+    verdict = bench_falsify.goal(worse, 2000)
+    assert verdict.applies and not verdict.met and "FR 0.80 against 1.00" in verdict.text

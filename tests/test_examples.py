@@ -93,7 +93,8 @@ def test_the_loop_repairs_a_weak_first_network(tmp_path):
     epochs on 16 expert traces) violates from a large share of X0; three more iterations of
     counter-examples and expert fixes (resumed, as a user would) leave few violations."""
     flags = ["--problem", "examples.custom_problem:make_problem", *custom_problem.TRAINER_FLAGS,
-             "--epochs", "10", "--budget", "24", "--validation", "256", "--certificate", "256",
+             "--epochs", "10", "--budget", "24", "--validation", "256", "--final-search", "256",
+             "--certificate", "256",
              "--judging", "8", "--no-progress"]  # fmt: skip
     assert cegil_dagger.main([*flags, "--k-max", "1", "--output-dir", str(tmp_path)]) == 4
     (run_dir,) = tmp_path.iterdir()

@@ -237,7 +237,8 @@ def test_an_adaptive_cruise_run_exports(tmp_path: Path, capsys: pytest.CaptureFi
     from trainers.cegil_dagger import main
 
     main(["--problem", "AdaptiveCruise-v0", "--eps", "10,5.1,1,1,5,1", "--k-max", "1",
-          "--epochs", "5", "--budget", "24", "--validation", "16", "--certificate", "16",
+          "--epochs", "5", "--budget", "24", "--validation", "16", "--final-search", "64",
+          "--certificate", "16",
           "--n-jobs", "1", "--no-progress", "--output-dir", str(tmp_path)])  # fmt: skip
     (run_dir,) = tmp_path.iterdir()
     capsys.readouterr()
