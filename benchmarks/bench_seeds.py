@@ -270,7 +270,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             if run_dir is None:
                 run_dir, code, _ = run_trainer([*flags, "--seed", str(seed)], output)
             rows.append(judge_run(run_dir, samples, code))
-            print(table(rows[-1:]).splitlines()[-1], flush=True)
+            print(table(rows[-1:]).splitlines()[2], flush=True)  # its row, under the header
     costs = work.unit_costs(r["report_iterations"] for r in rows)
     work_body = (
         f"{work_table(rows, costs)}\n\nUnit costs, pooled over these runs' iterations: "

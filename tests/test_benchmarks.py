@@ -220,7 +220,6 @@ def test_default_loops_are_seeded_trainer_commands_named_in_the_docstring() -> N
         "iteration_3",
         "iteration_5",
         "iteration_6",
-        "final",
         "acc_iteration_1",
     }
     for name, flags in bench_falsify.LOOPS.items():
