@@ -3,6 +3,7 @@ and the faults of the expert's worker processes."""
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import os
@@ -192,6 +193,11 @@ def test_the_final_search_finds_what_the_validation_missed(tmp_path: Path) -> No
     assert (row.final_search_simulations, row.final_search_counter_examples) == (1024, len(found))
     assert row.source == FINAL_SEARCH and row.final_search_min_robustness < 0
     assert f"final search {len(found)} cex in 1,024 | cex from final search" in row.summary()
+    run._log(row)  # progress.csv says it too
+    with open(tmp_path / "progress.csv", newline="") as fh:
+        (logged,) = csv.DictReader(fh)
+    assert logged["cegil/source"] == FINAL_SEARCH
+    assert float(logged["cegil/final_search_counter_examples"]) == len(found)
 
 
 def test_validation_zero_is_the_papers_loop(tmp_path: Path) -> None:

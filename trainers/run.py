@@ -482,6 +482,8 @@ class Run:
         for key, value in dataclasses.asdict(report).items():
             if isinstance(value, int | float):
                 self.logger.record(f"cegil/{key}", value)
+        if report.source is not None:
+            self.logger.record("cegil/source", report.source)
         for phase, seconds in report.phases.items():
             self.logger.record(f"time/{phase}", seconds)
         self.logger.dump(step=report.iteration)
