@@ -64,13 +64,13 @@ from scipy.spatial import cKDTree
 
 import cegil_gym  # noqa: F401  (registers the problems)
 from benchmarks.common import QUICK_TRAINER_FLAGS, importable, run_trainer, write_section
-from cegil_gym.problems import Problem
+from cegil_gym.problems import Problem, make_problem
 from cegil_gym.rollout import Policy, rollout
 from trainers import load_policy
 from trainers.cegil_dagger import config_from_flags
 from trainers.certificate import judge, uniform_starts
 from trainers.config import Config
-from trainers.falsify import DEFAULT_METHOD, falsify
+from trainers.falsify import DEFAULT_METHOD, falsify, to_unit
 from trainers.grid import StateGrid
 from trainers.policies import numpy_form
 from trainers.storage import atomic_write
@@ -141,10 +141,6 @@ class Trials:
     cells: np.ndarray | None = None
 
     @property
-    def falsified(self) -> np.ndarray:
-        return self.first[self.first > 0]
-
-    @property
     def sims(self) -> np.ndarray:
         """Simulations to the first counter-example, a failed trial counted as the cap."""
         return np.where(self.first > 0, self.first, self.cap)
@@ -165,8 +161,6 @@ class Loop:
 
     @cached_property
     def problem(self) -> Problem:
-        from cegil_gym.problems import make_problem
-
         return make_problem(self.config.problem, **self.config.problem_kwargs)
 
     @cached_property
@@ -363,11 +357,9 @@ NEAR = 0.1
 
 def landscape(policy: Policy, problem: Problem, n: int) -> Landscape:
     """The :class:`Landscape` of ``policy``'s closed loop from ``n`` seeded uniform starts."""
-    x0 = problem.x0
-    free = ~x0.fixed
-    starts = uniform_starts(x0, n, np.random.default_rng(12345))
+    starts = uniform_starts(problem.x0, n, np.random.default_rng(12345))
     rho = judge(policy, problem, starts).robustness
-    u = (starts[:, free] - x0.low[free]) / (x0.high - x0.low)[free]
+    u = to_unit(problem.x0, starts)
     violates = rho < 0
     share = float(violates.mean())
     safe = np.flatnonzero(~violates)

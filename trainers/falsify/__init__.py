@@ -64,6 +64,13 @@ def from_unit(x0: Box, u: np.ndarray) -> np.ndarray:
     return states
 
 
+def to_unit(x0: Box, states: np.ndarray) -> np.ndarray:
+    """States (n, dim) in X0 -> their points of [0, 1]^d over X0's d free dimensions, (n, d);
+    the inverse of :func:`from_unit`."""
+    free = ~x0.fixed
+    return (states[:, free] - x0.low[free]) / (x0.high - x0.low)[free]
+
+
 class _Budget(Exception):
     """Raised inside an optimiser's callback when the budget or the requested count is hit."""
 
@@ -142,9 +149,7 @@ def _global_nelder_mead(f: _Objective, rng: np.random.Generator, batch_size: int
             return
         f(phase1[start : start + batch_size])
     # Nelder-Mead from the best points in turn, several at a time (lockstep_width).
-    tried = np.array(f.starts)[:, f.free]
-    lows, span = f.x0.low[f.free], f.x0.high[f.free] - f.x0.low[f.free]
-    seeds = (tried[np.argsort(f.rho)] - lows) / span
+    seeds = to_unit(f.x0, np.array(f.starts))[np.argsort(f.rho)]
     _lockstep(f, iter(seeds), lockstep_width(f.budget - f.used))
 
 
@@ -300,11 +305,10 @@ def _cross_entropy(f: _Objective, rng: np.random.Generator, batch_size: int) -> 
     the kernels sample its neighbourhood for more.
     """
     d = int(f.free.sum())
-    lows, span = f.x0.low[f.free], (f.x0.high - f.x0.low)[f.free]
     f(qmc.LatinHypercube(d, seed=rng).random(batch_size))
     uniform = round(EXPLORATION * batch_size)
     while not f.done:
-        tried = (np.array(f.starts)[:, f.free] - lows) / span
+        tried = to_unit(f.x0, np.array(f.starts))
         elite = np.argsort(f.rho, kind="stable")[: max(SMALLEST_ELITE, int(ELITE * f.used))]
         scale = np.clip(tried[elite].std(axis=0), *KERNEL_SCALE)
         centres = tried[rng.choice(elite, batch_size - uniform)]
