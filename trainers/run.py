@@ -244,17 +244,8 @@ class Run:
     @_phase("falsification")
     def falsify(self) -> list[Trajectory]:
         """``falsify(N)``: counter-example traces of the current network, worst first."""
-        result = falsify(
-            self.controller(),
-            self.problem,
-            budget=self.config.budget,
-            method=self.config.method,
-            seed=self.config.seed + self.iteration,
-            progress=self.progress,
-        )
-        self._falsified = result
-        self.starts = np.concatenate([self.starts, result.starts])
-        return result.counter_examples
+        self._falsified = self._search(self.config.budget, self.config.seed + self.iteration)
+        return self._falsified.counter_examples
 
     @_phase("validation")
     def validate(self) -> list[Trajectory]:
@@ -275,17 +266,18 @@ class Run:
         """The falsifier again with ``final_search`` simulations, on a seed stream of its own
         (seed, k, FINAL_SEARCH_STREAM): the last look for rare violations before "No
         counter-example found." that the falsifier's budget and the validation can miss."""
+        seed = (self.config.seed, self.iteration, FINAL_SEARCH_STREAM)
+        self._final_searched = self._search(self.config.final_search, seed)
+        return self._final_searched.counter_examples
+
+    def _search(self, budget: int, seed: int | tuple[int, ...]) -> FalsificationResult:
+        """The run's falsifier on the current network; its starts count in the coverage."""
         result = falsify(
-            self.controller(),
-            self.problem,
-            budget=self.config.final_search,
-            method=self.config.method,
-            seed=(self.config.seed, self.iteration, FINAL_SEARCH_STREAM),
-            progress=self.progress,
-        )
-        self._final_searched = result
+            self.controller(), self.problem, budget=budget, method=self.config.method,
+            seed=seed, progress=self.progress,
+        )  # fmt: skip
         self.starts = np.concatenate([self.starts, result.starts])
-        return result.counter_examples
+        return result
 
     def counter_examples(self) -> list[Trajectory]:
         """``falsify(N)``; if it finds nothing, the validation's uniform starts; if they are
@@ -310,8 +302,12 @@ class Run:
     def discard_checks(self) -> None:
         """Forget this iteration's falsification, validation, final search and phase times:
         what :meth:`record` would have written, for an iteration that is not recorded."""
+        self._forget_checks()
+        self._phases = {}
+
+    def _forget_checks(self) -> None:
         self._falsified, self._validated, self._final_searched = None, None, None
-        self._source, self._phases = None, {}
+        self._source = None
 
     def certify(self) -> Certificate:
         """The final policy's certificate on the held-out starts; its rho kept for the report."""
@@ -533,8 +529,7 @@ class Run:
         self.history.append(report)
         self.certificate = None  # it was for the previous network
         self._expert_solves, self._expert_failures = 0, 0
-        self._falsified, self._validated, self._final_searched = None, None, None
-        self._source = None
+        self._forget_checks()
         return report
 
 
