@@ -352,24 +352,31 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     assert BENCHMARKS_MD.read_text() == before
 
 
-def test_a_run_of_other_or_older_settings_is_not_taken_for_a_seed(tmp_path: Path) -> None:
+def _finished_run(tmp_path: Path, config: dict[str, object]) -> Path:
+    """A run directory of seed 0 with a certificate, its report.json holding ``config``."""
     run = tmp_path / "FlyingRobot-v0__cegil__0__1"
     run.mkdir()
-    config = {"env_id": "FlyingRobot-v0", "seed": 0}  # a run made before the problem API
     (run / "report.json").write_text(
         json.dumps({"config": config, "certificate": {"samples": 1000}})
     )
+    return run
+
+
+def _config_without(name: str) -> dict[str, object]:
+    """The default config of seed 0, as a run made before setting ``name`` existed wrote it."""
+    config = dataclasses.asdict(config_from_flags(["--seed", "0"]))
+    del config[name]
+    return config
+
+
+def test_a_run_of_other_or_older_settings_is_not_taken_for_a_seed(tmp_path: Path) -> None:
+    # a run made before the problem API
+    _finished_run(tmp_path, {"env_id": "FlyingRobot-v0", "seed": 0})
     assert bench_seeds.finished_run(tmp_path, 0) is None
 
 
 def test_a_run_made_before_a_setting_existed_ran_at_its_default(tmp_path: Path) -> None:
-    run = tmp_path / "FlyingRobot-v0__cegil__0__1"
-    run.mkdir()
-    config = dataclasses.asdict(config_from_flags(["--seed", "0"]))
-    del config["warm_schedule"]
-    (run / "report.json").write_text(
-        json.dumps({"config": config, "certificate": {"samples": 1000}})
-    )
+    run = _finished_run(tmp_path, _config_without("warm_schedule"))
     assert bench_seeds.finished_run(tmp_path, 0) == run
     assert bench_seeds.finished_run(tmp_path, 0, ["--warm-schedule", "cosine"]) is None
 
@@ -377,13 +384,7 @@ def test_a_run_made_before_a_setting_existed_ran_at_its_default(tmp_path: Path) 
 def test_a_run_made_before_the_final_search_had_none(tmp_path: Path) -> None:
     """A setting whose default changed what the code does (the final search) is read at the
     value that did what the code did before it existed: none."""
-    run = tmp_path / "FlyingRobot-v0__cegil__0__1"
-    run.mkdir()
-    config = dataclasses.asdict(config_from_flags(["--seed", "0"]))
-    del config["final_search"]
-    (run / "report.json").write_text(
-        json.dumps({"config": config, "certificate": {"samples": 1000}})
-    )
+    run = _finished_run(tmp_path, _config_without("final_search"))
     assert bench_seeds.finished_run(tmp_path, 0) is None
     assert bench_seeds.finished_run(tmp_path, 0, ["--final-search", "0"]) == run
 
