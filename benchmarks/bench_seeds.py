@@ -17,9 +17,9 @@ network found.
 To try a lever: ``--trainer-flags "--neigh-budget 256" --output-dir B --baseline A``, where
 ``A`` holds the defaults' runs of the same seeds (an earlier ``--output-dir``); the two sets'
 work is then priced at the unit costs of both together, and their ratio printed. The
-defaults against an old setting: ``--output-dir B --baseline A --baseline-flags FLAGS``, where
-``A`` holds the runs of ``--trainer-flags FLAGS``; the comparison then goes to BENCHMARKS.md
-too.
+defaults against an old setting: ``--output-dir B --baseline A --baseline-flags FLAGS``; the
+comparison then goes to BENCHMARKS.md too. A seed missing from ``A`` (with the baseline's
+flags) is run there first, so the one command rebuilds both sets on a clean machine.
 """
 
 from __future__ import annotations
@@ -189,19 +189,14 @@ def work_table(rows: Sequence[dict[str, Any]], costs: dict[str, float]) -> str:
 def baseline_runs(
     baseline: Path, seeds: Sequence[int], flags: Sequence[str]
 ) -> dict[int, list[dict[str, Any]]]:
-    """The ``report.json`` iterations of each seed's finished run with ``flags`` in ``baseline``.
-
-    :raises SystemExit: a seed without such a run there, naming both.
-    """
+    """The ``report.json`` iterations of each seed's finished run with ``flags`` in ``baseline``;
+    a seed without one is run there first, so that one command rebuilds both sets."""
     runs = {}
     for seed in seeds:
         run_dir = finished_run(baseline, seed, flags)
         if run_dir is None:
-            raise SystemExit(
-                f"--baseline {baseline}: no finished run of seed {seed} with the baseline's "
-                f"flags {list(flags)} there (python -m benchmarks.bench_seeds --output-dir DIR "
-                "--trainer-flags FLAGS makes them)"
-            )
+            print(f"baseline: seed {seed} with {list(flags)} into {baseline}", flush=True)
+            run_dir, _, _ = run_trainer([*flags, "--seed", str(seed)], baseline)
         runs[seed] = work.run_iterations(run_dir)
     return runs
 

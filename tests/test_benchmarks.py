@@ -31,7 +31,7 @@ from benchmarks import (
     bench_stl,
     work,
 )
-from benchmarks.common import BENCHMARKS_MD
+from benchmarks.common import BENCHMARKS_MD, QUICK_TRAINER_FLAGS
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import Policy, rollout
 from trainers.cegil_dagger import _parser as trainer_parser
@@ -347,8 +347,10 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     compared = capsys.readouterr().out
     assert "| seed | iterations, baseline / these |" in compared
     assert any(line.startswith("| all | - | ") for line in compared.splitlines())
-    with pytest.raises(SystemExit, match="no finished run of seed 2 with the baseline's"):
-        bench_seeds.main(["--quick", "--seeds", "2", *lever])
+    # A baseline seed missing there is run with the baseline's flags, then compared.
+    bench_seeds.main(["--quick", "--seeds", "1", "--output-dir", str(tmp_path), *lever])
+    assert len(list(tmp_path.glob("*__cegil__1__*"))) == 2
+    assert bench_seeds.finished_run(tmp_path, 1, QUICK_TRAINER_FLAGS) is not None
     assert BENCHMARKS_MD.read_text() == before
 
 
