@@ -22,13 +22,14 @@ from benchmarks.common import QUICK_TRAINER_FLAGS
 from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import Trajectory
 from trainers import load_policy
-from trainers.cegil import _departure_order, fix_and_merge, get_new_data
+from trainers.cegil import _departure_order, epsilon_net_data, fix_and_merge, get_new_data
 from trainers.cegil_dagger import EXIT_CODES, EXIT_INTERRUPTED, EXIT_TERMINATED, main
 from trainers.certificate import HELD_OUT_SEED
 from trainers.config import Config, configure
 from trainers.dataset import Dataset
 from trainers.evaluate import main as evaluate_main
 from trainers.grid import StateGrid
+from trainers.iteration import IterationWork
 from trainers.policies import fit_policy as real_fit_policy
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Run
 
@@ -76,13 +77,13 @@ def test_end_to_end_run_and_resume(tiny_run, tmp_path):
 
 def test_counter_examples_in_covered_cells_add_no_data(tmp_path):
     config = Config(eps=1.2, n_jobs=1, progress=False, output_dir=str(tmp_path))
-    run = Run(config, tmp_path)
-    data, status = get_new_data(run)
+    run, work = Run(config, tmp_path), IterationWork(1)
+    data, status = get_new_data(run.state, run.paper, work)
     assert status == NEW_DATA and len(data) > 0
     # A "counter-example" that only visits states of D: every cell it touches is covered.
-    (nominal,) = run.sim_nominal(data.obs[:1, :6])
+    (nominal,) = run.paper.sim_nominal(data.obs[:1, :6], work)
     visited_covered = Trajectory(nominal.times, nominal.states, data.obs[:20], data.actions[:20])
-    merged, status = fix_and_merge(run, data, [visited_covered])
+    merged, status = fix_and_merge(run.paper, data, [visited_covered], work)
     assert status == NO_NEW_DATA and merged is data
 
 
@@ -91,14 +92,14 @@ def test_sim_nominal_ends_a_trace_once_the_plant_has_settled(tmp_path):
     traces = {}
     for settle in (0, 2):
         config = Config(settle=settle, n_jobs=1, progress=False, output_dir=str(tmp_path))
-        run = Run(config, tmp_path)
-        (traces[settle],) = run.sim_nominal(start)
-        assert run._expert_solves == traces[settle].steps
+        paper, work = Run(config, tmp_path).paper, IterationWork(1)
+        (traces[settle],) = paper.sim_nominal(start, work)
+        assert work.expert_solves == traces[settle].steps
     whole, settled = traces[0], traces[2]
     assert whole.steps == 38 and 3 <= settled.steps < 38 and not settled.terminated
     np.testing.assert_array_equal(settled.actions, whole.actions[: settled.steps])
-    last = run.states(settled.observations[-3:])
-    assert (np.ptp(last, axis=0) < run.grid.cell_side).all()
+    last = paper.states(settled.observations[-3:])
+    assert (np.ptp(last, axis=0) < paper.grid.cell_side).all()
     # The flying robot's default; the ACC's cars drive on, so its traces stay whole.
     assert configure({})[0].settle == 2
     assert configure({"problem": "AdaptiveCruise-v0"})[0].settle == 0
@@ -106,15 +107,15 @@ def test_sim_nominal_ends_a_trace_once_the_plant_has_settled(tmp_path):
 
 def test_fix_and_merge_adds_cells_next_to_the_data(tmp_path):
     config = Config(eps=1.2, n_jobs=1, progress=False, neigh_budget=3, output_dir=str(tmp_path))
-    run = Run(config, tmp_path)
-    run.dataset, _ = get_new_data(run)
-    start = run.dataset.obs[5].copy()
-    start[:6] += run.grid.cell_side * 1.01  # the diagonal neighbour cell of a covered one
-    traces = run.sim_nominal(start[None, :6], start[None, 6:])
-    merged, status = fix_and_merge(run, run.dataset, traces)
-    assert status == NEW_DATA and len(merged) > len(run.dataset)
-    np.testing.assert_array_equal(merged.obs[: len(run.dataset)], run.dataset.obs)
-    assert len(run.grid.grid_filter(run.states(merged.obs))) == len(merged)  # one per cell
+    paper, work = Run(config, tmp_path).paper, IterationWork(1)
+    data = epsilon_net_data(paper, work)
+    start = data.obs[5].copy()
+    start[:6] += paper.grid.cell_side * 1.01  # the diagonal neighbour cell of a covered one
+    traces = paper.sim_nominal(start[None, :6], work, start[None, 6:])
+    merged, status = fix_and_merge(paper, data, traces, work)
+    assert status == NEW_DATA and len(merged) > len(data)
+    np.testing.assert_array_equal(merged.obs[: len(data)], data.obs)
+    assert len(paper.grid.grid_filter(paper.states(merged.obs))) == len(merged)  # one per cell
 
 
 def test_warm_fits_take_their_own_epochs_lr_and_schedule(tmp_path):
@@ -126,11 +127,12 @@ def test_warm_fits_take_their_own_epochs_lr_and_schedule(tmp_path):
     rng = np.random.default_rng(0)
     n = 400
     data = Dataset(rng.normal(size=(n, 8)), rng.uniform(-1, 1, (n, 2)), np.arange(n), np.zeros(n))
-    run.policy = run.train(data)
-    np.testing.assert_array_equal(run._fit.lr_history, np.full(3, 2e-3))
-    run.policy = run.train(data)
+    first, warm = IterationWork(1), IterationWork(2)
+    policy = run.paper.train(None, data, first)
+    np.testing.assert_array_equal(first.fit.lr_history, np.full(3, 2e-3))
+    run.paper.train(policy, data, warm)
     k = np.arange(1, 5)
-    np.testing.assert_allclose(run._fit.lr_history, 5e-4 * (1 + np.cos(np.pi * k / 4)) / 2,
+    np.testing.assert_allclose(warm.fit.lr_history, 5e-4 * (1 + np.cos(np.pi * k / 4)) / 2,
                                atol=1e-12)  # fmt: skip
 
 
@@ -378,7 +380,7 @@ def test_a_ctrl_c_that_a_finalizer_swallows_still_stops_the_run(tmp_path, capsys
             _SignalsWhenCollected()  # collected at once, its interrupt swallowed
         return real_fit_policy(*args, **kwargs)
 
-    monkeypatch.setattr("trainers.run.fit_policy", fit_policy)
+    monkeypatch.setattr("trainers.helpers.fit_policy", fit_policy)
     swallowed: list[Any] = []
     monkeypatch.setattr(sys, "unraisablehook", swallowed.append)
     assert main([*TINY_RUN, "--output-dir", str(tmp_path)]) == EXIT_INTERRUPTED
@@ -396,7 +398,7 @@ def _ended(tiny_run: tuple[Path, int], tmp_path: Path, status: str) -> Path:
     """A copy of the tiny run whose last iteration ended the loop with ``status``."""
     directory = Path(shutil.copytree(tiny_run[0], tmp_path / "ended"))
     run = Run.resume(directory, {})
-    run.history[-1].status = status
+    run.state.history[-1].status = status
     run.save()
     return directory
 
@@ -446,7 +448,7 @@ def test_ctrl_c_in_the_report_exits_130_and_says_the_run_is_saved(
     assert "interrupted in the report; the run ended at iteration 2 with " in err
     assert f"python -m trainers.report {directory}" in err and "--resume" not in err
     assert (directory / "checkpoint.json").read_text() == checkpoint
-    assert Run.resume(directory, {}).iteration == 2
+    assert Run.resume(directory, {}).state.iteration == 2
 
 
 def test_ctrl_c_in_the_tear_down_after_the_last_line_is_ignored(tiny_run, tmp_path) -> None:

@@ -23,7 +23,7 @@ from cegil_gym.rollout import rollout
 from cegil_gym.specs import PSTLParameter, PSTLSpec, state_norm_signals
 from cegil_gym.stl import parse
 from tests.conftest import assert_map_draws_lazily
-from trainers.cegil import cegil, get_new_data
+from trainers.cegil import CEGIL, epsilon_net_data, get_new_data
 from trainers.certificate import (
     HELD_OUT_SEED,
     Certificate,
@@ -32,9 +32,12 @@ from trainers.certificate import (
     upper_bound,
 )
 from trainers.config import Config
+from trainers.dataset import Dataset
 from trainers.evaluate import main as evaluate_main
-from trainers.policies import make_policy
-from trainers.run import FINAL_SEARCH, NEW_DATA, NO_COUNTER_EXAMPLE, VALIDATION, Run
+from trainers.helpers import Helpers
+from trainers.iteration import FINAL_SEARCH, VALIDATION, IterationReport, IterationWork
+from trainers.policies import make_policy, numpy_form
+from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, Run, StepResult
 
 
 @pytest.mark.parametrize(("k", "n"), [(0, 10_000), (0, 37), (3, 1000), (12, 100_000)])
@@ -80,12 +83,25 @@ def _trained_run(tmp_path: Path, threshold: float, **settings: object) -> Run:
     tiny = dict(eps=1.2, n_jobs=1, progress=False, epochs=5, budget=1, method="random",
                 neigh_budget=4, validation=512, final_search=256, certificate=256)  # fmt: skip
     config = Config(**{**tiny, **settings, "output_dir": str(tmp_path)})
-    run = Run(config, tmp_path)
-    run.problem = dataclasses.replace(run.problem, spec=_norm_spec(threshold))
-    run.iteration = 1
-    run.dataset, _ = get_new_data(run)
-    run.policy = run.train(run.dataset)
+    problem = dataclasses.replace(make_problem(config.problem), spec=_norm_spec(threshold))
+    run = Run(config, tmp_path, problem)
+    work = IterationWork(1)
+    data = epsilon_net_data(run.paper, work)
+    run.state.iteration, run.state.dataset = 1, data
+    run.state.policy = run.paper.train(None, data, work)
     return run
+
+
+def _second_iteration(run: Run) -> tuple[Dataset, str, IterationWork]:
+    """Iteration 2's getNewData: D_2, its status and the work that found them."""
+    work = IterationWork(2)
+    return *get_new_data(run.state, run.paper, work), work
+
+
+def _recorded(run: Run, work: IterationWork, status: str, data: Dataset) -> IterationReport:
+    """The report row of ``work`` as the loop writes it (report.json, progress.csv)."""
+    run._end_iteration(work, StepResult(status, data))
+    return run.state.history[-1]
 
 
 def _violating_share(run: Run, threshold: float) -> float:
@@ -162,15 +178,14 @@ def test_validation_turns_a_missed_violation_into_new_data(tmp_path: Path) -> No
     threshold = 6.1
     run = _trained_run(tmp_path, threshold)
     assert 0.01 < _violating_share(run, threshold) < 0.1  # the planted region: a few %
-    run.iteration = 2
-    data, status = get_new_data(run)
+    data, status, work = _second_iteration(run)
     # the falsifier's one simulation missed the region, the 512 uniform starts did not
-    assert run._falsified.counter_examples == []
-    violations = run._validated.violations
+    assert work.falsified.counter_examples == []
+    violations = work.validated.violations
     assert violations > 0
-    assert all(np.linalg.norm(t.initial_state) > threshold for t in run._validated.counter_examples)
-    assert status == NEW_DATA and len(data) > len(run.dataset)  # fixAndMerge used them
-    row = run.record(status, 0.0, trained=False)
+    assert all(np.linalg.norm(t.initial_state) > threshold for t in work.validated.counter_examples)
+    assert status == NEW_DATA and len(data) > len(run.state.dataset)  # fixAndMerge used them
+    row = _recorded(run, work, status, data)
     assert (row.validation_samples, row.validation_violations) == (512, violations)
     assert f"validation {violations} of 512 violate" in row.summary()
     assert row.source == VALIDATION and row.final_search_counter_examples is None
@@ -182,18 +197,16 @@ def test_the_final_search_finds_what_the_validation_missed(tmp_path: Path) -> No
     threshold = 6.33
     run = _trained_run(tmp_path, threshold, method="cross-entropy", final_search=1024, seed=1)
     assert _violating_share(run, threshold) < 1e-4
-    run.iteration = 2
-    data, status = get_new_data(run)
-    assert run._falsified.counter_examples == [] and run._validated.violations == 0
-    found = run._final_searched.counter_examples
+    data, status, work = _second_iteration(run)
+    assert work.falsified.counter_examples == [] and work.validated.violations == 0
+    found = work.final_searched.counter_examples
     assert found and all(np.linalg.norm(t.initial_state) > threshold for t in found)
-    assert run.cex_source == FINAL_SEARCH
-    assert status == NEW_DATA and len(data) > len(run.dataset)  # fixAndMerge used them
-    row = run.record(status, 0.0, trained=False)
+    assert work.source == FINAL_SEARCH
+    assert status == NEW_DATA and len(data) > len(run.state.dataset)  # fixAndMerge used them
+    row = _recorded(run, work, status, data)
     assert (row.final_search_simulations, row.final_search_counter_examples) == (1024, len(found))
     assert row.source == FINAL_SEARCH and row.final_search_min_robustness < 0
     assert f"final search {len(found)} cex in 1,024 | cex from final search" in row.summary()
-    run._log(row)  # progress.csv says it too
     with open(tmp_path / "progress.csv", newline="") as fh:
         (logged,) = csv.DictReader(fh)
     assert logged["cegil/source"] == FINAL_SEARCH
@@ -202,38 +215,37 @@ def test_the_final_search_finds_what_the_validation_missed(tmp_path: Path) -> No
 
 def test_validation_zero_is_the_papers_loop(tmp_path: Path) -> None:
     run = _trained_run(tmp_path, 6.1, validation=0)
-    run.iteration = 2
-    data, status = get_new_data(run)
-    assert status == NO_COUNTER_EXAMPLE and data is run.dataset and run._validated is None
-    assert run._final_searched is None  # the paper's loop has no final search either
+    data, status, work = _second_iteration(run)
+    assert status == NO_COUNTER_EXAMPLE and data is run.state.dataset and work.validated is None
+    assert work.final_searched is None  # the paper's loop has no final search either
 
 
 def test_validation_starts_are_a_stream_of_their_own(tmp_path: Path) -> None:
     run = _trained_run(tmp_path, 6.1)
-    run.iteration = 2
-    run.validate()
-    first = run._validated.starts
-    run.iteration = 3
-    run.validate()
+    controller = numpy_form(run.state.policy)
+    second, third = IterationWork(2), IterationWork(3)
+    run.paper._validate(controller, second)
+    run.paper._validate(controller, third)
+    first = second.validated.starts
     held_out = uniform_starts(run.problem.x0, 512, np.random.default_rng(HELD_OUT_SEED))
     free = ~run.problem.x0.fixed
-    assert not np.isin(first[:, free], run._validated.starts[:, free]).any()
+    assert not np.isin(first[:, free], third.validated.starts[:, free]).any()
     assert not np.isin(first[:, free], held_out[:, free]).any()
 
 
 def test_k_max_checks_the_last_network(tmp_path: Path) -> None:
     """At k_max the last network is falsified and validated; clean, the run succeeds."""
     clean = _trained_run(tmp_path / "clean", 30.0, k_max=1)  # nothing in X0 violates
-    assert cegil(clean) == NO_COUNTER_EXAMPLE
-    assert [r.iteration for r in clean.history] == [2]  # iteration 1 was run by the helper
-    assert clean.history[-1].validation_violations == 0
-    assert clean.history[-1].final_search_counter_examples == 0
-    assert clean.history[-1].final_search_simulations == 256
-    assert clean.history[-1].source is None
+    assert clean.learn(CEGIL) == NO_COUNTER_EXAMPLE
+    assert [r.iteration for r in clean.state.history] == [2]  # iteration 1 was run by the helper
+    assert clean.state.history[-1].validation_violations == 0
+    assert clean.state.history[-1].final_search_counter_examples == 0
+    assert clean.state.history[-1].final_search_simulations == 256
+    assert clean.state.history[-1].source is None
 
     dirty = _trained_run(tmp_path / "dirty", 6.1, k_max=1)
-    assert cegil(dirty) == NEW_DATA  # the check found violations: k_max, nothing recorded
-    assert dirty.history == [] and dirty.iteration == 1
+    assert dirty.learn(CEGIL) == NEW_DATA  # violations found: k_max, nothing recorded
+    assert dirty.state.history == [] and dirty.state.iteration == 1
 
 
 def test_certificate_in_the_report_and_evaluate_prints_the_same(tiny_run, capsys) -> None:
@@ -303,16 +315,18 @@ class _FailsFrom:
 
 
 def test_an_expert_that_fails_from_a_start_names_it(tmp_path: Path, capsys) -> None:
-    run = Run(Config(n_jobs=1, progress=False, output_dir=str(tmp_path)), tmp_path)
+    config = Config(n_jobs=1, progress=False, output_dir=str(tmp_path))
+    paper = Helpers(make_problem(config.problem), config, tmp_path)
     bad = np.array([3.8, 3.8, 2.0, 1.0, -1.0, 0.5])
     good = np.array([3.8, 3.8, -1.0, 0.0, 0.0, 0.0])
-    run.expert = _FailsFrom(bad)
-    traces = run.sim_nominal(np.array([good, bad]))
+    paper.expert = _FailsFrom(bad)
+    work = IterationWork(1)
+    traces = paper.sim_nominal(np.array([good, bad]), work)
     err = capsys.readouterr().err
     assert traces[1].steps == 0 and traces[0].steps > 0
     assert f"the expert gave no action from x0 = {np.array2string(bad, precision=4)}" in err
-    assert "Infeasible_Problem_Detected" in err and run._expert_failures == 1
-    assert len(run.to_dataset(traces)) == traces[0].steps  # the run goes on with the rest
+    assert "Infeasible_Problem_Detected" in err and work.expert_failures == 1
+    assert len(paper.to_dataset(traces)) == traces[0].steps  # the run goes on with the rest
 
 
 def test_joblib_map_draws_its_tasks_as_workers_free_up(capfd) -> None:

@@ -27,22 +27,24 @@ def _copy(tiny_run: tuple[Path, int], tmp_path: Path, name: str = "run") -> Path
 def _snapshot(run: Run) -> dict[str, Any]:
     """What a resume reloads, in comparable form."""
     return {
-        "iteration": run.iteration,
-        "history": [r.iteration for r in run.history],
-        "dataset": run.dataset.obs.tolist(),
-        "starts": run.starts.tolist(),
-        "weights": [p.detach().sum().item() for p in run.policy.parameters()],
+        "iteration": run.state.iteration,
+        "history": [r.iteration for r in run.state.history],
+        "dataset": run.state.dataset.obs.tolist(),
+        "starts": run.state.starts.tolist(),
+        "weights": [p.detach().sum().item() for p in run.state.policy.parameters()],
     }
 
 
 def _next_iteration(run: Run) -> None:
     """Change every part of the checkpoint, as the next iteration would."""
-    run.iteration += 1
-    run.history.append(dataclasses.replace(run.history[-1], iteration=run.iteration))
-    run.dataset = run.dataset.subset(np.arange(len(run.dataset) // 2))
-    run.starts = run.starts[:1]
+    run.state.iteration += 1
+    run.state.history.append(
+        dataclasses.replace(run.state.history[-1], iteration=run.state.iteration)
+    )
+    run.state.dataset = run.state.dataset.subset(np.arange(len(run.state.dataset) // 2))
+    run.state.starts = run.state.starts[:1]
     with torch.no_grad():
-        for p in run.policy.parameters():
+        for p in run.state.policy.parameters():
             p.add_(1.0)
 
 
@@ -89,7 +91,7 @@ def test_a_file_of_another_iteration_is_refused_by_name(
 ) -> None:
     directory = _copy(tiny_run, tmp_path)
     run = Run.resume(directory, {})
-    run.dataset.subset(np.arange(3)).save(directory / "dataset.npz")  # not the checkpoint's
+    run.state.dataset.subset(np.arange(3)).save(directory / "dataset.npz")  # not the checkpoint's
     with pytest.raises(ValueError, match=r"dataset\.npz differs from the file .* two iterations"):
         Run.resume(directory, {})
 
@@ -102,7 +104,7 @@ def test_a_checkpoint_from_before_the_hashes_still_resumes(
     old = {"iteration": record["iteration"], "status": record["status"]}
     (directory / CHECKPOINT).write_text(json.dumps(old))
     run = Run.resume(directory, {})
-    assert run.iteration == record["iteration"] and len(run.dataset) > 0
+    assert run.state.iteration == record["iteration"] and len(run.state.dataset) > 0
     run.save()  # the next checkpoint has its hashes
     assert "files" in json.loads((directory / CHECKPOINT).read_text())
 
@@ -114,6 +116,6 @@ def test_ctrl_c_before_the_first_commit_says_nothing_was_saved(
     run = Run.resume(_copy(tiny_run, tmp_path), {})
     run.dir = tmp_path / "new"
     run.dir.mkdir()
-    run.history = run.history[:1]
+    run.state.history = run.state.history[:1]
     assert _interrupted(run, resumed=False) == EXIT_INTERRUPTED
     assert "nothing was saved" in capsys.readouterr().err and not run.dir.exists()

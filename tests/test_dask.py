@@ -21,18 +21,20 @@ import pytest
 from cegil_gym.case_studies import flying_robot
 from cegil_gym.executors import DaskExecutor, connect, local_workers
 from cegil_gym.experts import FlyingRobotMPC
-from cegil_gym.problems import Problem
+from cegil_gym.problems import Problem, make_problem
 from cegil_gym.rollout import rollout
 from tests.conftest import TINY_RUN, assert_map_draws_lazily
-from trainers.cegil import get_new_data
+from trainers.cegil import epsilon_net_data
 from trainers.cegil_dagger import EXIT_INTERRUPTED
 from trainers.cegil_dagger import main as trainer_main
 from trainers.config import Config
 from trainers.dagger import label_with_expert
 from trainers.dataset import Dataset
+from trainers.helpers import Helpers
+from trainers.iteration import IterationWork
 from trainers.report import EXPERT_TRACES
 from trainers.report import main as report_main
-from trainers.run import Run
+from trainers.state import LoopState
 
 pytest.importorskip("distributed")
 ROOT = Path(__file__).resolve().parent.parent
@@ -100,13 +102,19 @@ def test_a_map_on_the_cluster_draws_its_tasks_as_workers_free_up(cluster: DaskEx
     assert_map_draws_lazily(cluster)
 
 
+def _helpers(config: Config, directory: Path, executor: DaskExecutor | None = None) -> Helpers:
+    return Helpers(make_problem(config.problem), config, directory, executor)
+
+
 def test_dagger_labels_on_the_cluster(cluster: DaskExecutor, tmp_path: Path) -> None:
-    run = Run(Config(n_jobs=1, progress=False, output_dir=str(tmp_path)), tmp_path)
-    starts = np.random.default_rng(0).uniform(run.problem.x0.low, run.problem.x0.high, (3, 6))
-    traces = rollout(run.expert, run.problem, starts, batched=False, steps=6)
-    serial = label_with_expert(run, traces)
-    run.executor = cluster
-    _same_dataset(label_with_expert(run, traces), serial)
+    config = Config(n_jobs=1, progress=False, output_dir=str(tmp_path))
+    serial, on_cluster = _helpers(config, tmp_path), _helpers(config, tmp_path, cluster)
+    x0 = serial.problem.x0
+    starts = np.random.default_rng(0).uniform(x0.low, x0.high, (3, 6))
+    traces = rollout(serial.expert, serial.problem, starts, batched=False, steps=6)
+    empty = LoopState.empty(serial.problem).dataset
+    want = label_with_expert(serial, traces, empty, IterationWork(2))
+    _same_dataset(label_with_expert(on_cluster, traces, empty, IterationWork(2)), want)
 
 
 def test_report_runs_the_expert_at_a_scheduler_address(
@@ -145,23 +153,22 @@ class _DiesOnce:
         return self.expert.predict(obs, state, episode_start, deterministic)
 
 
-def _first_iteration(run: Run) -> Dataset:
-    run.iteration = 1
-    data, _ = get_new_data(run)  # simNominal from the epsilon-net, gridFilter
-    return data
+def _first_iteration(paper: Helpers) -> tuple[Dataset, IterationWork]:
+    """simNominal from the epsilon-net, gridFilter: iteration 1's data and work."""
+    work = IterationWork(1)
+    return epsilon_net_data(paper, work), work
 
 
 def test_a_killed_worker_loses_nothing(cluster: DaskExecutor, tmp_path: Path) -> None:
     eps = [1.0, 1.0, 1.2, 1.2, 1.6, 1.0]  # 3 x 2 x 1 x 1 = 6 starts over X0's free sides
     config = Config(eps=eps, n_jobs=1, progress=False, output_dir=str(tmp_path))
-    serial = Run(config, tmp_path / "serial")
-    want = _first_iteration(serial)
-    run = Run(config, tmp_path / "cluster")
-    run.executor, run.expert = cluster, _DiesOnce(tmp_path / "killed")
-    got = _first_iteration(run)
+    want, serial = _first_iteration(_helpers(config, tmp_path))
+    paper = _helpers(config, tmp_path, cluster)
+    paper.expert = _DiesOnce(tmp_path / "killed")
+    got, work = _first_iteration(paper)
     assert (tmp_path / "killed").exists()  # a worker died mid-iteration
     _same_dataset(got, want)
-    assert run._expert_solves == serial._expert_solves  # nothing lost, nothing counted twice
+    assert work.expert_solves == serial.expert_solves  # nothing lost, nothing counted twice
 
 
 def test_an_unreachable_scheduler_fails_at_start_up(tmp_path: Path, capsys) -> None:

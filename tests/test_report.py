@@ -15,6 +15,7 @@ from cegil_gym.stl.mining import ParetoFront, similarity, similarity_from_fronts
 from trainers import load_policy
 from trainers.certificate import HELD_OUT_SEED, uniform_starts
 from trainers.config import Config
+from trainers.iteration import IterationWork
 from trainers.policies import make_policy
 from trainers.report import (
     EXPERT_TRACES,
@@ -109,9 +110,9 @@ def test_runs_with_different_settings_are_judged_on_the_same_starts(tmp_path: Pa
     for eps, seed in ((0.8, 0), (1.2, 1)):
         config = Config(eps=eps, seed=seed, n_jobs=1, progress=False)
         run = Run(config, tmp_path / f"eps{eps}", problem)
-        run.policy = make_policy(config.policy, *problem.spaces)
-        run.judge()
-        references.append(run._reference.starts)
+        run.state.policy = make_policy(config.policy, *problem.spaces)
+        run.paper.judge(run.state.policy, IterationWork(1))
+        references.append(run.paper._reference.starts)
     np.testing.assert_array_equal(*references)
     np.testing.assert_array_equal(references[0], judging_starts(problem.x0, 32))
 

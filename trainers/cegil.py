@@ -1,6 +1,7 @@
 """Algorithms 1-3 of Dang et al. (Section IV), to be read beside the paper.
 
-* Algorithm 1 is :func:`cegil`: ``getNewData`` then ``Train`` until no new data or k > k_max;
+* Algorithm 1 is :func:`cegil_step`, one iteration: ``getNewData`` then ``Train``; the loop
+  around it (until no new data or k > k_max) is :meth:`trainers.run.Run.learn`;
 * Algorithm 2 is :func:`get_new_data`: epsilon-net traces of the expert first (``simNominal``
   then ``gridFilter``), afterwards ``falsify`` the current network, and when that finds
   nothing, ``validation`` i.i.d. uniform starts of X0, and when they are clean, a ``final
@@ -9,14 +10,14 @@
 * Algorithm 3 is :func:`fix_and_merge`: ``gridFilter`` the counter-example traces minus
   ``Cover(D)``, ``selectNeigh``, ``simNominal`` from those states, ``gridFilter(D ∪ Fixed)``.
 
-At k_max the last network is checked the same way (:func:`check_last_network`). The
+At k_max the last network is checked the same way (:meth:`trainers.run.Run.learn`). The
 helpers ``simNominal``, ``gridFilter``, ``Cover``, ``falsify`` and ``Train`` are methods of
-:class:`trainers.run.Run`, bound to the run's problem and settings.
+:class:`trainers.helpers.Helpers` (``paper``), bound to the run's problem and settings; each
+records its work in the iteration's :class:`~trainers.iteration.IterationWork`.
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -25,23 +26,46 @@ from cegil_gym.problems import Problem
 from cegil_gym.rollout import Trajectory
 from trainers.dataset import Dataset
 from trainers.grid import StateGrid, get_init_samples
-from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Run
+from trainers.helpers import Helpers
+from trainers.iteration import IterationWork
+from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Algorithm, StepResult
+from trainers.state import LoopState
 
 
-def get_new_data(run: Run) -> tuple[Dataset, str]:
+def cegil_step(state: LoopState, paper: Helpers, work: IterationWork) -> StepResult:
+    """One iteration of Algorithm 1: (D_k, Status) <- getNewData(N_{k-1}, D_{k-1}), then
+    N_k <- Train(D_k) if D_k != D_{k-1}."""
+    new_data, status = get_new_data(state, paper, work)
+    if status != NEW_DATA:  # D_k = D_{k-1}: the loop ends
+        return StepResult(status, new_data)
+    return StepResult(status, new_data, paper.train(state.policy, new_data, work))
+
+
+CEGIL = Algorithm("cegil", cegil_step)
+
+
+def get_new_data(state: LoopState, paper: Helpers, work: IterationWork) -> tuple[Dataset, str]:
     """Algorithm 2, ``getNewData(D, N)``."""
-    if len(run.dataset) == 0:  # sample traces from the initial set
-        init_samples = get_init_samples(run.problem.x0, run.config.eps)
-        run.starts = np.concatenate([run.starts, init_samples])
-        init_traces = run.sim_nominal(init_samples)
-        return run.grid_filter(run.to_dataset(init_traces)), NEW_DATA
-    cex_traces = run.counter_examples()  # search for counter-examples (then validate, search)
+    if len(state.dataset) == 0:  # sample traces from the initial set
+        return epsilon_net_data(paper, work), NEW_DATA
+    cex_traces = paper.counter_examples(state.policy, work)  # falsify (then validate, search)
     if cex_traces:
-        return fix_and_merge(run, run.dataset, cex_traces)
-    return run.dataset, NO_COUNTER_EXAMPLE  # success
+        return fix_and_merge(paper, state.dataset, cex_traces, work)
+    return state.dataset, NO_COUNTER_EXAMPLE  # success
 
 
-def fix_and_merge(run: Run, data: Dataset, cex_traces: list[Trajectory]) -> tuple[Dataset, str]:
+def epsilon_net_data(paper: Helpers, work: IterationWork, filtered: bool = True) -> Dataset:
+    """``gridFilter(simNominal(getInitSamples(X0, eps)))``: the expert's traces from the
+    epsilon-net of X0, one sample per cell (all of them if not ``filtered``)."""
+    init_samples = get_init_samples(paper.problem.x0, paper.config.eps)
+    work.starts.append(init_samples)
+    data = paper.to_dataset(paper.sim_nominal(init_samples, work))
+    return paper.grid_filter(data) if filtered else data
+
+
+def fix_and_merge(
+    paper: Helpers, data: Dataset, cex_traces: list[Trajectory], work: IterationWork
+) -> tuple[Dataset, str]:
     """Algorithm 3, ``fixAndMerge(D, CexTraces)``: replay the expert from counter-examples.
 
     The samples are the observations (x, u_{k-1}) at the control steps of the counter-example
@@ -51,16 +75,16 @@ def fix_and_merge(run: Run, data: Dataset, cex_traces: list[Trajectory]) -> tupl
     only in covered cells, the status is "Counter-examples do not add new data." (D is
     unchanged).
     """
-    covered = run.cover(data)
-    samples = _departure_order(run.grid, run.problem, cex_traces, covered)
-    states, previous_actions = run.problem.split(samples)
-    neigh = run.grid.grid_filter(states, covered)  # gridFilter(CexTraces) \ Cover(D)
+    covered = paper.cover(data)
+    samples = _departure_order(paper.grid, paper.problem, cex_traces, covered)
+    states, previous_actions = paper.problem.split(samples)
+    neigh = paper.grid.grid_filter(states, covered)  # gridFilter(CexTraces) \ Cover(D)
     if len(neigh) == 0:
         return data, NO_NEW_DATA
-    neigh = neigh[run.grid.select_neigh(states[neigh], covered, run.config.neigh_budget)]
-    fixed_traces = run.sim_nominal(states[neigh], previous_actions[neigh])
-    merged = Dataset.concat(data, run.to_dataset(fixed_traces))  # D first: it keeps its cells
-    new_data = run.grid_filter(merged)
+    neigh = neigh[paper.grid.select_neigh(states[neigh], covered, paper.config.neigh_budget)]
+    fixed_traces = paper.sim_nominal(states[neigh], work, previous_actions[neigh])
+    merged = Dataset.concat(data, paper.to_dataset(fixed_traces, after=data))  # D keeps its cells
+    new_data = paper.grid_filter(merged)
     # The paper reports new data here even if every fixed sample fell in a covered cell; then
     # D_new = D and the loop stops, so say what happened.
     return (new_data, NEW_DATA) if len(new_data) > len(data) else (data, NO_NEW_DATA)
@@ -84,42 +108,3 @@ def _departure_order(
     before = (count - uncovered)[starts][trace]
     rank = count - uncovered - before
     return obs[np.lexsort((trace, rank))]
-
-
-def cegil(run: Run) -> str:
-    """Algorithm 1: aggregate data and retrain until no new data or k > k_max."""
-    status = run.history[-1].status if run.history else NEW_DATA
-    while status == NEW_DATA and run.iteration < run.config.k_max:
-        run.iteration += 1  # k
-        started = time.perf_counter()
-        new_data, status = get_new_data(run)  # (D_k, Status) <- getNewData(N_{k-1}, D_{k-1})
-        changed = status == NEW_DATA  # D_k != D_{k-1} (then D_{k-1} ⊂ D_k)
-        run.dataset = new_data
-        if changed:
-            run.policy = run.train(run.dataset)  # N_k <- Train(D_k)
-        run.end_iteration(status, started, trained=changed)
-    if status == NEW_DATA and run.config.validation:
-        status = check_last_network(run)
-    return status  # the loop ends when D_k = D_{k-1}, i.e. the status is no longer NEW_DATA
-
-
-def check_last_network(run: Run) -> str:
-    """At k_max, check N_{k_max} (falsify, validate, final search), which the loop trained but
-    never checked.
-
-    If none finds anything, iteration k_max + 1 is recorded as the loop would have recorded it,
-    "No counter-example found."; otherwise nothing is recorded (no expert time is spent on
-    data that no network would be trained on) and the status stays "New data available",
-    so that ``--resume DIR --k-max K`` goes on from iteration k_max + 1 as usual.
-    """
-    run.iteration += 1
-    started = time.perf_counter()
-    cex = run.counter_examples()
-    if not cex:
-        run.end_iteration(NO_COUNTER_EXAMPLE, started, trained=False)
-        return NO_COUNTER_EXAMPLE
-    print(f"k_max reached; the last network still fails: {len(cex)} counter-examples "
-          f"(found by the {run.cex_source})")  # fmt: skip
-    run.iteration -= 1
-    run.discard_checks()
-    return NEW_DATA

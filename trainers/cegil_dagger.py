@@ -1,7 +1,8 @@
 """The trainer's command line: ``python -m trainers.cegil_dagger [--problem ID] [flags]``.
 
 Runs CEGIL (Algorithms 1-3 of Dang et al., :mod:`trainers.cegil`) or, with
-``--algorithm dagger``, the DAgger baseline (:mod:`trainers.dagger`) on a problem of the
+``--algorithm dagger`` or ``bc``, the DAgger (:mod:`trainers.dagger`) or behaviour cloning
+(:mod:`trainers.bc`) baseline on a problem of the
 registry (:mod:`cegil_gym.problems`; ``--problem package.module:factory`` for a user's own),
 with the settings of :class:`trainers.config.Config` from flags and ``--config FILE.toml``.
 Each iteration is checkpointed all or nothing in the run directory (a Ctrl-C at any moment
@@ -35,19 +36,24 @@ from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from cegil_gym.executors import connect
 from cegil_gym.problems import check_problem
 from trainers import stops
-from trainers.cegil import cegil
+from trainers.bc import BC
+from trainers.cegil import CEGIL
 from trainers.config import Config, configure, load_toml, parse_eps
-from trainers.dagger import dagger
+from trainers.dagger import DAGGER
 from trainers.policies import make_policy
 from trainers.report import report
-from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Run
+from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Algorithm, Run
 
 EXIT_CODES = {NO_COUNTER_EXAMPLE: 0, NO_NEW_DATA: 3, NEW_DATA: 4}
 EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 143
+ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (CEGIL, DAGGER, BC)}
+"""``--algorithm``'s choices (``trainers.config.ALGORITHMS`` names them without importing them)."""
 
 
 # -- command line ---------------------------------------------------------------------------
@@ -115,8 +121,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             settings = _settings(args)
             if args.resume is not None:
-                run = Run.resume(args.resume, settings)
-                run.executor = cluster.enter_context(connect(run.config.scheduler))
+                run = Run.resume(
+                    args.resume, settings, lambda c: cluster.enter_context(connect(c.scheduler))
+                )
             else:
                 config, problem = configure(settings)
                 check_problem(problem)
@@ -125,8 +132,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 name = f"{problem.id}__{config.algorithm}__{config.seed}__{int(time.time())}"
                 directory = Path(config.output_dir) / name
                 directory.mkdir(parents=True, exist_ok=False)
-                run = Run(config, directory, problem)
-                run.executor = executor
+                run = Run(config, directory, problem, executor)
         except (ValueError, TypeError, OSError, ImportError) as e:
             parser.error(str(e))
         with stops.stop_signals():
@@ -145,17 +151,20 @@ def _import_torch_dynamo() -> None:
 def _train(run: Run, resumed: bool) -> int:
     """The loop, the certificate and the report of ``run``; the exit code."""
     print(f"run directory: {run.dir}", flush=True)
-    if resumed and run.status != NEW_DATA and not run.needs_certificate():
+    # Training's threads, for the process: the network's rollouts run in NumPy, the expert's
+    # in worker processes (docs/design.md, "The learner").
+    torch.set_num_threads(run.config.torch_threads)
+    if resumed and run.state.status != NEW_DATA and not run.needs_certificate():
         print(
-            f"the run already ended at iteration {run.history[-1].iteration} with "
-            f'"{run.status}": there is nothing to continue',
+            f"the run already ended at iteration {run.state.history[-1].iteration} with "
+            f'"{run.state.status}": there is nothing to continue',
             flush=True,
         )
         return 0
     started = time.perf_counter()
     try:
         with _interrupts():
-            status = (cegil if run.config.algorithm == "cegil" else dagger)(run)
+            status = run.learn(ALGORITHMS[run.config.algorithm])
             if run.needs_certificate():
                 run.certify()
             stops.check()
@@ -164,17 +173,17 @@ def _train(run: Run, resumed: bool) -> int:
     elapsed = time.perf_counter() - started
     try:
         with _interrupts():
-            report(run.dir, n_jobs=run.config.n_jobs, executor=run.executor)
+            report(run.dir, n_jobs=run.config.n_jobs, executor=run.paper.executor)
             stops.check()
     except KeyboardInterrupt:
         return _interrupted_report(run)
     print(
-        f"{status} ({run.iteration} iterations, {elapsed:.0f} s; policy: "
+        f"{status} ({run.state.iteration} iterations, {elapsed:.0f} s; policy: "
         f"{run.dir / 'policy.pt'}; report: {run.dir / 'report.md'})",
         flush=True,
     )
-    if run.certificate is not None:
-        print(f"certificate: {run.certificate.summary()}", flush=True)
+    if run.state.certificate is not None:
+        print(f"certificate: {run.state.certificate.summary()}", flush=True)
     return EXIT_CODES[status]
 
 
@@ -236,8 +245,8 @@ def _stopped() -> str:
 def _interrupted_report(run: Run) -> int:
     """Say what Ctrl-C in the report left: a finished run, saved, whose report is to redo."""
     print(
-        f"\n{_stopped()} in the report; the run ended at iteration {run.history[-1].iteration} "
-        f'with "{run.status}" and is saved in {run.dir}: write its report with '
+        f"\n{_stopped()} in the report; the run ended at iteration {run.state.iteration} "
+        f'with "{run.state.status}" and is saved in {run.dir}: write its report with '
         f"python -m trainers.report {run.dir}",
         file=sys.stderr,
     )

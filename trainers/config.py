@@ -18,6 +18,9 @@ from cegil_gym.problems import Problem, list_problems, make_problem
 from trainers.falsify import DEFAULT_METHOD, METHODS
 from trainers.policies import SCHEDULES
 
+ALGORITHMS = ("cegil", "dagger", "bc")
+"""The trainer's ``--algorithm`` choices (their step functions: ``trainers.cegil_dagger``)."""
+
 Eps = float | list[float]
 """A half side for every dimension, or one per dimension (in the problem's state units)."""
 
@@ -42,7 +45,8 @@ class Config:
                   '\'{"dynamics": "paper-literal"}\''},
     )  # fmt: skip
     algorithm: str = field(
-        default="cegil", metadata={"help": "cegil (Algorithms 1-3) or dagger (baseline)"}
+        default="cegil",
+        metadata={"help": "cegil (Algorithms 1-3), dagger or bc (behaviour cloning): baselines"},
     )
     eps: Eps = field(
         default=0.3,
@@ -175,8 +179,8 @@ class Config:
             self.scheduler = None
         if self.scheduler is not None:
             local_workers(self.scheduler)  # a bad local:N fails here, with the other settings
-        if self.algorithm not in ("cegil", "dagger"):
-            raise ValueError(f"algorithm must be 'cegil' or 'dagger', got {self.algorithm!r}")
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
         for name in ("lr_schedule", "warm_schedule"):
             if getattr(self, name) not in SCHEDULES:
                 raise ValueError(f"{name} must be one of {SCHEDULES}, got {getattr(self, name)!r}")

@@ -3,18 +3,32 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from stable_baselines3.common.base_class import BasePolicy
 
 from cegil_gym.rollout import Policy, Trajectory, label, rollout
+from trainers.cegil import epsilon_net_data
 from trainers.certificate import uniform_starts
 from trainers.dataset import Dataset
-from trainers.grid import get_init_samples
-from trainers.run import DAGGER_STREAM, NEW_DATA, NO_COUNTER_EXAMPLE, Run
+from trainers.helpers import DAGGER_STREAM, Helpers
+from trainers.iteration import IterationWork
+from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, Algorithm, StepResult
+from trainers.state import LoopState
+
+
+@dataclass(frozen=True)
+class ExponentialBeta:
+    """DAgger's mixing schedule: the expert plays with probability beta_k = base^(k-1) in
+    iteration k (1 in the first, then decaying), Ross et al.'s usual choice."""
+
+    base: float
+
+    def __call__(self, k: int) -> float:
+        return self.base ** (k - 1)
 
 
 class _Mixture:
@@ -44,56 +58,62 @@ class _Mixture:
         return self.learner.predict(obs, deterministic=True)
 
 
-def label_with_expert(run: Run, traces: Sequence[Trajectory]) -> Dataset:
-    """DAgger's labelling: the expert's action at every observation the traces visited.
+def label_with_expert(
+    paper: Helpers, traces: Sequence[Trajectory], data: Dataset, work: IterationWork
+) -> Dataset:
+    """DAgger's labelling: the expert's action at every observation the traces visited, as
+    samples that follow ``data``'s traces.
 
     An observation whose solve fails (one of the problem's ``expert_failures``) gets no
     label: as in ``simNominal`` it is left out, counted in the report, and the run goes on.
     """
-    m, catch = run.problem.action_dim, run.problem.expert_failures
-    labels = list(run.workers.map(label, [(run.expert, t.observations, m, catch) for t in traces]))
+    m, catch = paper.problem.action_dim, paper.problem.expert_failures
+    jobs = [(paper.expert, t.observations, m, catch) for t in traces]
+    labels = list(paper.workers.map(label, jobs))
     solved = np.concatenate([ok for _, ok in labels])
-    run._expert_solves += int(solved.sum())
-    run._expert_failures += int((~solved).sum())
+    work.expert_solves += int(solved.sum())
+    work.expert_failures += int((~solved).sum())
     relabelled = [
         dataclasses.replace(t, actions=actions)
         for t, (actions, _) in zip(traces, labels, strict=True)
     ]
     # Left out after to_dataset, which gives each sample its time on the trace.
-    return run.to_dataset(relabelled).subset(solved)
+    return paper.to_dataset(relabelled, after=data).subset(solved)
 
 
-def dagger(run: Run) -> str:
-    """Classic DAgger (Ross et al., 2011) on the same machinery, the baseline for CEGIL.
+def dagger_step(state: LoopState, paper: Helpers, work: IterationWork) -> StepResult:
+    """One iteration of classic DAgger (Ross et al., 2011), the baseline for CEGIL.
 
-    Iteration 1 is CEGIL's: expert traces from the epsilon-net of X0 (behaviour cloning).
-    Iteration k > 1 rolls out pi_k = beta^(k-1) expert + (1 - beta^(k-1)) learner from
-    ``dagger_rollouts`` uniform starts in X0, labels every visited observation with the
-    expert, aggregates everything (no grid filter) and retrains. Each iteration then runs the
-    same falsification as CEGIL, only to report a status and stop on success.
+    Iteration 1 is CEGIL's, without the grid filter: expert traces from the epsilon-net of X0
+    (behaviour cloning). Iteration k > 1 rolls out pi_k = beta_k expert + (1 - beta_k)
+    learner (:class:`ExponentialBeta` of ``dagger_beta``) from ``dagger_rollouts`` uniform
+    starts in X0, labels every visited observation with the expert, aggregates everything (no
+    grid filter) and retrains. Each iteration then runs the same checks as CEGIL on the new
+    network, only to report a status and stop on success.
     """
-    status = run.history[-1].status if run.history else NEW_DATA
-    while status == NEW_DATA and run.iteration < run.config.k_max:
-        run.iteration += 1
-        started = time.perf_counter()
-        if len(run.dataset) == 0:
-            starts = get_init_samples(run.problem.x0, run.config.eps)
-            run.starts = np.concatenate([run.starts, starts])
-            run.dataset = run.to_dataset(run.sim_nominal(starts))
-        else:
-            beta = run.config.dagger_beta ** (run.iteration - 1)
-            # A stream per iteration: a resumed run draws the starts an uninterrupted one draws.
-            rng = np.random.default_rng((run.config.seed, run.iteration, DAGGER_STREAM))
-            starts = uniform_starts(run.problem.x0, run.config.dagger_rollouts, rng)
-            run.starts = np.concatenate([run.starts, starts])
-            mixture = _Mixture(run.expert, run.policy, beta, run.config.seed + run.iteration)
-            catch = run.problem.expert_failures
-            traces = rollout(mixture, run.problem, starts, batched=False, catch=catch)
-            run._expert_solves += mixture.expert_solves
-            run._expert_failures += sum(t.failure is not None for t in traces)
-            run._visit(traces)
-            run.dataset = Dataset.concat(run.dataset, label_with_expert(run, traces))
-        run.policy = run.train(run.dataset)
-        status = NEW_DATA if run.counter_examples() else NO_COUNTER_EXAMPLE
-        run.end_iteration(status, started, trained=True)
-    return status
+    if len(state.dataset) == 0:
+        data = epsilon_net_data(paper, work, filtered=False)
+    else:
+        data = Dataset.concat(state.dataset, dagger_data(state, paper, work))
+    policy = paper.train(state.policy, data, work)
+    status = NEW_DATA if paper.counter_examples(policy, work) else NO_COUNTER_EXAMPLE
+    return StepResult(status, data, policy)
+
+
+DAGGER = Algorithm("dagger", dagger_step, checks_each_network=True)
+
+
+def dagger_data(state: LoopState, paper: Helpers, work: IterationWork) -> Dataset:
+    """Iteration k's expert labels of pi_k's rollouts from fresh uniform starts of X0."""
+    config, k = paper.config, work.k
+    # A stream per iteration: a resumed run draws the starts an uninterrupted one draws.
+    rng = np.random.default_rng((config.seed, k, DAGGER_STREAM))
+    starts = uniform_starts(paper.problem.x0, config.dagger_rollouts, rng)
+    work.starts.append(starts)
+    beta = ExponentialBeta(config.dagger_beta)(k)
+    mixture = _Mixture(paper.expert, state.policy, beta, config.seed + k)
+    catch = paper.problem.expert_failures
+    traces = rollout(mixture, paper.problem, starts, batched=False, catch=catch)
+    work.expert(traces, solves=mixture.expert_solves)
+    paper.visit(traces, work)
+    return label_with_expert(paper, traces, state.dataset, work)

@@ -5,8 +5,9 @@ handler runs, and a few places drop it: an exception in a finalizer is printed a
 ignored in ..." and discarded (measured in CI: a Ctrl-C landing in ``tqdm.__del__``, which the
 garbage collector ran in the middle of training, and the run went on to k_max, exit 4 instead
 of 130). So the trainer's handler also remembers each signal, and :func:`check`, called at the
-end of every phase of an iteration (:meth:`trainers.run.Run.timed`), raises the interrupt
-again: a swallowed stop still ends the run, before the iteration it landed in is saved.
+end of every phase of an iteration (:meth:`trainers.iteration.IterationWork.timed`), raises
+the interrupt again: a swallowed stop still ends the run, before the iteration it landed in
+is saved.
 """
 
 from __future__ import annotations

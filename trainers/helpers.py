@@ -1,0 +1,219 @@
+"""The paper's helper functions (``simNominal``, ``gridFilter``, ``Cover``, ``falsify``,
+``Train``), bound to a run's problem, settings and workers.
+
+Each returns its result; the work it did (expert solves, simulations, phase times, the fit)
+goes into the :class:`~trainers.iteration.IterationWork` it is handed, the iteration's own
+record, so that Algorithms 1-3 (:mod:`trainers.cegil`) read as the paper's lines.
+"""
+
+from __future__ import annotations
+
+import copy
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3.common.base_class import BasePolicy
+
+from cegil_gym.executors import Executor, JoblibExecutor
+from cegil_gym.problems import Problem
+from cegil_gym.rollout import Policy, Settle, Trajectory, rollout
+from cegil_gym.stl.mining import similarity_from_fronts
+from trainers.certificate import validate
+from trainers.config import Config
+from trainers.dataset import Dataset
+from trainers.falsify import FalsificationResult, falsify
+from trainers.grid import StateGrid
+from trainers.iteration import FALSIFICATION, FINAL_SEARCH, VALIDATION, IterationWork
+from trainers.policies import fit_policy, make_policy, numpy_form
+from trainers.report import ExpertReference, expert_reference, learner_front
+
+VALIDATION_STREAM = 1
+"""Third word of the validation starts' seed, (seed, k, VALIDATION_STREAM)."""
+DAGGER_STREAM = 2
+"""Third word of the seed of DAgger's rollout starts in iteration k, (seed, k, DAGGER_STREAM)."""
+FINAL_SEARCH_STREAM = 3
+"""Third word of the seed of the final search in iteration k, (seed, k, FINAL_SEARCH_STREAM)."""
+
+
+class Helpers:
+    """The paper's helpers for one run: its problem, settings, state grid, expert and workers.
+
+    :param directory: the run's directory, where the expert's judging traces are cached.
+    :param executor: where the expert's simulations run (a Dask cluster); None: joblib with
+        ``config.n_jobs`` processes.
+    """
+
+    def __init__(
+        self, problem: Problem, config: Config, directory: Path, executor: Executor | None = None
+    ):
+        self.problem, self.config, self.dir, self.executor = problem, config, directory, executor
+        self.grid = StateGrid(problem.state_box, config.state_eps)
+        self.expert = problem.make_expert()
+        self.progress = sys.stdout.isatty() if config.progress is None else config.progress
+        self._reference: ExpertReference | None = None
+
+    @property
+    def workers(self) -> Executor:
+        """Where parallel work goes: the Dask cluster, else ``n_jobs`` processes."""
+        return self.executor or JoblibExecutor(self.config.n_jobs)
+
+    def sim_nominal(
+        self,
+        states: np.ndarray,
+        work: IterationWork,
+        previous_actions: np.ndarray | None = None,
+    ) -> list[Trajectory]:
+        """``simNominal``: closed-loop traces of the expert from ``states``.
+
+        With ``settle`` (the flying robot's default) a trace ends once the plant has held
+        still for that many steps within one state-grid cell (:class:`~cegil_gym.rollout.Settle`):
+        a stabilised plant's later states lie in the cells it has just visited, whose samples
+        gridFilter drops. A trace whose expert solve fails (one of the problem's
+        ``expert_failures``) keeps its steps before the failure; the failures are counted.
+        """
+        with work.timed("expert"):
+            traces = rollout(
+                self.expert, self.problem, states, previous_actions=previous_actions,
+                batched=False, n_jobs=self.config.n_jobs, executor=self.executor,
+                progress=self.progress, catch=self.problem.expert_failures,
+                settle=self._settle(),
+            )  # fmt: skip
+        work.expert(traces)
+        self.visit(traces, work)
+        for start, trace in zip(states, traces, strict=True):
+            if trace.failure is not None and trace.steps == 0:
+                x0 = np.array2string(np.asarray(start), precision=4)
+                print(f"the expert gave no action from x0 = {x0}: {trace.failure}", file=sys.stderr)
+        return traces
+
+    def _settle(self) -> Settle | None:
+        """When ``simNominal`` ends a trace: ``settle`` steps within one cell's side (a fixed
+        dimension of the box, whose state cannot move, does not count)."""
+        if not self.config.settle:
+            return None
+        return Settle(
+            np.where(self.grid.box.fixed, np.inf, self.grid.cell_side), self.config.settle
+        )
+
+    def visit(self, traces: Sequence[Trajectory], work: IterationWork) -> None:
+        """Count the cells of the state grid that ``traces`` pass through as visited."""
+        work.visited.append(self.grid.cover(np.concatenate([t.states for t in traces])))
+
+    def grid_filter(self, data: Dataset) -> Dataset:
+        """``gridFilter``: one sample per state-space cell, the first in order."""
+        return data.subset(self.grid.grid_filter(self.states(data.obs)))
+
+    def cover(self, data: Dataset) -> np.ndarray:
+        """``Cover(D)``: the cells that hold data."""
+        return self.grid.cover(self.states(data.obs))
+
+    def states(self, observations: np.ndarray) -> np.ndarray:
+        """The plant states x of observations (x, u_{k-1})."""
+        return self.problem.split(observations)[0]
+
+    def to_dataset(self, traces: Sequence[Trajectory], after: Dataset | None = None) -> Dataset:
+        """The (observation, expert action) pairs of ``traces``, with trace ids that follow
+        those of ``after``'s."""
+        first = after.next_traj_id if after is not None else 0
+        return Dataset(
+            obs=np.concatenate([t.observations for t in traces]),
+            actions=np.concatenate([t.actions for t in traces]),
+            traj_id=np.concatenate([np.full(t.steps, first + i) for i, t in enumerate(traces)]),
+            time=np.concatenate([np.arange(t.steps) * self.problem.control_period for t in traces]),
+        )
+
+    def counter_examples(self, policy: BasePolicy, work: IterationWork) -> list[Trajectory]:
+        """``falsify(N)``; if it finds nothing, ``validation`` i.i.d. uniform starts of X0; if
+        they are clean too, the final search (the falsifier with ``final_search``
+        simulations). The first check that finds any is the iteration's ``source``."""
+        controller = numpy_form(policy)
+        checks = [(FALSIFICATION, self._falsify)]
+        if self.config.validation:
+            checks.append((VALIDATION, self._validate))
+            if self.config.final_search:
+                checks.append((FINAL_SEARCH, self._final_search))
+        for source, check in checks:
+            with work.timed(source):
+                cex = check(controller, work)
+            if cex:
+                work.source = source
+                return cex
+        return []
+
+    def _falsify(self, controller: Policy, work: IterationWork) -> list[Trajectory]:
+        """``falsify(N)``: counter-example traces of the network, worst first."""
+        seed = self.config.seed + work.k
+        work.falsified = self._search(controller, self.config.budget, seed, work)
+        return work.falsified.counter_examples
+
+    def _validate(self, controller: Policy, work: IterationWork) -> list[Trajectory]:
+        """Counter-examples among ``validation`` uniform starts of X0, worst first, drawn from
+        a stream of their own, (seed, k, VALIDATION_STREAM): neither the falsifier's nor the
+        certificate's starts."""
+        rng = np.random.default_rng((self.config.seed, work.k, VALIDATION_STREAM))
+        work.validated = validate(
+            controller, self.problem, self.config.validation, rng, executor=self.workers,
+            stop_at_violation=self.config.validation_stop,
+        )  # fmt: skip
+        return work.validated.counter_examples
+
+    def _final_search(self, controller: Policy, work: IterationWork) -> list[Trajectory]:
+        """The falsifier again with ``final_search`` simulations on a stream of its own,
+        (seed, k, FINAL_SEARCH_STREAM): the last look for rare violations before "No
+        counter-example found." that the falsifier's budget and the validation can miss."""
+        seed = (self.config.seed, work.k, FINAL_SEARCH_STREAM)
+        work.final_searched = self._search(controller, self.config.final_search, seed, work)
+        return work.final_searched.counter_examples
+
+    def _search(
+        self, controller: Policy, budget: int, seed: int | tuple[int, ...], work: IterationWork
+    ) -> FalsificationResult:
+        """The run's falsifier; its starts count in X0's coverage."""
+        result = falsify(
+            controller, self.problem, budget=budget, method=self.config.method,
+            seed=seed, progress=self.progress,
+        )  # fmt: skip
+        work.starts.append(result.starts)
+        return result
+
+    def train(self, policy: BasePolicy | None, data: Dataset, work: IterationWork) -> BasePolicy:
+        """``Train(D)``: fit a network to D by RMSE (validation split, early stopping).
+
+        With ``warm_start`` (the default) a copy of ``policy``, the previous network, goes on
+        training with the warm settings (``warm_epochs``, ``warm_lr``, ``warm_patience``,
+        ``warm_schedule``); otherwise, or before the first, a new network with the first fit's.
+        Why these defaults: docs/design.md, "The learner".
+        """
+        torch.manual_seed(self.config.seed + work.k)
+        warm = self.config.warm_start and policy is not None
+        c = self.config
+        learner = copy.deepcopy(policy) if warm else make_policy(c.policy, *self.problem.spaces)
+        with work.timed("training"):
+            work.fit = fit_policy(
+                learner, data, batch_size=c.batch_size, seed=c.seed, progress=self.progress,
+                prepare=not warm, epochs=c.warm_epochs if warm else c.epochs,
+                lr=c.warm_lr if warm else c.lr,
+                patience=c.warm_patience if warm else c.patience,
+                schedule=c.warm_schedule if warm else c.lr_schedule,
+            )  # fmt: skip
+        return learner
+
+    def judge(self, policy: BasePolicy, work: IterationWork) -> tuple[float, dict[str, Any]]:
+        """sigma(expert, N_k) and N_k's Pareto front, from the expert's judging starts.
+
+        The expert's traces and front are computed once per run (cached in the run dir); the
+        judging traces its failures cut short count in this iteration's ``expert_failures``.
+        """
+        with work.timed("judging"):
+            if self._reference is None:
+                self._reference = expert_reference(
+                    self.dir, self.problem, max_starts=self.config.judging,
+                    n_jobs=self.config.n_jobs, executor=self.executor,
+                )  # fmt: skip
+                work.expert_failures += self._reference.failures
+            front = learner_front(numpy_form(policy), self._reference.starts, self.problem)
+        return similarity_from_fronts(self._reference.front, front), front.to_dict()

@@ -1,0 +1,124 @@
+"""The loop's state between iterations, and its checkpoint in the run directory."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.base_class import BasePolicy
+
+from cegil_gym.problems import Problem
+from trainers.certificate import Certificate
+from trainers.dataset import Dataset
+from trainers.iteration import IterationReport
+from trainers.policies import load_policy, save_policy
+from trainers.storage import CHECKPOINT, atomic_write, commit, load_checkpoint, stage, write_json
+
+
+@dataclass
+class LoopState:
+    """What iteration k hands to iteration k + 1: D_k, N_k and what the run has seen.
+
+    :param iteration: k, the last finished iteration (0 before the first).
+    :param starts: every initial state simulated (epsilon-net, falsifier), for X0's coverage.
+    :param visited: the state-grid cells the expert's traces and the rollouts passed through.
+    :param history: one report per finished iteration.
+    :param certificate: the final network's, once certified.
+    """
+
+    dataset: Dataset
+    starts: np.ndarray
+    policy: BasePolicy | None = None
+    iteration: int = 0
+    visited: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    history: list[IterationReport] = field(default_factory=list)
+    certificate: Certificate | None = None
+
+    @classmethod
+    def empty(cls, problem: Problem) -> LoopState:
+        """The state before the first iteration: no data, no network."""
+        obs, act = (space.shape[0] for space in problem.spaces)
+        return cls(Dataset.empty(obs, act), np.zeros((0, problem.state_dim)))
+
+    @property
+    def status(self) -> str | None:
+        """The last iteration's status, None before the first."""
+        return self.history[-1].status if self.history else None
+
+    def save(self, directory: Path, config: dict[str, Any]) -> None:
+        """Checkpoint all or nothing: :meth:`stage` then :meth:`commit`."""
+        self.commit(directory, self.stage(directory), config)
+
+    def stage(self, directory: Path) -> dict[str, str]:
+        """Write the dataset, the policy and the arrays beside their final names; their
+        SHA-256 by name (:func:`trainers.storage.stage`)."""
+        digests = {
+            "dataset.npz": stage(directory, "dataset.npz", self.dataset.save),
+            "state.npz": stage(directory, "state.npz", self._save_arrays),
+        }
+        if self.policy is not None:
+            write = functools.partial(save_policy, self.policy)
+            digests["policy.pt"] = stage(directory, "policy.pt", write)
+        return digests
+
+    def commit(self, directory: Path, digests: dict[str, str], config: dict[str, Any]) -> None:
+        """Stage the report (with ``config``), then commit it with the staged files in one
+        step (:func:`trainers.storage.commit`): ``checkpoint.json`` records their SHA-256."""
+        report = functools.partial(self._save_report, config=config)
+        digests = {**digests, "report.json": stage(directory, "report.json", report)}
+        commit(directory, digests, {"iteration": self.iteration, "status": self.status})
+
+    def _save_arrays(self, path: Path) -> None:
+        with atomic_write(path) as fh:
+            np.savez(fh, starts=self.starts, visited=self.visited)
+
+    def _save_report(self, path: Path, config: dict[str, Any]) -> None:
+        write_json(
+            path,
+            {
+                "config": config,
+                "iterations": [dataclasses.asdict(r) for r in self.history],
+                "certificate": self.certificate.to_dict() if self.certificate else None,
+            },
+        )
+
+    @classmethod
+    def load(cls, directory: Path) -> tuple[LoopState, dict[str, Any]]:
+        """The state of the run's last checkpoint, and the settings its report holds.
+
+        Its files are those ``checkpoint.json`` records, checked by SHA-256
+        (:func:`trainers.storage.load_checkpoint`).
+
+        :raises ValueError: no checkpoint, or a file that is not the checkpoint's.
+        """
+        if not (directory / CHECKPOINT).exists():
+            raise ValueError(
+                f"{directory} holds no finished iteration to resume (no {CHECKPOINT}); "
+                "start a new run instead"
+            )
+        checkpoint = load_checkpoint(directory)
+        report = json.loads((directory / "report.json").read_text())
+        with np.load(directory / "state.npz") as arrays:
+            starts, visited = arrays["starts"], arrays["visited"]
+        policy = directory / "policy.pt"
+        state = cls(
+            dataset=Dataset.load(directory / "dataset.npz"),
+            starts=starts,
+            policy=load_policy(policy) if policy.exists() else None,
+            iteration=checkpoint["iteration"],
+            visited=visited,
+            history=[IterationReport(**r) for r in report["iterations"]],
+            certificate=Certificate(**report["certificate"]) if report.get("certificate") else None,
+        )
+        return state, report["config"]
+
+
+def saved_iteration(directory: Path) -> int | None:
+    """The iteration of the last checkpoint committed in ``directory``, None before the first."""
+    path = directory / CHECKPOINT
+    return json.loads(path.read_text())["iteration"] if path.exists() else None
