@@ -17,13 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from trainers.quick import QUICK_TRAINER_FLAGS as QUICK_TRAINER_FLAGS  # the quick modes' run
+
 BENCHMARKS_MD = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
-QUICK_TRAINER_FLAGS = ["--eps", "1.2", "--budget", "24", "--epochs", "10", "--neigh-budget", "4",
-                       "--k-max", "2", "--n-jobs", "1", "--validation", "256",
-                       "--final-search", "256", "--certificate", "1000",
-                       "--judging", "8"]  # fmt: skip
-"""Flags of a real trainer run that takes seconds (20 expert traces, two iterations): the
-benchmarks' quick modes and the tests' shared run."""
 
 
 def machine() -> str:

@@ -12,11 +12,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from benchmarks.common import QUICK_TRAINER_FLAGS
 from cegil_gym.executors import Executor
 from cegil_gym.problems import Problem
 from cegil_gym.rollout import Policy
 from cegil_gym.wrappers import STLMonitor
+from trainers.quick import QUICK_TRAINER_FLAGS
 
 # A test run started in the background by a non-interactive shell (nohup, `cmd &`, some CI
 # runners) inherits SIGINT ignored, and the Ctrl-C tests then see their interrupts vanish.

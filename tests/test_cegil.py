@@ -18,7 +18,6 @@ import numpy as np
 import psutil
 import pytest
 
-from benchmarks.common import QUICK_TRAINER_FLAGS
 from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import Trajectory
 from trainers import load_policy
@@ -30,6 +29,7 @@ from trainers.dataset import Dataset
 from trainers.evaluate import main as evaluate_main
 from trainers.grid import StateGrid
 from trainers.policies import fit_policy as real_fit_policy
+from trainers.quick import QUICK_TRAINER_FLAGS
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Run
 
 from .conftest import TINY_RUN, monitored_episode

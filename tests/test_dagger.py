@@ -13,12 +13,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from benchmarks.common import QUICK_TRAINER_FLAGS
 from cegil_gym.experts import Attempt, ExpertFailure, FlyingRobotMPC
 from cegil_gym.rollout import rollout
 from trainers.cegil_dagger import _parser, _settings
 from trainers.config import configure
 from trainers.dagger import dagger, label_with_expert
+from trainers.quick import QUICK_TRAINER_FLAGS
 from trainers.report import judging_starts
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, Run
 
