@@ -43,9 +43,8 @@ class AdaptiveCruiseMPC(NMPC):
     weight (an exact penalty for w above the constraint's multipliers) keeps it at 0 whenever
     the hard constraint can hold. The margin stands in for what the 3 s horizon does not see:
     the lead car brakes for the whole 5 s, and from the worst corner of X0 the ego car must
-    brake fully from the start (measured at N = 30: the worst corner keeps 1.75 m with a 1 m
-    margin, 3.4 m with 3 m; constant full braking keeps 3.8 m, N = 50 reaches that at twice
-    the solve time). Multiple shooting, expanded to SX, solved by IPOPT; the first
+    brake fully from the start (how much each margin keeps: docs/design.md, "Why the defaults
+    are what they are"). Multiple shooting, expanded to SX, solved by IPOPT; the first
     acceleration a_0 is applied, as a normalised action. Warm starts, batches, the ladder of
     retries, failures and pickling are those of :class:`~cegil_gym.experts.nmpc.NMPC`.
 

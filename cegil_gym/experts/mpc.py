@@ -88,15 +88,16 @@ class FlyingRobotMPC(NMPC):
         row (a non-finite iterate raises in both modes, there is no action to return).
     :param jit: compile the NLP's functions to C with gcc; the shared library is cached under
         ``cache_dir``, keyed by a hash of the generated code, so only the first run compiles.
-        None (the default): compile where gcc is on PATH, else interpreted. Compiled, a warm
-        solve takes ~27% less time (``benchmarks/bench_expert.py``).
+        None (the default): compile where gcc is on PATH, else interpreted; compiled solves
+        are faster.
     :param cache_dir: where the JIT libraries live; default ``$XDG_CACHE_HOME/cegil_gym/nmpc``.
     :param expand: build the NLP in SX (True) or as an MX graph calling the SX RK4 period
-        (False); None (the default): MX when compiled, SX when interpreted. Interpreted, SX is
-        ~2.5x faster; compiled, both run alike, and MX's smaller C code compiles ~3x faster.
+        (False); None (the default): MX when compiled, SX when interpreted, the faster form of
+        each (compiled, both run alike and MX's smaller C code compiles faster).
     :param solver: the NLP solver of the cold and warm solves, ``"fatrop"`` or ``"ipopt"``
         (the ladder's retries run IPOPT either way); None (the default): fatrop where CasADi
-        has it, which halves the expert's time in closed loop (``benchmarks/bench_expert.py``).
+        has it, the faster. The figures behind these defaults: docs/design.md, "Why the
+        defaults are what they are".
     """
 
     obs_names = OBS_NAMES

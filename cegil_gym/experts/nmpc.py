@@ -50,16 +50,15 @@ _WARM_OPTIONS = {
     "mu_init": 1e-4,
 }
 # fatrop ignores the multipliers it is given; a small initial barrier and a start kept close to
-# the bounds are what its warm start is (measured: 3 iterations from the previous optimum at
-# mu_init 1e-4 against 9 at its default 0.1).
+# the bounds are what its warm start is (docs/design.md, "Experts").
 _FATROP_WARM_OPTIONS = {"mu_init": 1e-4, "bound_push": 1e-6, "bound_frac": 1e-6}
 # MUMPS' scaling and IPOPT's gradient scaling cost more than they save on this small,
-# well-scaled NLP (measured: about 0.4 ms of a 2.5 ms warm solve).
+# well-scaled NLP (docs/design.md, "Why the defaults are what they are").
 _COMMON_OPTIONS = {"nlp_scaling_method": "none", "mumps_scaling": 0, "mumps_permuting_scaling": 0}
 _NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
 """The oracle's derived functions that IPOPT evaluates (what ``generate_dependencies`` emits)."""
 _JIT_CFLAGS = ("-O1", "-fPIC", "-shared")
-"""-O1 compiles the ~3 MB of generated C in ~20 s and runs as fast as -O2 (which takes ~50 s)."""
+"""-O1: the generated C compiles in less than half -O2's time and runs as fast."""
 
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -124,24 +123,15 @@ class Rung:
 
 
 LADDER: tuple[Rung, ...] = (Rung("accept after 4", "cold", (("accept_after_max_steps", 4),)),)
-"""IPOPT's default retries, measured on the flying robot's IPOPT expert. Its cold solves that fail
-(1 in 1,000 of a trained learner's states, all near the origin; none of 10,000 uniform states
-around the origin and X0) stall in IPOPT's filter line search: 10-12 backtracks to steps of
-~5e-4 each iteration until max_iter, within 0.2% of the optimal cost. Accepting a trial step
-after 4 backtracks, from the same coasting guess, rescued every failure of the benchmark in
-25-34 iterations, with the action of a tol 1e-10 solve (BENCHMARKS.md at 6e2b7cd). Of the
-other rungs tried, the zero guess and adaptive mu rescue fewer, 1000 iterations takes ~370, and
-restarting from the last iterate fails at the state of ``tests/test_expert.py``. The ACC expert
-gets the same ladder, which costs it nothing until a solve fails (measured: none of 2,000 cold
-solves at uniform states of its X0 and previous actions failed; 11 iterations median, 19 at
-most)."""
+"""IPOPT's default retries. The flying robot's cold solves that fail stall in IPOPT's filter
+line search; accepting a trial step after 4 backtracks, from the same coasting guess, rescued
+every one that the benchmark met, with the action of a tight solve. The ACC expert gets the
+same ladder, which costs nothing until a solve fails (docs/design.md, "Why the defaults are
+what they are")."""
 FATROP_LADDER: tuple[Rung, ...] = (Rung("ipopt from the last iterate", "last"), *LADDER)
 """The default retries when the cold and warm solves run fatrop: IPOPT from where fatrop
-stopped (with the expert's tol and max_iter), then :data:`LADDER`. Measured on the flying
-robot (BENCHMARKS.md, "Expert (NMPC)"): fatrop failed 1 of 20,000 cold solves at the states
-that imitation asks about (a trained learner's), which accept after 4 from the coasting guess
-did not rescue and IPOPT from fatrop's last iterate did, in 29 iterations, to the action of a
-tol 1e-10 IPOPT solve."""
+stopped (with the expert's tol and max_iter), then :data:`LADDER`. The first rung rescued the
+one fatrop failure that :data:`LADDER` did not (docs/design.md, "Experts")."""
 
 
 def default_ladder(solver: NLPSolver) -> tuple[Rung, ...]:
@@ -300,8 +290,8 @@ def stage_layout(n_z: int, n_u: int, n_state: int, horizon: int) -> Layout:
 class Solver:
     """An ``nlpsol`` (IPOPT's or fatrop's) called on NumPy arrays through ``FunctionBuffer``.
 
-    Calling the Function itself converts its eight inputs to DM and its six outputs back, which
-    took 0.6 ms of a 3.4 ms warm solve of the flying robot (2026-12-17, AMD EPYC); here the
+    Calling the Function itself converts its eight inputs to DM and its six outputs back, a
+    sixth of a warm solve (docs/design.md, "Why the defaults are what they are"); here the
     arrays are the solver's own memory, so the numbers that IPOPT sees and returns are the same
     bit for bit. An input that a call leaves out gets the Function's default, as in a plain
     call. Not reentrant: one process calls its solvers in turn (see :meth:`NMPC.__setstate__`).
@@ -389,8 +379,8 @@ class NLPSolvers:
 
     def with_options(self, options: tuple[tuple[str, Any], ...]) -> Solver:
         """IPOPT with ``options`` changed (IPOPT's cold solver if there are none). Built at
-        the first call: building one takes 0.1-0.2 s, and most experts never retry (5 in 20,000
-        cold solves fail)."""
+        the first call: building one takes a tenth of a second or more, and most experts never
+        retry."""
         if not options and self.solver == "ipopt":
             return self.cold
         if options not in self.variants:
@@ -474,8 +464,8 @@ def _fatrop(
 
 
 def default_nlp_solver() -> NLPSolver:
-    """fatrop where this CasADi build has it (it exploits the OCP's stage structure; measured
-    ~2x faster than IPOPT on the flying robot's closed loops), else IPOPT."""
+    """fatrop where this CasADi build has it (it exploits the OCP's stage structure, which
+    halves the expert's time in closed loop: docs/design.md, "Experts"), else IPOPT."""
     return "fatrop" if ca.has_nlpsol("fatrop") else "ipopt"
 
 
