@@ -23,23 +23,18 @@ ACC_SETTINGS = {
 """The ACC's grids in its own units (m, m/s, m/s^2; states in the env's order). The
 epsilon-net has 4 x 4 x 1 x 4 = 64 starts over X0's free sides (20 m, 10.2 m/s, 1 m,
 10 m/s); the state grid's cells are 5 m by 1 m/s by 0.5 m/s^2, a car's scale rather than the
-flying robot's 0.2. Measured: the default run ends "No counter-example found." after 3
-iterations (BENCHMARKS.md, "Adaptive cruise control")."""
+flying robot's 0.2 (docs/design.md, "The adaptive cruise control")."""
 
 ROBOT_SETTINGS = {"settle": 2, "neigh_budget": 256}
 """The flying robot's expert traces end once the robot holds still (0.8 s within one 0.2 cell,
 :class:`cegil_gym.rollout.Settle`): the NMPC stabilises it near the origin, where every later
-state falls in cells already visited. Measured on seed 0's epsilon-net (972 traces of 38
-steps, IPOPT's expert): 19,469 instead of 36,936 expert solves, and gridFilter keeps the same
-11,224 cells. The ACC gets whole episodes: its cars drive on, so a slow stretch is no equilibrium.
+state falls in cells already visited. The ACC gets whole episodes: its cars drive on, so a
+slow stretch is no equilibrium.
 
 selectNeigh replays up to 256 counter-example states an iteration, not 128: the falsifier's
 first iterations find hundreds of violating traces, and at 128 the run crept through a tail of
-iterations that each fixed a little. Seeds 0-4 with IPOPT's expert (BENCHMARKS.md at 13f64bf):
-7, 9, 9, 10 and 7 iterations, each "No counter-example found.", against 13, 11, 9, 13 and 12 at
-128 on another host, for 0.95x the work at the same unit costs; on one host, seed 0 (the
-main job) ended clean after 7 iterations, where at 128 it reached k_max = 15 with 1.45x the
-work."""
+iterations that each fixed a little. The measurements behind both: docs/design.md, "The CEGIL
+loop"."""
 
 
 def _boxes(plant: Plant) -> dict[str, Box]:

@@ -13,9 +13,10 @@ A task carries the pickled expert; an NMPC expert pickles as its configuration a
 builds its solvers once (:meth:`cegil_gym.experts.nmpc.NMPC.__setstate__`), so a worker builds
 each expert once, not once per task, and no warm start travels with it.
 
-Dask's nanny sets ``MALLOC_TRIM_THRESHOLD_=65536`` in its workers, which made the expert 15-25%
-slower; a LocalCluster started here unsets it, workers started by hand need a Dask config file
-with ``distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null``.
+Dask's nanny sets ``MALLOC_TRIM_THRESHOLD_=65536`` in its workers, which slows the expert
+(docs/design.md, "Why the defaults are what they are"); a LocalCluster started here unsets it,
+workers started by hand need a Dask config file with
+``distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null``.
 """
 
 from __future__ import annotations
@@ -120,10 +121,9 @@ class DaskExecutor:
     """
 
     task_size: ClassVar[int] = 4
-    """Measured (``benchmarks/bench_dask.py``): on a LocalCluster a no-op task carrying a
-    chunk's arguments costs ~11-22 ms one at a time and ~5-9 ms queued. A trace took ~160-230 ms
-    on IPOPT's expert, when two traces a task kept that under 4%; on fatrop's it takes ~130 ms,
-    and two traces a task came to 8.7%, so four; 4 tasks per worker still balance the load."""
+    """Traces a task: enough that a task's overhead on the cluster stays a few percent of its
+    solves, few enough that 4 tasks per worker balance the load (docs/design.md, "Why the
+    defaults are what they are")."""
 
     def __init__(self, client: Client) -> None:
         self.client = client
@@ -209,9 +209,8 @@ def connect(scheduler: str | None, timeout: float = CONNECT_TIMEOUT) -> Iterator
         if workers is None:
             address: Any = scheduler
         else:
-            # The nanny's MALLOC_TRIM_THRESHOLD_ made the solves 15-25% slower in CPU time than
-            # in joblib's workers (measured); None unsets it. The dashboard on any free port:
-            # two runs on one machine must not collide.
+            # The nanny's MALLOC_TRIM_THRESHOLD_ slows the solves (module docstring); None
+            # unsets it. The dashboard on any free port: two runs on one machine must not collide.
             with dask.config.set({f"{_PRE_SPAWN_ENVIRON}.MALLOC_TRIM_THRESHOLD_": None}):
                 address = stack.enter_context(
                     LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=":0")

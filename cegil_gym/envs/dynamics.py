@@ -88,7 +88,7 @@ def casadi_period(
 
 
 class SinglePeriod(rk4.SinglePeriod):
-    """:func:`casadi_period` for one state at a time, about 3 us a period."""
+    """:func:`casadi_period` for one state at a time, through CasADi's buffer API."""
 
     def __init__(self, dynamics: Dynamics = "differential", n_substeps: int = N_SUBSTEPS):
         super().__init__(casadi_period(dynamics, TS, n_substeps))

@@ -39,8 +39,7 @@ def simulate_period(
     """
 
     # Component-major (n, B) rows are contiguous, which makes each RK4 stage a few fast ufuncs.
-    # Rows written into one array instead of np.stack, whose checks took half of the 25 us of a
-    # falsifier's ~36-row call of the flying robot's rhs (2026-12-17): the same numbers.
+    # Rows written into one array: np.stack's checks took half of a small batch's call.
     def f(x: np.ndarray, u: np.ndarray) -> np.ndarray:
         dx = np.empty_like(x)
         for row, component in zip(dx, rhs(x, u), strict=True):
@@ -61,8 +60,8 @@ def casadi_period(
 ) -> Any:
     """The same RK4 period as a CasADi SX function ``(x (n,), u (m,)) -> substates (n, k)``.
 
-    Used by the single envs (one state costs ~40 us this way against ~0.7 ms through NumPy's
-    per-call overhead) and by the NMPCs, whose NLPs need the dynamics symbolically.
+    Used by the single envs (for one state, NumPy's per-call overhead costs far more) and by
+    the NMPCs, whose NLPs need the dynamics symbolically.
     """
     import casadi as ca
 
@@ -83,8 +82,8 @@ class SinglePeriod:
     """Fast evaluation of a :func:`casadi_period` function for one state, through CasADi's
     buffer API.
 
-    The buffer API evaluates the generated SX function on NumPy memory with no conversion:
-    about 3 us per period against about 40 us through ``Function.__call__``.
+    The buffer API evaluates the generated SX function on NumPy memory with no conversion,
+    an order of magnitude faster than ``Function.__call__``.
 
     :param function: a :func:`casadi_period` function.
     """

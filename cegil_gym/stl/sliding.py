@@ -20,9 +20,8 @@ from __future__ import annotations
 import numpy as np
 
 # Up to this many values per time step, np.minimum.accumulate is the faster scan; above it, a
-# loop over time whose steps each cover the whole batch. NumPy's accumulate runs column by
-# column (~4-10 ns a value on 2-D input), the loop costs ~0.7 us a step plus ~0.1 ns a value:
-# they break even near 100 values per step (measured on (151, W) arrays).
+# loop over time whose steps each cover the whole batch (where they break even: docs/design.md,
+# "Why the defaults are what they are").
 SCAN_LOOP_WIDTH = 100
 
 
