@@ -44,9 +44,9 @@ ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
 BLOCK_ROWS = 512
 """Rows of a batch that :meth:`Network.forward` multiplies at a time. A block's 256-wide
 activations (512 KB of float32) stay in a core's 1 MB L2 cache, where a whole 4,096-row batch
-does not: 4,096 rows through 6 x 256 took 42 instead of 54 ms (2026-12-17, AMD EPYC, one
-OpenBLAS thread). OpenBLAS rounds a product's rows differently with its row count, so this
-fixes a batch's float32 actions as much as the batch did (within 1e-6 of one row at a time)."""
+does not (docs/design.md, "Why the defaults are what they are"). OpenBLAS rounds a product's
+rows differently with its row count, so this fixes a batch's float32 actions as much as the
+batch did (within 1e-6 of one row at a time)."""
 _ONNX_OPS = {"relu": "Relu", "tanh": "Tanh"}
 
 
@@ -143,7 +143,7 @@ class Network:
         """Actions of observations (..., obs_dim) as float32 (..., act_dim), NumPy only.
 
         Give a single observation as (obs_dim,): a vector-matrix product is faster than a
-        (1, obs_dim) matrix product (measured on 2 loaded cores, 6 x 256: 42 against 52 us).
+        (1, obs_dim) matrix product.
         A batch goes through in blocks of :data:`BLOCK_ROWS` rows.
         """
         h = (np.asarray(obs, dtype=np.float32) - self.mean) / self.std
@@ -286,7 +286,7 @@ class ExportedPolicy:
         """An ONNX Runtime session on a model file or its bytes, on one CPU thread.
 
         One intra-op thread: a batch-1 step of the 6 x 256 network is too small to share
-        (measured, 2 loaded cores: 47 us on one thread, 65 us on two). Not thread-safe: the
+        (docs/design.md, "Why the defaults are what they are"). Not thread-safe: the
         single-observation path reuses its buffers, so give each thread its own policy.
         """
         ort = require("onnxruntime")
@@ -301,8 +301,8 @@ class ExportedPolicy:
                 f"{source or 'the ONNX model'} is not an exported policy: it needs "
                 "one input 'obs' and one output 'action'"
             )
-        # A single observation runs on buffers bound once: measured 27 against 30 us per step
-        # through session.run, which converts its input and allocates its output every call.
+        # A single observation runs on buffers bound once, faster than session.run, which
+        # converts its input and allocates its output every call.
         obs_buffer = np.zeros((1, obs_input.shape[1]), dtype=np.float32)
         action_buffer = np.zeros((1, outputs[0].shape[1]), dtype=np.float32)
         binding = session.io_binding()

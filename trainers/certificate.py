@@ -32,9 +32,9 @@ from cegil_gym.rollout import Policy, Trajectory, rollout
 HELD_OUT_SEED = 12345
 """Seed of the held-out certificate starts: the same documented set for every learner."""
 BATCH_SIZE = 2048
-"""Closed loops simulated together (the vector env): ~0.3 ms per loop, as fast as 4,096 a batch
-(measured) at half the memory, ~100 MB at the peak. A worker process that grows by 300 MB
-past its first task is restarted by loky's leak check, with a warning in the log."""
+"""Closed loops simulated together (the vector env): as fast per loop as 4,096 a batch at half
+the memory (docs/design.md, "Why the defaults are what they are"). A worker process that grows
+by 300 MB past its first task is restarted by loky's leak check, with a warning in the log."""
 
 
 def uniform_starts(x0: Box, samples: int, rng: np.random.Generator) -> np.ndarray:

@@ -81,7 +81,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     if samples < 1 or not 0 < confidence < 1:
         parser.error(f"need --samples >= 1 and 0 < --confidence < 1, got {samples}, {confidence}")
-    # As the run did: more OpenMP threads than free cores made batched rollouts ~20x slower.
+    # As the run did: more OpenMP threads than free cores slow batched rollouts many times over.
     torch.set_num_threads(config["torch_threads"])
     problem = make_problem(config["problem"], **config["problem_kwargs"])
     certificate, uniform = certify(policy, problem, samples, confidence=confidence, seed=args.seed)

@@ -38,14 +38,14 @@ from trainers.storage import atomic_write
 FORMATS = {"onnx": ".onnx", "numpy": ".npz"}
 """``--format`` -> the file suffix (which ``ExportedPolicy.load`` and evaluate dispatch on)."""
 ACTION_TOLERANCE = 1e-5
-"""Max |exported - torch| action on the dataset: float32 rounding of the same matmuls gives
-~1e-7 (measured on the tiny run: 1.8e-7)."""
+"""Max |exported - torch| action on the dataset, well above the ~1e-7 that float32 rounding of
+the same matmuls gives."""
 RHO_TOLERANCE = 1e-3
 """Max |rho exported - rho torch| in closed loop, plus :data:`RHO_RTOL` x |rho torch|."""
 RHO_RTOL = 1e-4
 """The relative part of the closed-loop tolerance (``numpy.isclose``'s form): float32 rounding
 differences of ~1e-7 per action grow along a closed loop of hundreds of steps with the size of
-the trace (measured on the tiny run: 1.07e-3 at rho -23.88, 4.5e-5 of it)."""
+the trace (docs/design.md, "Why the defaults are what they are")."""
 CLOSED_LOOP_STARTS = 1000
 """Uniform starts of X0 of the closed-loop check (~1 s for both policies)."""
 

@@ -287,11 +287,9 @@ def numpy_form(policy: Policy) -> Policy:
     ``predict`` (NumPy, float32, the deployed controller), or ``policy`` unchanged where a
     :class:`Network` cannot express it (or it is no SB3 policy, as the expert).
 
-    The same function as ``predict``, in float32 rounding (the same rho to 4 digits). Measured
-    on a final network (2026-12-17, AMD EPYC, where MKL's sgemm ran at half NumPy's OpenBLAS
-    speed): the falsifier's 2,000 simulations took 13.3 instead of 19.5 s, SB3's ``predict``
-    overhead gone; 10,000 validation starts in one process 6.0 instead of 8.8 s, but on the
-    trainer's 2 workers (one BLAS thread each) 40,000 starts took 13.4-14.3 against 14.6 s.
+    The same function as ``predict``, in float32 rounding (the same rho to 4 digits), without
+    SB3's per-call overhead, which makes the falsifier's simulations faster (docs/design.md,
+    "Why the defaults are what they are").
     """
     if not isinstance(policy, BasePolicy):
         return policy
@@ -393,7 +391,7 @@ def fit_policy(
         and dumps them once per epoch, with the epoch as step.
     :param num_threads: torch's intra-op threads during the fit, restored afterwards; None keeps
         the current setting. Use 1 when other processes load the CPU (e.g. expert workers):
-        OpenMP threads that outnumber the free cores made an epoch ~10x slower here.
+        OpenMP threads that outnumber the free cores slow an epoch many times over.
     :param prepare: run the adapter's ``before_fit`` (the imitation network refits its input
         scaling); False when continuing to train a fitted policy, whose scaling its weights
         were trained for.
@@ -419,9 +417,9 @@ def fit_policy(
         adapter = adapter_for(policy)
         if prepare and adapter.before_fit is not None:
             adapter.before_fit(policy, train_obs)
-        # One fused kernel per tensor instead of a dozen element-wise ops: Adam's step took
-        # 0.6 instead of 2.1 ms of a 9.5 ms minibatch of the 6 x 256 network (2026-12-17,
-        # AMD EPYC, 2 threads); the weights agree with the unfused step to float32 rounding.
+        # One fused kernel per tensor instead of a dozen element-wise ops: a faster step, with
+        # the unfused step's weights to float32 rounding (docs/design.md, "Why the defaults
+        # are what they are").
         optimizer = torch.optim.Adam(
             [p for p in policy.parameters() if p.requires_grad], lr=lr, fused=True
         )

@@ -525,7 +525,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not (args.run_dir / "report.json").exists() or not (args.run_dir / "policy.pt").exists():
         parser.error(f"{args.run_dir} is not a finished run directory (report.json, policy.pt)")
-    # As the run did: more OpenMP threads than free cores made batched rollouts ~20x slower.
+    # As the run did: more OpenMP threads than free cores slow batched rollouts many times over.
     torch.set_num_threads(
         json.loads((args.run_dir / "report.json").read_text())["config"]["torch_threads"]
     )

@@ -162,17 +162,9 @@ SIMULATIONS_PER_RUN = 40
 def lockstep_width(budget: int) -> int:
     """How many Nelder-Mead runs to advance together with ``budget`` simulations left.
 
-    One batched simulation per step, so wider is faster, but each run gets fewer steps. One run
-    at a time simulated a single closed loop per call: on a frozen learner with 1% of X0
-    violating, the trainer's 2,000 simulations took 40-45 s that way against 8-9 s with 8 in
-    lockstep, which found as many counter-examples (1,090-1,393 vs 1,006-1,196) in as many or
-    more cells of side 0.1 (49-105 vs 76-117), two seeds each. 32 runs (2026-12-17, AMD EPYC,
-    the network's NumPy form; seed 0's network after 3 iterations, 0.24% of X0 violating,
-    seeds 0-2): 5.0-5.8 s against 13.4-14.9 s with 8, fewer counter-examples (298-335 vs
-    822-1,025) in more cells (49-69 vs 38-42), the same min rho (-37.2 to -38.9); fixAndMerge's
-    budget goes to new cells, so their spread counts, not their number. With 300 simulations
-    (220 in this phase), 8 runs of ~27 steps still descend into a region of 0.1% of X0
-    (tests/test_falsify.py); 32 runs of 7 steps did not.
+    One batched simulation per step, so wider is faster, but each run gets fewer steps: between
+    :data:`LOCAL_RUNS`, one run per :data:`SIMULATIONS_PER_RUN` of the budget (what lockstep
+    and width changed: docs/design.md, "Why the defaults are what they are").
     """
     low, high = LOCAL_RUNS
     return int(np.clip(budget // SIMULATIONS_PER_RUN, low, high))

@@ -147,7 +147,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     budget = config.budget if args.budget is None else args.budget
     if budget < 1 or (args.stop_after is not None and args.stop_after < 1):
         parser.error(f"--budget and --stop-after must be >= 1, got {budget}, {args.stop_after}")
-    # As the trainer: more OpenMP threads than free cores made batched rollouts ~20x slower.
+    # As the trainer: more OpenMP threads than free cores slow batched rollouts many times over.
     torch.set_num_threads(config.torch_threads)
     result = falsify(
         policy, problem, budget=budget, method=args.method, stop_after=args.stop_after,
