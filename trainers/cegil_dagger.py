@@ -152,7 +152,7 @@ def _train(run: Run, resumed: bool) -> int:
     """The loop, the certificate and the report of ``run``; the exit code."""
     print(f"run directory: {run.dir}", flush=True)
     # Training's threads, for the process: the network's rollouts run in NumPy, the expert's
-    # in worker processes (docs/design.md, "The learner").
+    # in worker processes (why 2: docs/design.md, "Why the defaults are what they are").
     torch.set_num_threads(run.config.torch_threads)
     if resumed and run.state.status != NEW_DATA and not run.needs_certificate():
         print(

@@ -35,8 +35,8 @@ class _Mixture:
     """DAgger's pi_k: the expert's action with probability beta, else the learner's.
 
     ``expert_solves`` counts the expert's actions it played, so that the run's count of
-    expert solves includes them (issue 16 measured them at ~8% of DAgger's solves); a failed
-    solve raises through, for the rollout to end that episode as in ``simNominal``.
+    expert solves includes them; a failed solve raises through, for the rollout to end that
+    episode as in ``simNominal``.
     """
 
     def __init__(self, expert: Policy, learner: BasePolicy, beta: float, seed: int) -> None:

@@ -186,7 +186,7 @@ class Helpers:
         With ``warm_start`` (the default) a copy of ``policy``, the previous network, goes on
         training with the warm settings (``warm_epochs``, ``warm_lr``, ``warm_patience``,
         ``warm_schedule``); otherwise, or before the first, a new network with the first fit's.
-        Why these defaults: docs/design.md, "The learner".
+        Why these defaults: docs/design.md, "Why the defaults are what they are".
         """
         torch.manual_seed(self.config.seed + work.k)
         warm = self.config.warm_start and policy is not None
