@@ -29,6 +29,7 @@ import torch
 from stable_baselines3.common.policies import BasePolicy
 
 from cegil_gym.deploy import OPSET, ExportedPolicy, Network
+from cegil_gym.errors import CegilError
 from cegil_gym.problems import Problem, make_problem
 from trainers.certificate import HELD_OUT_SEED, judge, uniform_starts
 from trainers.dataset import Dataset
@@ -50,8 +51,9 @@ CLOSED_LOOP_STARTS = 1000
 """Uniform starts of X0 of the closed-loop check (~1 s for both policies)."""
 
 
-class ExportCheckError(RuntimeError):
-    """The exported policy does not act as the torch policy it was made from."""
+class ExportCheckError(CegilError, RuntimeError):
+    """The exported policy does not act as the torch policy it was made from: a failed
+    check, not the user's input (the command exits 1, not 2)."""
 
 
 def export_bytes(policy: BasePolicy, fmt: str) -> tuple[bytes, ExportedPolicy]:

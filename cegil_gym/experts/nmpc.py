@@ -31,6 +31,7 @@ import casadi as ca
 import numpy as np
 
 from cegil_gym.envs.plant import Plant
+from cegil_gym.errors import ExpertFailure
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "SOLVER_RET_SUCCESS")
 """IPOPT's two successes, and fatrop's (CasADi's unified status: fatrop has no names of its own)."""
@@ -160,30 +161,6 @@ class Attempt:
 
     def __str__(self) -> str:
         return f"{self.name} {self.status!r} after {self.iterations} iterations"
-
-
-class ExpertFailure(RuntimeError):
-    """The NLP solver did not solve the NMPC's NLP; carries the observation and every attempt."""
-
-    def __init__(self, observation: np.ndarray, attempts: Sequence[Attempt]) -> None:
-        self.observation = np.array(observation, dtype=float)
-        self.attempts = tuple(attempts)
-        if not self.attempts:
-            raise ValueError("ExpertFailure needs the attempts that failed, got none")
-        super().__init__(
-            f"NMPC solve failed at observation {observation}: "
-            + ", ".join(str(a) for a in self.attempts)
-        )
-
-    @property
-    def status(self) -> str:
-        """The NLP solver's return status of the last attempt (:meth:`Solver.status`)."""
-        return self.attempts[-1].status
-
-    def __reduce__(self) -> tuple[type, tuple[np.ndarray, tuple[Attempt, ...]]]:
-        # Rebuild from the constructor's arguments, so the failure crosses process boundaries
-        # (joblib workers) instead of breaking the pool.
-        return type(self), (self.observation, self.attempts)
 
 
 @dataclass

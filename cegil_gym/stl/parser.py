@@ -27,6 +27,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from cegil_gym.errors import SpecificationError
 from cegil_gym.stl.syntax import (
     COMPARISONS,
     KEYWORDS,
@@ -50,7 +51,7 @@ from cegil_gym.stl.syntax import (
 )
 
 
-class STLSyntaxError(ValueError):
+class STLSyntaxError(SpecificationError):
     """A malformed formula; the message names line and column and points at the column.
 
     :param message: what is wrong.

@@ -30,6 +30,7 @@ from functools import singledispatch
 import numpy as np
 from numpy.typing import ArrayLike
 
+from cegil_gym.errors import SpecificationError
 from cegil_gym.stl import sliding
 from cegil_gym.stl.syntax import (
     Abs,
@@ -54,11 +55,11 @@ from cegil_gym.stl.syntax import (
 _SAMPLE_TOLERANCE = 1e-9
 
 
-class UnknownNameError(KeyError, ValueError):
+class UnknownNameError(SpecificationError, KeyError):
     """A formula name that is neither a given signal nor a bound parameter.
 
-    Both a KeyError (a missing key) and a ValueError (bad input); the message lists the
-    signals and parameters that were given.
+    Both a KeyError (a missing key) and a SpecificationError, so a ValueError (bad input);
+    the message lists the signals and parameters that were given.
     """
 
     def __str__(self) -> str:

@@ -1,0 +1,65 @@
+"""The exception hierarchy of :mod:`cegil_gym.errors` and the builtins it stays compatible with."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from cegil_gym.errors import (
+    CegilError,
+    CheckpointError,
+    ConfigurationError,
+    ExpertFailure,
+    InputError,
+    MissingExtraError,
+    PolicyTypeError,
+    ProblemError,
+    ProblemTypeError,
+    SpecificationError,
+)
+from cegil_gym.experts.nmpc import Attempt
+from cegil_gym.stl import STLSyntaxError, UnknownNameError
+from trainers.export import ExportCheckError
+
+
+@pytest.mark.parametrize(
+    ("error", "builtins"),
+    [
+        (ConfigurationError, (ValueError,)),
+        (MissingExtraError, (ValueError, ImportError)),
+        (PolicyTypeError, (ValueError, TypeError)),
+        (ProblemError, (ValueError,)),
+        (ProblemTypeError, (ValueError, TypeError)),
+        (SpecificationError, (ValueError,)),
+        (STLSyntaxError, (ValueError,)),
+        (UnknownNameError, (ValueError, KeyError)),
+        (CheckpointError, (ValueError,)),
+    ],
+)
+def test_user_input_errors_are_input_errors_and_the_builtins_they_replace(error, builtins):
+    assert issubclass(error, InputError) and issubclass(error, CegilError)
+    for builtin in builtins:
+        assert issubclass(error, builtin)
+
+
+def test_the_specification_errors_of_the_stl_engine():
+    assert issubclass(STLSyntaxError, SpecificationError)
+    assert issubclass(UnknownNameError, SpecificationError)
+
+
+@pytest.mark.parametrize("error", [ExpertFailure, ExportCheckError])
+def test_failures_are_cegil_errors_not_input_errors(error):
+    assert issubclass(error, CegilError) and issubclass(error, RuntimeError)
+    assert not issubclass(error, InputError)
+
+
+def test_expert_failure_keeps_its_old_import_and_crosses_processes():
+    from cegil_gym.experts import ExpertFailure as from_experts
+    from cegil_gym.experts.nmpc import ExpertFailure as from_nmpc
+
+    assert from_experts is from_nmpc is ExpertFailure
+    failure = ExpertFailure(np.zeros(2), [Attempt("cold", "Infeasible_Problem_Detected", 7)])
+    copy = pickle.loads(pickle.dumps(failure))
+    assert str(copy) == str(failure) and copy.status == "Infeasible_Problem_Detected"
