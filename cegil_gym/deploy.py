@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from cegil_gym.errors import CheckpointError, MissingExtraError
+
 OPSET = 17
 """ONNX opset of the exported graph: every operator it uses is in opset 17, which ONNX Runtime
 supports since 1.11 (2022)."""
@@ -55,7 +57,7 @@ def require(module: str) -> ModuleType:
     try:
         return importlib.import_module(module)
     except ImportError as e:
-        raise ImportError(
+        raise MissingExtraError(
             f"{module} is not installed; ONNX export and inference need the optional "
             f'packages: pip install "cegil-gym[export]"'
         ) from e
@@ -187,7 +189,7 @@ class Network:
             missing = {"mean", "std", "low", "high", "activations", "squash", "weight_0"}
             missing -= set(data.files)
             if missing:
-                raise ValueError(f"{file!r} is not a cegil-gym network: no {sorted(missing)}")
+                raise CheckpointError(f"{file!r} is not a cegil-gym network: no {sorted(missing)}")
             n = sum(name.startswith("weight_") for name in data.files)
             return cls(
                 mean=data["mean"],
@@ -297,7 +299,7 @@ class ExportedPolicy:
         session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
         (obs_input,), outputs = session.get_inputs(), session.get_outputs()
         if obs_input.name != "obs" or [o.name for o in outputs] != ["action"]:
-            raise ValueError(
+            raise CheckpointError(
                 f"{source or 'the ONNX model'} is not an exported policy: it needs "
                 "one input 'obs' and one output 'action'"
             )
@@ -328,7 +330,7 @@ class ExportedPolicy:
             return cls.from_onnx(path, source=str(path))
         if path.suffix == ".npz":
             return cls.from_network(Network.load(path), source=str(path))
-        raise ValueError(f"{path}: an exported policy is a .onnx or .npz file")
+        raise CheckpointError(f"{path}: an exported policy is a .onnx or .npz file")
 
     def predict(
         self,

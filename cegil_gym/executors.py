@@ -31,6 +31,8 @@ from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, TypeVar
 
+from cegil_gym.errors import ConfigurationError, MissingExtraError
+
 if TYPE_CHECKING:
     from distributed import Client
 
@@ -170,7 +172,7 @@ def _one_at_a_time(fn: Callable[..., T], *args: Any) -> T:
 def local_workers(scheduler: str) -> int | None:
     """N of ``local`` (the default, :data:`LOCAL_WORKERS`) or ``local:N``; None for an address.
 
-    :raises ValueError: ``local:N`` with N not a whole number >= 1.
+    :raises ConfigurationError: ``local:N`` with N not a whole number >= 1.
     """
     match = _LOCAL.fullmatch(scheduler)
     if match is None:
@@ -179,7 +181,9 @@ def local_workers(scheduler: str) -> int | None:
     if count is None:
         return LOCAL_WORKERS
     if not (re.fullmatch("[0-9]+", count) and int(count) >= 1):
-        raise ValueError(f"scheduler 'local:N' needs N >= 1 worker processes, got {scheduler!r}")
+        raise ConfigurationError(
+            f"scheduler 'local:N' needs N >= 1 worker processes, got {scheduler!r}"
+        )
     return int(count)
 
 
@@ -191,7 +195,7 @@ def connect(scheduler: str | None, timeout: float = CONNECT_TIMEOUT) -> Iterator
         LocalCluster of N single-threaded worker processes on this machine, started here and
         closed on exit.
     :param timeout: seconds to wait for the scheduler.
-    :raises ImportError: Dask is not installed (naming the extra that installs it).
+    :raises MissingExtraError: Dask is not installed (naming the extra that installs it).
     :raises ConnectionError: no scheduler answers at ``scheduler`` within ``timeout``.
     """
     if scheduler is None:
@@ -202,7 +206,7 @@ def connect(scheduler: str | None, timeout: float = CONNECT_TIMEOUT) -> Iterator
         import dask
         from distributed import Client, LocalCluster
     except ImportError as e:
-        raise ImportError(
+        raise MissingExtraError(
             f"--scheduler {scheduler} needs Dask: pip install 'cegil-gym[dask]' ({e})"
         ) from e
     with ExitStack() as stack:

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import inspect
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -36,6 +37,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from cegil_gym.errors import ProblemError, ProblemTypeError
 from cegil_gym.specs import PSTLSpec
 
 
@@ -54,14 +56,14 @@ class Box:
         low = np.array(self.low, dtype=np.float64)
         high = np.array(self.high, dtype=np.float64)
         if low.ndim != 1 or low.shape != high.shape or low.size == 0:
-            raise ValueError(
+            raise ProblemError(
                 f"Box needs low and high of the same shape (d,), got {low.shape} and {high.shape}"
             )
         if not (np.isfinite(low).all() and np.isfinite(high).all()):
-            raise ValueError(f"Box bounds must be finite, got low={low}, high={high}")
+            raise ProblemError(f"Box bounds must be finite, got low={low}, high={high}")
         bad = np.flatnonzero(low > high)
         if bad.size:
-            raise ValueError(f"Box needs low <= high; violated in dimensions {bad.tolist()}")
+            raise ProblemError(f"Box needs low <= high; violated in dimensions {bad.tolist()}")
         low.flags.writeable = False
         high.flags.writeable = False
         object.__setattr__(self, "low", low)
@@ -135,7 +137,7 @@ class Problem:
     def __post_init__(self) -> None:
         n = len(self.state_names)
         if self.x0.dim != n or self.state_box.dim != n:
-            raise ValueError(
+            raise ProblemError(
                 f"problem {self.id!r}: X0 ({self.x0.dim}-D) and the state box "
                 f"({self.state_box.dim}-D) must have one dimension per state {self.state_names}"
             )
@@ -144,14 +146,14 @@ class Problem:
         )
         if outside.size:
             names = [self.state_names[i] for i in outside]
-            raise ValueError(f"problem {self.id!r}: X0 leaves the state box in {names}")
+            raise ProblemError(f"problem {self.id!r}: X0 leaves the state box in {names}")
         if not (self.dt > 0 and self.control_period >= self.dt):
-            raise ValueError(
+            raise ProblemError(
                 f"problem {self.id!r}: need 0 < dt <= control_period, got {self.dt} and "
                 f"{self.control_period}"
             )
         if self.phase_plane is not None and not set(self.phase_plane) <= set(self.state_names):
-            raise ValueError(
+            raise ProblemError(
                 f"problem {self.id!r}: phase_plane {self.phase_plane} names no states of "
                 f"{self.state_names}"
             )
@@ -179,7 +181,7 @@ class Problem:
         """Control steps per episode: the env's registered ``max_episode_steps``."""
         steps = gym.spec(self.env_id).max_episode_steps
         if steps is None:
-            raise ValueError(f"problem {self.id!r}: {self.env_id} has no max_episode_steps")
+            raise ProblemError(f"problem {self.id!r}: {self.env_id} has no max_episode_steps")
         return steps
 
     def make_expert(self) -> Any:
@@ -202,7 +204,7 @@ def register_problem(id: str, entry_point: Factory | str) -> None:
     """Register a problem factory under ``id``: a callable, or ``"package.module:function"``
     (imported when the problem is first made, as Gymnasium's entry points are)."""
     if id in _REGISTRY:
-        raise ValueError(f"problem {id!r} is already registered")
+        raise ProblemError(f"problem {id!r} is already registered")
     _REGISTRY[id] = entry_point
 
 
@@ -215,21 +217,30 @@ def make_problem(id: str, **kwargs: Any) -> Problem:
     """The problem registered as ``id`` or named by ``"package.module:factory"``.
 
     :param kwargs: passed to the factory (e.g. the flying robot's ``dynamics``).
-    :raises ValueError: an unknown id, with the registered ones.
+    :raises ProblemError: an unknown id, with the registered ones, or a factory that cannot
+        be imported.
+    :raises ProblemTypeError: kwargs the factory does not take, or a factory that returns no
+        Problem.
     """
     if id in _REGISTRY:
         entry_point = _REGISTRY[id]
     elif ":" in id:
         entry_point = id
     else:
-        raise ValueError(
+        raise ProblemError(
             f"unknown problem {id!r}; registered: {', '.join(list_problems())}, or give "
             "package.module:factory"
         )
     factory = _resolve(entry_point) if isinstance(entry_point, str) else entry_point
+    try:  # kwargs that do not fit the signature are the user's; a TypeError inside is a bug
+        inspect.signature(factory).bind(**kwargs)
+    except TypeError as e:
+        raise ProblemTypeError(f"problem {id!r}: {e}") from e
     problem = factory(**kwargs)
     if not isinstance(problem, Problem):
-        raise TypeError(f"{id}: the factory returned {type(problem).__name__}, not a Problem")
+        raise ProblemTypeError(
+            f"{id}: the factory returned {type(problem).__name__}, not a Problem"
+        )
     return problem
 
 
@@ -238,11 +249,11 @@ def _resolve(path: str) -> Factory:
     try:
         module = importlib.import_module(module_name)
     except ImportError as e:
-        raise ValueError(f"problem {path!r}: cannot import {module_name!r} ({e})") from e
+        raise ProblemError(f"problem {path!r}: cannot import {module_name!r} ({e})") from e
     try:
         return getattr(module, attribute)
     except AttributeError:
-        raise ValueError(f"problem {path!r}: {module_name} has no {attribute!r}") from None
+        raise ProblemError(f"problem {path!r}: {module_name} has no {attribute!r}") from None
 
 
 # -- the checks before any expert time -------------------------------------------------------
@@ -253,43 +264,45 @@ def check_problem(problem: Problem) -> None:
 
     Costs one env reset and step and one expert action, from the lower corner of X0.
 
-    :raises ValueError: naming the problem and what is missing.
+    :raises ProblemError: naming the problem and what is missing.
     """
     where = f"problem {problem.id!r} ({problem.env_id})"
     try:
         env = gym.make(problem.env_id, **problem.env_kwargs)
     except (gym.error.Error, TypeError) as e:
-        raise ValueError(f"{where}: gymnasium cannot make the env: {e}") from e
+        raise ProblemError(f"{where}: gymnasium cannot make the env: {e}") from e
     if not isinstance(env.action_space, gym.spaces.Box) or len(env.action_space.shape) != 1:
-        raise ValueError(f"{where}: needs a Box action space of shape (m,), has {env.action_space}")
+        raise ProblemError(
+            f"{where}: needs a Box action space of shape (m,), has {env.action_space}"
+        )
     n, (m,) = problem.state_dim, env.action_space.shape
     start = problem.x0.low
     try:
         obs, info = env.reset(options={"initial_state": start, "previous_action": np.zeros(m)})
     except (TypeError, ValueError, KeyError) as e:
-        raise ValueError(
+        raise ProblemError(
             f"{where}: reset(options={{'initial_state', 'previous_action'}}) failed: {e}"
         ) from e
     if np.shape(obs) != (n + m,) or not np.allclose(obs[:n], start):
-        raise ValueError(
+        raise ProblemError(
             f"{where}: the observation after reset must be the start and the previous action, "
             f"shape ({n + m},); got {np.shape(obs)}: {obs}"
         )
     if np.shape(info.get("substates")) != (1, n):
-        raise ValueError(f"{where}: reset's info needs 'substates' of shape (1, {n})")
+        raise ProblemError(f"{where}: reset's info needs 'substates' of shape (1, {n})")
     obs, *_, info = env.step(np.zeros(m, dtype=env.action_space.dtype))
     substeps = round(problem.control_period / problem.dt)
     if np.shape(info.get("substates")) != (substeps, n):
-        raise ValueError(
+        raise ProblemError(
             f"{where}: step's info needs 'substates' of shape ({substeps}, {n}) "
             f"(control_period / dt = {problem.control_period} / {problem.dt})"
         )
     signals = problem.spec.signals(np.tile(start, (2, 1)))
     missing = problem.spec.formula.names - set(problem.spec.names) - set(signals)
     if missing:
-        raise ValueError(f"{where}: the spec's signals give no {sorted(missing)}")
+        raise ProblemError(f"{where}: the spec's signals give no {sorted(missing)}")
     action, _ = problem.make_expert().predict(obs, deterministic=True)
     if np.shape(action) != (m,):
-        raise ValueError(
+        raise ProblemError(
             f"{where}: the expert's action has shape {np.shape(action)}, the env's {(m,)}"
         )

@@ -15,6 +15,7 @@ import numpy as np
 from gymnasium.envs.registration import EnvSpec
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 
+from cegil_gym.errors import ConfigurationError
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.specs import PSTLSpec
 from cegil_gym.stl import robustness
@@ -44,7 +45,7 @@ class _Requirement:
         """Resolve the monitor's arguments; the problem defaults to the env id's."""
         if problem is None:
             if env_spec is None:
-                raise ValueError(
+                raise ConfigurationError(
                     f"{type(self).__name__} needs a problem= for an env made without gym.make"
                 )
             problem = make_problem(env_spec.id)
@@ -99,7 +100,7 @@ class STLMonitor(_Requirement, gym.Wrapper):
     ):
         super().__init__(env)
         if reward not in REWARDS:
-            raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
+            raise ConfigurationError(f"reward must be one of {REWARDS}, got {reward!r}")
         self._set_requirement(env.spec, problem, spec, params, signals)
         self.reward_mode = reward
         self._substates: list[np.ndarray] = []
@@ -174,7 +175,7 @@ class VectorSTLMonitor(_Requirement, VectorWrapper):
             env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         )
         if self.autoreset_mode == AutoresetMode.SAME_STEP:
-            raise ValueError(
+            raise ConfigurationError(
                 "VectorSTLMonitor needs autoreset NEXT_STEP or DISABLED, got SAME_STEP"
             )
         self._set_requirement(env.spec, problem, spec, params, signals)

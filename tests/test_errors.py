@@ -19,8 +19,10 @@ from cegil_gym.errors import (
     ProblemTypeError,
     SpecificationError,
 )
+from cegil_gym.executors import local_workers
 from cegil_gym.experts.nmpc import Attempt
-from cegil_gym.stl import STLSyntaxError, UnknownNameError
+from cegil_gym.problems import make_problem
+from cegil_gym.stl import STLSyntaxError, UnknownNameError, parse
 from trainers.export import ExportCheckError
 
 
@@ -63,3 +65,26 @@ def test_expert_failure_keeps_its_old_import_and_crosses_processes():
     failure = ExpertFailure(np.zeros(2), [Attempt("cold", "Infeasible_Problem_Detected", 7)])
     copy = pickle.loads(pickle.dumps(failure))
     assert str(copy) == str(failure) and copy.status == "Infeasible_Problem_Detected"
+
+
+def _reset_outside_the_box() -> None:
+    import gymnasium as gym
+
+    env = gym.make("FlyingRobot-v0")
+    env.reset(options={"initial_state": np.full(6, 1e6)})
+
+
+@pytest.mark.parametrize(
+    ("cause", "error", "message"),
+    [
+        (lambda: parse("x >"), STLSyntaxError, "expected"),
+        (lambda: make_problem("Nope-v0"), ProblemError, "unknown problem 'Nope-v0'"),
+        (lambda: make_problem("FlyingRobot-v0", dynamic="x"), ProblemTypeError, "'dynamic'"),
+        (lambda: make_problem("FlyingRobot-v0", dynamics="x"), ProblemError, "unknown dynamics"),
+        (_reset_outside_the_box, ProblemError, r"initial_state\[0\] \(x1\) = 1000000.0 is outside"),
+        (lambda: local_workers("local:0"), ConfigurationError, "needs N >= 1"),
+    ],
+)
+def test_what_a_user_gets_wrong_raises_its_class(cause, error, message):
+    with pytest.raises(error, match=message):
+        cause()

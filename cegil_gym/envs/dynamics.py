@@ -13,6 +13,7 @@ from typing import Any, Literal
 import numpy as np
 
 from cegil_gym.envs import rk4
+from cegil_gym.errors import ProblemError
 
 Dynamics = Literal["differential", "paper-literal"]
 DYNAMICS: tuple[str, ...] = ("differential", "paper-literal")
@@ -32,9 +33,10 @@ ACTION_DIM = 2
 
 
 def check_dynamics(dynamics: str) -> None:
-    """Raise ``ValueError`` unless ``dynamics`` names a known model variant."""
+    """Raise :class:`~cegil_gym.errors.ProblemError` unless ``dynamics`` names a known model
+    variant."""
     if dynamics not in DYNAMICS:
-        raise ValueError(f"unknown dynamics {dynamics!r}; expected one of {DYNAMICS}")
+        raise ProblemError(f"unknown dynamics {dynamics!r}; expected one of {DYNAMICS}")
 
 
 def rhs_components(

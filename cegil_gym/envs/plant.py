@@ -16,15 +16,19 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from cegil_gym.errors import ConfigurationError, ProblemError
+
 
 def check_in_box(values: Any, low: np.ndarray, high: np.ndarray, what: str, names: tuple[str, ...]):
     """Return ``values`` as a float64 array of shape (..., len(names)) inside [low, high].
 
-    :raises ValueError: naming the first offending coordinate and the bound it breaks.
+    :raises ProblemError: naming the first offending coordinate and the bound it breaks.
     """
     arr = np.asarray(values, dtype=np.float64)
     if arr.ndim == 0 or arr.shape[-1] != len(names):
-        raise ValueError(f"{what} must have {len(names)} components {names}, got shape {arr.shape}")
+        raise ProblemError(
+            f"{what} must have {len(names)} components {names}, got shape {arr.shape}"
+        )
     bad = ~np.isfinite(arr) | (arr < low) | (arr > high)
     if bad.any():
         index = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -32,8 +36,8 @@ def check_in_box(values: Any, low: np.ndarray, high: np.ndarray, what: str, name
         value = arr[index]
         where = f"{what}[{', '.join(map(str, index))}] ({names[coord]}) = {value}"
         if not np.isfinite(value):
-            raise ValueError(f"{where} is not finite")
-        raise ValueError(f"{where} is outside [{low[coord]}, {high[coord]}]")
+            raise ProblemError(f"{where} is not finite")
+        raise ProblemError(f"{where} is outside [{low[coord]}, {high[coord]}]")
     return arr
 
 
@@ -79,7 +83,7 @@ class Plant:
         n, m = len(self.state_names), len(self.action_names)
         shapes = [a.shape for a in (self.state_low, self.state_high, self.x0_low, self.x0_high)]
         if shapes != [(n,)] * 4 or (self.control_low.shape, self.control_high.shape) != ((m,),) * 2:
-            raise ValueError(f"boxes need {n} state and {m} control components, got {shapes}")
+            raise ProblemError(f"boxes need {n} state and {m} control components, got {shapes}")
         check_in_box(self.x0_low, self.state_low, self.state_high, "x0_low", self.state_names)
         check_in_box(self.x0_high, self.state_low, self.state_high, "x0_high", self.state_names)
 
@@ -147,7 +151,7 @@ class Plant:
         options = options or {}
         unknown = set(options) - {"initial_state", "previous_action"}
         if unknown:
-            raise ValueError(
+            raise ConfigurationError(
                 f"unknown reset options {sorted(unknown)}; "
                 "expected 'initial_state', 'previous_action'"
             )
@@ -189,7 +193,7 @@ class PlantEnv(gym.Env[np.ndarray, np.ndarray]):
         render_mode: str | None = None,
     ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
+            raise ConfigurationError(
                 f"render_mode {render_mode!r} is not one of {self.metadata['render_modes']}"
             )
         self.plant = plant

@@ -10,6 +10,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from cegil_gym.envs.plant import Plant
+from cegil_gym.errors import ConfigurationError
 
 
 class PlantVectorEnv(VectorEnv):
@@ -50,14 +51,16 @@ class PlantVectorEnv(VectorEnv):
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
+            raise ConfigurationError(
                 f"render_mode {render_mode!r} is not one of {self.metadata['render_modes']}"
             )
         if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+            raise ConfigurationError(f"num_envs must be >= 1, got {num_envs}")
         autoreset_mode = AutoresetMode(autoreset_mode)
         if autoreset_mode == AutoresetMode.SAME_STEP:
-            raise ValueError("autoreset_mode SAME_STEP is not supported; use NEXT_STEP or DISABLED")
+            raise ConfigurationError(
+                "autoreset_mode SAME_STEP is not supported; use NEXT_STEP or DISABLED"
+            )
         self.metadata = {**self.metadata, "autoreset_mode": autoreset_mode}
         self.plant = plant
         self._simulate = simulate

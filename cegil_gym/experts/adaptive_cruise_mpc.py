@@ -11,6 +11,7 @@ import numpy as np
 
 from cegil_gym.envs import adaptive_cruise_dynamics as acc
 from cegil_gym.envs.adaptive_cruise import OBS_NAMES, PLANT
+from cegil_gym.errors import ConfigurationError
 from cegil_gym.experts.nmpc import (
     LADDER,
     NMPC,
@@ -106,7 +107,7 @@ class AdaptiveCruiseMPC(NMPC):
     def _check_config(self, config: dict[str, Any]) -> None:
         for name in ("t_gap", "d_default", "margin", "slack_weight"):
             if not config[name] >= 0:
-                raise ValueError(f"{name} must be >= 0, got {config[name]}")
+                raise ConfigurationError(f"{name} must be >= 0, got {config[name]}")
 
     @classmethod
     def _build_solvers(

@@ -12,6 +12,7 @@ import numpy as np
 
 from cegil_gym.envs import dynamics as dyn
 from cegil_gym.envs.flying_robot import PLANT
+from cegil_gym.errors import ConfigurationError
 from cegil_gym.experts.nmpc import (
     NLP_SOLVERS,
     NMPC,
@@ -138,13 +139,15 @@ class FlyingRobotMPC(NMPC):
     def _check_config(self, config: dict[str, Any]) -> None:
         dyn.check_dynamics(config["dynamics"])
         if len(config["state_weights"]) != dyn.STATE_DIM:
-            raise ValueError(
+            raise ConfigurationError(
                 f"state_weights needs {dyn.STATE_DIM} numbers, got {config['state_weights']}"
             )
         if config["solver"] not in NLP_SOLVERS:
-            raise ValueError(f"solver must be one of {NLP_SOLVERS}, got {config['solver']!r}")
+            raise ConfigurationError(
+                f"solver must be one of {NLP_SOLVERS}, got {config['solver']!r}"
+            )
         if not ca.has_nlpsol(config["solver"]):
-            raise ValueError(f"this CasADi build has no NLP solver {config['solver']!r}")
+            raise ConfigurationError(f"this CasADi build has no NLP solver {config['solver']!r}")
         self.dynamics: dyn.Dynamics = config["dynamics"]
 
     @classmethod

@@ -31,7 +31,7 @@ import casadi as ca
 import numpy as np
 
 from cegil_gym.envs.plant import Plant
-from cegil_gym.errors import ExpertFailure
+from cegil_gym.errors import ConfigurationError, ExpertFailure
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "SOLVER_RET_SUCCESS")
 """IPOPT's two successes, and fatrop's (CasADi's unified status: fatrop has no names of its own)."""
@@ -497,12 +497,14 @@ class NMPC:
     def _configure(self, config: dict[str, Any]) -> None:
         """Check the configuration and set the per-instance state (no solvers)."""
         if config["horizon"] < 1:
-            raise ValueError(f"horizon must be >= 1, got {config['horizon']}")
+            raise ConfigurationError(f"horizon must be >= 1, got {config['horizon']}")
         if config["on_failure"] not in ("raise", "flag"):
-            raise ValueError(f"on_failure must be 'raise' or 'flag', got {config['on_failure']!r}")
+            raise ConfigurationError(
+                f"on_failure must be 'raise' or 'flag', got {config['on_failure']!r}"
+            )
         for rung in config["ladder"]:
             if rung.guess not in GUESSES:
-                raise ValueError(
+                raise ConfigurationError(
                     f"rung {rung.name!r}: guess must be one of {GUESSES}, got {rung.guess!r}"
                 )
         self._check_config(config)

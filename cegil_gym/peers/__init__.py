@@ -22,6 +22,7 @@ import numpy as np
 
 from cegil_gym.envs.adaptive_cruise import PLANT
 from cegil_gym.envs.adaptive_cruise_dynamics import T_GAP, V_SET
+from cegil_gym.errors import ConfigurationError
 
 ACTIVATIONS = {
     "ReLU": lambda z: np.maximum(z, 0.0),
@@ -124,6 +125,6 @@ class AdaptiveCruisePeer:
 def acc_peer(name: Literal["relu", "tanh"] = "relu") -> AdaptiveCruisePeer:
     """A packaged ACC network (:data:`ACC_PEERS`) as a policy on AdaptiveCruise-v0."""
     if name not in ACC_PEERS:
-        raise ValueError(f"unknown ACC peer {name!r}; expected one of {sorted(ACC_PEERS)}")
+        raise ConfigurationError(f"unknown ACC peer {name!r}; expected one of {sorted(ACC_PEERS)}")
     with resources.as_file(resources.files(__package__) / "data" / ACC_PEERS[name]) as path:
         return AdaptiveCruisePeer(PolarNetwork.read(path))

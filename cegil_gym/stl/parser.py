@@ -266,7 +266,7 @@ class _Parser:
         self.advance()
         try:
             return Interval(lo, hi)
-        except ValueError as err:
+        except SpecificationError as err:
             raise self.error(str(err), opening) from None
 
     def bound(self, allow_inf: bool) -> Bound | None:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from cegil_gym.errors import SpecificationError
 from cegil_gym.stl.semantics import robustness
 from cegil_gym.stl.syntax import Formula, nonlinear_terms
 
@@ -35,7 +36,7 @@ class PSTLParameter:
 
     def __post_init__(self) -> None:
         if not self.low <= self.default <= self.high or self.direction not in (-1, 1):
-            raise ValueError(f"bad parameter spec {self}")
+            raise SpecificationError(f"bad parameter spec {self}")
 
 
 @dataclass(frozen=True)
@@ -54,13 +55,13 @@ class PSTLSpec:
     def __post_init__(self) -> None:
         missing = self.formula.interval_names - set(self.names)
         if missing:
-            raise ValueError(f"interval parameters {sorted(missing)} have no PSTLParameter")
+            raise SpecificationError(f"interval parameters {sorted(missing)} have no PSTLParameter")
         unused = set(self.names) - self.formula.names
         if unused:
-            raise ValueError(f"parameters {sorted(unused)} do not occur in {self.formula}")
+            raise SpecificationError(f"parameters {sorted(unused)} do not occur in {self.formula}")
         nonlinear = nonlinear_terms(self.formula, self.names)
         if nonlinear:
-            raise ValueError(
+            raise SpecificationError(
                 f"{nonlinear[0]} is not linear in the parameters {list(self.names)}; a "
                 "parameter may be a threshold or the coefficient of a signal (PSTL's linear "
                 "terms), on which mining's monotonicity rests"

@@ -101,7 +101,7 @@ class _Context:
         lo_s = self.bound_seconds(interval.lo)
         hi_s = self.bound_seconds(np.inf if interval.hi is None else interval.hi)
         if np.any(lo_s < 0) or np.any(~(lo_s <= hi_s)) or not np.all(np.isfinite(lo_s)):
-            raise ValueError(
+            raise SpecificationError(
                 f"interval {interval} needs 0 <= lo <= hi (finite lo), got lo = {lo_s}, hi = {hi_s}"
             )
         lo_s, hi_s = np.broadcast_arrays(lo_s, hi_s)
@@ -276,7 +276,7 @@ def _prepare_params(params: Mapping[str, ArrayLike] | None) -> tuple[dict, int |
 def _check_names(formula: Formula, signals: Mapping, params: Mapping) -> None:
     both = set(signals) & set(params)
     if both:
-        raise ValueError(f"{_listing(both)} given both as signal and as parameter")
+        raise SpecificationError(f"{_listing(both)} given both as signal and as parameter")
     unbound = formula.interval_names - set(params)
     if unbound:
         raise UnknownNameError(

@@ -20,6 +20,8 @@ from collections.abc import Collection, Iterator, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from cegil_gym.errors import SpecificationError
+
 if TYPE_CHECKING:
     pass
 
@@ -33,14 +35,17 @@ Bound = float | str
 
 
 def check_name(name: str) -> str:
-    """Return ``name`` if it can be printed and parsed back as a name, else raise ValueError.
+    """Return ``name`` if it can be printed and parsed back as a name.
 
     :param name: a signal or parameter name.
+    :raises SpecificationError: not a name, or a reserved word.
     """
     if not (isinstance(name, str) and name.isascii() and name.isidentifier()):
-        raise ValueError(f"{name!r} is not a valid name (letters, digits, '_', not first digit)")
+        raise SpecificationError(
+            f"{name!r} is not a valid name (letters, digits, '_', not first digit)"
+        )
     if name in KEYWORDS:
-        raise ValueError(f"{name!r} is a reserved word and cannot be a name")
+        raise SpecificationError(f"{name!r} is a reserved word and cannot be a name")
     return name
 
 
@@ -60,7 +65,7 @@ def _check_bound(bound: Bound) -> Bound:
         return check_name(bound)
     value = float(bound)
     if not value >= 0.0:
-        raise ValueError(f"interval bounds must be non-negative, got {value}")
+        raise SpecificationError(f"interval bounds must be non-negative, got {value}")
     return value
 
 
@@ -93,7 +98,7 @@ class Const(Expr):
     def __post_init__(self) -> None:
         value = float(self.value)
         if not math.isfinite(value):
-            raise ValueError(f"constants must be finite, got {value}")
+            raise SpecificationError(f"constants must be finite, got {value}")
         object.__setattr__(self, "value", value)
 
     def _text(self) -> str:
@@ -150,7 +155,7 @@ class BinOp(Expr):
 
     def __post_init__(self) -> None:
         if self.op not in _ARITHMETIC_PRECEDENCE:
-            raise ValueError(f"unknown arithmetic operator {self.op!r}")
+            raise SpecificationError(f"unknown arithmetic operator {self.op!r}")
 
     @property
     def precedence(self) -> int:  # type: ignore[override]
@@ -183,9 +188,9 @@ class Interval:
         hi = None if self.hi is None or self.hi == math.inf else _check_bound(self.hi)
         lo = _check_bound(self.lo)
         if lo == math.inf:
-            raise ValueError("the lower bound of an interval must be finite")
+            raise SpecificationError("the lower bound of an interval must be finite")
         if isinstance(lo, float) and isinstance(hi, float) and hi < lo:
-            raise ValueError(f"empty interval [{format_number(lo)}, {format_number(hi)}]")
+            raise SpecificationError(f"empty interval [{format_number(lo)}, {format_number(hi)}]")
         object.__setattr__(self, "lo", lo)
         object.__setattr__(self, "hi", hi)
 
@@ -249,7 +254,9 @@ class Predicate(Formula):
 
     def __post_init__(self) -> None:
         if self.op not in COMPARISONS:
-            raise ValueError(f"unknown comparison {self.op!r}, expected one of {COMPARISONS}")
+            raise SpecificationError(
+                f"unknown comparison {self.op!r}, expected one of {COMPARISONS}"
+            )
 
     def _text(self) -> str:
         return f"{self.left} {self.op} {self.right}"
