@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from cegil_gym.errors import ConfigurationError
 from cegil_gym.executors import Executor
 from cegil_gym.problems import Box, Problem
 from cegil_gym.rollout import Policy, Trajectory, rollout
@@ -51,9 +52,9 @@ def upper_bound(violations: int, samples: int, confidence: float) -> float:
     from scipy.stats import binomtest  # here: 62 MB that validation's workers need not load
 
     if samples < 1:
-        raise ValueError(f"a bound needs at least one sample, got {samples}")
+        raise ConfigurationError(f"a bound needs at least one sample, got {samples}")
     if not 0 < confidence < 1:
-        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+        raise ConfigurationError(f"confidence must lie in (0, 1), got {confidence}")
     test = binomtest(violations, samples, alternative="less")
     return float(test.proportion_ci(confidence_level=confidence, method="exact").high)
 

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 import cegil_gym  # noqa: F401  (registers the problems)
+from cegil_gym.errors import ConfigurationError, ProblemError
 from cegil_gym.executors import local_workers
 from cegil_gym.problems import Problem, list_problems, make_problem
 from trainers.falsify import DEFAULT_METHOD, METHODS
@@ -167,7 +168,7 @@ class Config:
 
     def __post_init__(self) -> None:
         if self.problem not in list_problems() and ":" not in self.problem:
-            raise ValueError(
+            raise ProblemError(
                 f"unknown problem {self.problem!r}; registered: {', '.join(list_problems())}, "
                 "or give package.module:factory"
             )
@@ -176,20 +177,24 @@ class Config:
         if self.scheduler is not None:
             local_workers(self.scheduler)  # a bad local:N fails here, with the other settings
         if self.algorithm not in ("cegil", "dagger"):
-            raise ValueError(f"algorithm must be 'cegil' or 'dagger', got {self.algorithm!r}")
+            raise ConfigurationError(
+                f"algorithm must be 'cegil' or 'dagger', got {self.algorithm!r}"
+            )
         for name in ("lr_schedule", "warm_schedule"):
             if getattr(self, name) not in SCHEDULES:
-                raise ValueError(f"{name} must be one of {SCHEDULES}, got {getattr(self, name)!r}")
+                raise ConfigurationError(
+                    f"{name} must be one of {SCHEDULES}, got {getattr(self, name)!r}"
+                )
         if self.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+            raise ConfigurationError(f"method must be one of {METHODS}, got {self.method!r}")
         for name in ("eps", "state_eps", "fine_eps", "lr", "warm_lr"):
             if not np.all(np.asarray(getattr(self, name)) > 0):
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+                raise ConfigurationError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("validation", "final_search", "certificate", "settle"):
             if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise ConfigurationError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.confidence < 1:
-            raise ValueError(f"confidence must lie in (0, 1), got {self.confidence}")
+            raise ConfigurationError(f"confidence must lie in (0, 1), got {self.confidence}")
         for name in (
             "k_max",
             "budget",
@@ -204,7 +209,7 @@ class Config:
             "torch_threads",
         ):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise ConfigurationError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
 _TYPES: dict[str, tuple[type, ...]] = {
@@ -223,12 +228,12 @@ def load_toml(path: Path) -> dict[str, Any]:
 
     Keys may be spelled as the flags are (``k-max`` for ``k_max``).
 
-    :raises ValueError: naming the file, the key, the value and what was expected.
+    :raises ConfigurationError: naming the file, the key, the value and what was expected.
     """
     try:
         raw = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML: {e}") from e
+        raise ConfigurationError(f"{path}: not valid TOML: {e}") from e
     fields = {f.name: f for f in dataclasses.fields(Config)}
     settings = {}
     for key, value in raw.items():
@@ -236,7 +241,7 @@ def load_toml(path: Path) -> dict[str, Any]:
         if name not in fields:
             close = difflib.get_close_matches(name, fields, n=1)
             hint = f"; did you mean {close[0]!r}?" if close else f"; known: {sorted(fields)}"
-            raise ValueError(f"{path}: unknown setting {key!r}{hint}")
+            raise ConfigurationError(f"{path}: unknown setting {key!r}{hint}")
         expected = _TYPES[str(fields[name].type)]
         # bool is an int to Python, not to a user: epochs = true is a mistake.
         wrong = not isinstance(value, expected) or (
@@ -246,7 +251,7 @@ def load_toml(path: Path) -> dict[str, Any]:
             wrong = wrong or not all(isinstance(v, int | float) for v in value)
         if wrong:
             kinds = " or ".join(t.__name__ for t in expected)
-            raise ValueError(
+            raise ConfigurationError(
                 f"{path}: {key} = {value!r} must be {kinds}, got {type(value).__name__}"
             )
         settings[name] = value

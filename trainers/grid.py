@@ -24,6 +24,7 @@ from itertools import product
 
 import numpy as np
 
+from cegil_gym.errors import ConfigurationError
 from cegil_gym.problems import Box, check_points
 
 # Relative slack when counting cells, so that a side meant to be a multiple of 2 eps
@@ -55,7 +56,7 @@ class StateGrid:
         self.cell_side = side / self.shape
         """Actual cell side along each dimension, ``<= 2 eps`` (0 along fixed dimensions)."""
         if math.prod(int(n) for n in self.shape) >= np.iinfo(np.int64).max:
-            raise ValueError(
+            raise ConfigurationError(
                 f"a grid of {self.shape.tolist()} cells does not fit int64 keys; increase eps"
             )
         # Mixed radix, last dimension fastest (C order), as np.ravel_multi_index would do.
@@ -228,7 +229,9 @@ def _check_eps(eps: float | np.ndarray, dim: int) -> np.ndarray:
     """Broadcast ``eps`` to shape (dim,), requiring finite positive values."""
     eps_array = np.asarray(eps, dtype=np.float64)
     if eps_array.ndim > 1 or eps_array.size not in (1, dim):
-        raise ValueError(f"eps must be a scalar or have shape ({dim},), got {eps_array.shape}")
+        raise ConfigurationError(
+            f"eps must be a scalar or have shape ({dim},), got {eps_array.shape}"
+        )
     if not (np.isfinite(eps_array).all() and (eps_array > 0).all()):
-        raise ValueError(f"eps must be finite and > 0, got {eps}")
+        raise ConfigurationError(f"eps must be finite and > 0, got {eps}")
     return np.broadcast_to(eps_array, (dim,)).copy()

@@ -55,6 +55,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from cegil_gym.deploy import ExportedPolicy, Network
+from cegil_gym.errors import CheckpointError, ConfigurationError, PolicyTypeError
 from cegil_gym.rollout import Policy
 from trainers.dataset import Dataset
 from trainers.storage import atomic_write
@@ -121,9 +122,11 @@ class ImitationPolicy(BasePolicy):
         named_spaces = {"observation_space": observation_space, "action_space": action_space}
         for name, space in named_spaces.items():
             if not isinstance(space, spaces.Box) or len(space.shape) != 1:
-                raise ValueError(f"ImitationPolicy needs a 1-D Box {name}, got {space}")
+                raise ConfigurationError(f"ImitationPolicy needs a 1-D Box {name}, got {space}")
         if not action_space.is_bounded():
-            raise ValueError(f"ImitationPolicy needs a bounded action_space, got {action_space}")
+            raise ConfigurationError(
+                f"ImitationPolicy needs a bounded action_space, got {action_space}"
+            )
         super().__init__(observation_space, action_space, squash_output=True)
         self.net_arch = list(DEFAULT_NET_ARCH if net_arch is None else net_arch)
         self.activation_fn = activation_fn
@@ -350,7 +353,7 @@ def split_indices(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, n
     RMSE and often stopped with no epoch better than it.
     """
     if not 0.0 < val_fraction < 1.0:
-        raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
+        raise ConfigurationError(f"val_fraction must be in (0, 1), got {val_fraction}")
     # One double per index, drawn in order: the first m of n draws are the m draws of range(m).
     held_out = np.random.default_rng(seed).random(n) < val_fraction
     if held_out.all() or not held_out.any():
@@ -402,7 +405,7 @@ def fit_policy(
     :return: the RMSEs of the returned policy and the learning curves.
     """
     if schedule not in SCHEDULES:
-        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+        raise ConfigurationError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
     obs, actions = (data.obs, data.actions) if isinstance(data, Dataset) else data
     obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=policy.device)
     act_t = torch.as_tensor(np.asarray(actions), dtype=torch.float32, device=policy.device)
@@ -492,6 +495,8 @@ def make_policy(
         of a ``BasePolicy`` subclass.
     :param kwargs: passed to the class, e.g. ``net_arch``; a required ``lr_schedule`` defaults to
         a constant one.
+    :raises ConfigurationError: an unknown name or a path that does not import
+        (:class:`~cegil_gym.errors.PolicyTypeError`: one that is no BasePolicy).
     """
     policy_class = _resolve_class(POLICY_ALIASES.get(name_or_path, name_or_path))
     if "lr_schedule" in inspect.signature(policy_class).parameters:
@@ -520,11 +525,14 @@ def save_policy(policy: BasePolicy, path: str | os.PathLike[str]) -> None:
 
 
 def load_policy(path: str | os.PathLike[str], device: torch.device | str = "auto") -> BasePolicy:
-    """Load a policy written by :func:`save_policy`, as an instance of its saved class."""
+    """Load a policy written by :func:`save_policy`, as an instance of its saved class.
+
+    :raises CheckpointError: the file does not record its class (saved by SB3's own save).
+    """
     # weights_only=False as in SB3's load: the constructor data holds gymnasium spaces.
     saved = torch.load(path, map_location="cpu", weights_only=False)
     if "policy_class" not in saved:
-        raise ValueError(
+        raise CheckpointError(
             f"{os.fspath(path)!r} does not record its policy class (saved by SB3's save?); "
             "load it with PolicyClass.load(path) or save it with trainers.policies.save_policy"
         )
@@ -535,7 +543,7 @@ def _resolve_class(import_path: str) -> type[BasePolicy]:
     """Import ``"package.module:ClassName"`` and check that it names a BasePolicy subclass."""
     module_name, sep, qualname = import_path.partition(":")
     if not sep or not module_name or not qualname:
-        raise ValueError(
+        raise ConfigurationError(
             f"unknown policy {import_path!r}: expected one of {sorted(POLICY_ALIASES)} "
             "or an import path 'package.module:ClassName'"
         )
@@ -545,9 +553,9 @@ def _resolve_class(import_path: str) -> type[BasePolicy]:
         for part in qualname.split("."):
             obj = getattr(obj, part)
     except (ImportError, AttributeError) as e:
-        raise ValueError(f"policy {import_path!r} cannot be loaded ({e}); {choices}") from e
+        raise ConfigurationError(f"policy {import_path!r} cannot be loaded ({e}); {choices}") from e
     if not (isinstance(obj, type) and issubclass(obj, BasePolicy)):
-        raise TypeError(f"{import_path!r} is not a stable_baselines3 BasePolicy subclass")
+        raise PolicyTypeError(f"{import_path!r} is not a stable_baselines3 BasePolicy subclass")
     return obj
 
 

@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from cegil_gym.errors import SpecificationError
 from cegil_gym.executors import Executor, connect
 from cegil_gym.problems import Box, Problem, make_problem
 from cegil_gym.rollout import Policy, rollout
@@ -209,7 +210,7 @@ def _figure(ncols: int = 1, width: float = 6.0) -> Figure:
 def front_axes(spec: PSTLSpec) -> tuple[tuple[str, ...], tuple[str, str]]:
     """Fig. 2's layout: the parameters held at p_bar and the two drawn (the last two)."""
     if len(spec.names) < 2:
-        raise ValueError(f"drawing a front needs two parameters, the spec has {spec.names}")
+        raise SpecificationError(f"drawing a front needs two parameters, the spec has {spec.names}")
     return spec.names[:-2], (spec.names[-2], spec.names[-1])
 
 

@@ -12,6 +12,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
+from cegil_gym.errors import CheckpointError
+
 CHECKPOINT = "checkpoint.json"
 """The commit record of a checkpoint: its fields and the SHA-256 of every file it holds."""
 
@@ -65,6 +67,18 @@ def commit(directory: Path, digests: dict[str, str], record: dict[str, Any]) -> 
         os.replace(_staged(directory, name), directory / name)
 
 
+def require_checkpoint(directory: Path) -> None:
+    """Check that ``directory`` holds a committed checkpoint, the one a resume goes on from.
+
+    :raises CheckpointError: it holds none (no finished iteration, or no run at all).
+    """
+    if not (directory / CHECKPOINT).exists():
+        raise CheckpointError(
+            f"{directory} holds no finished iteration to resume (no {CHECKPOINT}); "
+            "start a new run instead"
+        )
+
+
 def load_checkpoint(directory: Path) -> dict[str, Any]:
     """The last committed checkpoint's record, after checking each of its files' SHA-256.
 
@@ -72,9 +86,11 @@ def load_checkpoint(directory: Path) -> dict[str, Any]:
     from before the record held hashes (no ``"files"``) is returned unchecked, so that older
     runs still resume.
 
-    :raises ValueError: naming a file that is missing or differs from the one the record names
-        (changed after the checkpoint, or from another iteration).
+    :raises CheckpointError: no checkpoint (:func:`require_checkpoint`), or a file that is
+        missing or differs from the one the record names (changed after the checkpoint, or
+        from another iteration).
     """
+    require_checkpoint(directory)
     record = json.loads((directory / CHECKPOINT).read_text())
     for name, digest in record.get("files", {}).items():
         path, staged = directory / name, _staged(directory, name)
@@ -90,7 +106,7 @@ def load_checkpoint(directory: Path) -> dict[str, Any]:
                 if not path.exists()
                 else f"{path} differs from the file {recorded}"
             )
-            raise ValueError(
+            raise CheckpointError(
                 f"{problem}: it was changed after that checkpoint, so the directory may hold "
                 "files of two iterations; restore the file or start a new run"
             )

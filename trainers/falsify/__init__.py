@@ -27,6 +27,7 @@ import numpy as np
 from scipy.stats import qmc
 from tqdm.auto import tqdm
 
+from cegil_gym.errors import ConfigurationError, ProblemError
 from cegil_gym.problems import Box, Problem
 from cegil_gym.rollout import Policy, Trajectory, rollout
 
@@ -368,11 +369,15 @@ def falsify(
     :return: every falsifying trace, worst first, and the simulations used.
     """
     if method not in _SEARCH:
-        raise ValueError(f"unknown falsification method {method!r}; expected one of {METHODS}")
+        raise ConfigurationError(
+            f"unknown falsification method {method!r}; expected one of {METHODS}"
+        )
     if budget < 1 or batch_size < 1:
-        raise ValueError(f"budget and batch_size must be >= 1, got {budget} and {batch_size}")
+        raise ConfigurationError(
+            f"budget and batch_size must be >= 1, got {budget} and {batch_size}"
+        )
     if problem.x0.fixed.all():
-        raise ValueError("X0 has no free dimension to search")
+        raise ProblemError("X0 has no free dimension to search")
     with tqdm(total=budget, desc=f"falsify ({method})", unit="sim", disable=not progress) as bar:
         objective = _Objective(policy, problem, params, budget, stop_after, bar)
         with contextlib.suppress(_Budget):
