@@ -163,6 +163,10 @@ def test_dagger_baseline_runs(tmp_path):
         (["--method", "breach"], "method must be one of"),
         (["--eps", "0"], "eps must be > 0"),
         (["--problem", "CartPole-v1"], "unknown problem 'CartPole-v1'"),
+        (["--problem-kwargs", '{"dynamic": "x"}'], "unexpected keyword argument 'dynamic'"),
+        (["--problem-kwargs", "[1]"], "problem_kwargs must be a JSON object, got [1]"),
+        (["--problem-kwargs", '{"dynamics": "x"}'], "unknown dynamics 'x'"),
+        (["--scheduler", "local:0"], "'local:N' needs N >= 1 worker processes"),
     ],
 )
 def test_bad_arguments_exit_2_with_a_message(tmp_path, capsys, args, message):
@@ -170,6 +174,32 @@ def test_bad_arguments_exit_2_with_a_message(tmp_path, capsys, args, message):
         main([*args, "--output-dir", str(tmp_path)])
     assert stop.value.code == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("target", "error"),
+    [
+        ("configure", ValueError),
+        ("configure", TypeError),
+        ("check_problem", TypeError),
+        ("Run.resume", ValueError),
+    ],
+)
+def test_a_bug_while_setting_up_is_no_bad_argument(tmp_path, monkeypatch, target, error):
+    """A ValueError or TypeError that is no InputError is a bug: it leaves the trainer with its
+    traceback (exit 1), not as a bad argument (exit 2) that would send the user hunting."""
+    from trainers import cegil_dagger
+
+    def broken(*args: Any, **kwargs: Any) -> None:
+        raise error("boom")
+
+    owner, _, name = target.rpartition(".")
+    monkeypatch.setattr(getattr(cegil_dagger, owner) if owner else cegil_dagger, name, broken)
+    (tmp_path / "checkpoint.json").write_text("{}")  # for --resume: a checkpoint to go on from
+    flags = ["--resume", str(tmp_path)] if owner else ["--output-dir", str(tmp_path / "runs")]
+    with pytest.raises(error, match="boom"):
+        main(flags)
+    assert not (tmp_path / "runs").exists()
 
 
 @pytest.mark.parametrize(

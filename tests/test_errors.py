@@ -88,3 +88,18 @@ def _reset_outside_the_box() -> None:
 def test_what_a_user_gets_wrong_raises_its_class(cause, error, message):
     with pytest.raises(error, match=message):
         cause()
+
+
+def test_a_type_error_inside_a_problem_factory_stays_a_bug(monkeypatch):
+    """Only kwargs that the factory's signature refuses are the user's (ProblemTypeError)."""
+    from cegil_gym import problems
+
+    def factory(dynamics: str = "differential") -> problems.Problem:
+        raise TypeError("boom")
+
+    monkeypatch.setitem(problems._REGISTRY, "Broken-v0", factory)
+    with pytest.raises(ProblemTypeError, match="unexpected keyword argument 'speed'"):
+        make_problem("Broken-v0", speed=1)
+    with pytest.raises(TypeError, match="boom") as raised:
+        make_problem("Broken-v0", dynamics="x")
+    assert not isinstance(raised.value, CegilError)

@@ -121,6 +121,28 @@ def test_report_rejects_an_unfinished_directory(tmp_path: Path) -> None:
         main([str(tmp_path)])
 
 
+def test_report_rejects_a_bad_scheduler_and_lets_a_bug_through(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import torch
+
+    from trainers import report
+
+    config = {"torch_threads": torch.get_num_threads()}  # main sets it: leave it as it is
+    (tmp_path / "report.json").write_text(json.dumps({"config": config}))
+    (tmp_path / "policy.pt").write_bytes(b"")
+    with pytest.raises(SystemExit) as stop:
+        main([str(tmp_path), "--scheduler", "local:0"])
+    assert stop.value.code == 2 and "'local:N' needs N >= 1" in capsys.readouterr().err
+
+    def broken(scheduler: str | None) -> None:
+        raise ValueError("boom")
+
+    monkeypatch.setattr(report, "connect", broken)
+    with pytest.raises(ValueError, match="boom"):  # a bug, not a bad --scheduler
+        main([str(tmp_path), "--scheduler", "local"])
+
+
 def test_fronts_legend_stays_readable_after_many_iterations(run_dir: Path, tmp_path: Path) -> None:
     from trainers.report import _labelled, plot_fronts
 

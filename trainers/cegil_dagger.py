@@ -18,7 +18,10 @@ Exit codes: 0 "No counter-example found.", 3 "Counter-examples do not add new da
 (Ctrl-C) and 143 terminated (SIGTERM: ``kill``, ``timeout``, a batch system's time limit),
 both with the last whole iteration kept (resume with ``--resume``); ``--resume`` of a run
 that already ended with one of the first two statuses says so and exits 0 (a run stopped by
-k_max goes on with a larger ``--k-max``).
+k_max goes on with a larger ``--k-max``). Bad arguments are an
+:class:`~cegil_gym.errors.InputError`, a file that cannot be read or written, or a scheduler
+that does not answer; any other exception is a bug, and ends the command with its traceback
+(exit 1).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
+from cegil_gym.errors import InputError
 from cegil_gym.executors import connect
 from cegil_gym.problems import check_problem
 from trainers import stops
@@ -44,6 +48,7 @@ from trainers.dagger import dagger
 from trainers.policies import make_policy
 from trainers.report import report
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Run
+from trainers.storage import require_checkpoint
 
 EXIT_CODES = {NO_COUNTER_EXAMPLE: 0, NO_NEW_DATA: 3, NEW_DATA: 4}
 EXIT_INTERRUPTED = 130
@@ -115,6 +120,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             settings = _settings(args)
             if args.resume is not None:
+                require_checkpoint(args.resume)  # Run.resume's own check raises a bare ValueError
                 run = Run.resume(args.resume, settings)
                 run.executor = cluster.enter_context(connect(run.config.scheduler))
             else:
@@ -127,7 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 directory.mkdir(parents=True, exist_ok=False)
                 run = Run(config, directory, problem)
                 run.executor = executor
-        except (ValueError, TypeError, OSError, ImportError) as e:
+        except (InputError, OSError) as e:  # the user's to fix; anything else is a bug
             parser.error(str(e))
         with stops.stop_signals():
             return _train(run, resumed=args.resume is not None)

@@ -260,7 +260,15 @@ def load_toml(path: Path) -> dict[str, Any]:
 
 def configure(settings: Mapping[str, Any]) -> tuple[Config, Problem]:
     """The run's settings and problem: the problem's own defaults (``Problem.settings``, e.g.
-    its epsilon-nets in its state units), overridden by ``settings`` (flags, TOML)."""
+    its epsilon-nets in its state units), overridden by ``settings`` (flags, TOML).
+
+    :raises ConfigurationError: ``problem_kwargs`` that is no mapping (``--problem-kwargs`` takes
+        any JSON), or a setting :class:`Config` rejects.
+    :raises ProblemError: a problem that cannot be made as asked.
+    """
     problem_id = settings.get("problem", Config.problem)
-    problem = make_problem(problem_id, **settings.get("problem_kwargs", {}))
+    kwargs = settings.get("problem_kwargs", {})
+    if not isinstance(kwargs, Mapping):
+        raise ConfigurationError(f"problem_kwargs must be a JSON object, got {kwargs!r}")
+    problem = make_problem(problem_id, **kwargs)
     return Config(**{**problem.settings, **settings}), problem

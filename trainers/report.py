@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from cegil_gym.errors import SpecificationError
+from cegil_gym.errors import InputError, SpecificationError
 from cegil_gym.executors import Executor, connect
 from cegil_gym.problems import Box, Problem, make_problem
 from cegil_gym.rollout import Policy, rollout
@@ -533,7 +533,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     with ExitStack() as stack:
         try:
             executor = stack.enter_context(connect(args.scheduler))
-        except (ImportError, OSError, ValueError) as e:
+        except (InputError, OSError) as e:  # a bad --scheduler; anything else is a bug
             parser.error(str(e))
         numbers = report(
             args.run_dir,

@@ -8,7 +8,8 @@ does, with a budget counted in simulations. The target is a run directory of
 counter-example, how many counter-examples there are and in how many state-grid cells they
 start, the minimum robustness and the worst start; ``--json`` prints the same as one JSON
 object. Exit code 0 if nothing violates, 1 if a counter-example was found, 2 for bad input
-(checked before any simulation).
+(a :class:`~cegil_gym.errors.InputError`, checked before any simulation; any other exception
+is a bug and ends the command with its traceback).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from cegil_gym.errors import CheckpointError, ConfigurationError, InputError, MissingExtraError
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.rollout import Policy
 from trainers.config import Config, configure
@@ -59,18 +61,18 @@ def _parser() -> argparse.ArgumentParser:
 def _target(args: argparse.Namespace) -> tuple[Policy, Config, Problem]:
     """The controller, the settings (budget, grid) and the problem that ``args`` name.
 
-    :raises ValueError: naming what is missing or malformed.
+    :raises InputError: naming what is missing or malformed.
     """
     if args.target.is_dir():
         if args.problem or args.problem_kwargs is not None:
-            raise ValueError(
+            raise ConfigurationError(
                 "--problem and --problem-kwargs are for a policy file; a run directory says "
                 f"its own problem ({args.target}/report.json)"
             )
         try:
             config = Config(**json.loads((args.target / "report.json").read_text())["config"])
         except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
-            raise ValueError(f"{args.target} is not a run directory (report.json): {e}") from e
+            raise CheckpointError(f"{args.target} is not a run directory (report.json): {e}") from e
         problem = make_problem(config.problem, **config.problem_kwargs)
         path = args.target / "policy.pt"
     elif args.target.is_file():
@@ -78,28 +80,30 @@ def _target(args: argparse.Namespace) -> tuple[Policy, Config, Problem]:
         config, problem = configure({**settings, "problem_kwargs": args.problem_kwargs or {}})
         path = args.target
     else:
-        raise ValueError(f"no such run directory or policy file: {args.target}")
+        raise CheckpointError(f"no such run directory or policy file: {args.target}")
     try:
         policy = load_controller(path)
+    except MissingExtraError:
+        raise  # the file may be a policy: the message says what to install
     except (OSError, KeyError, ValueError) as e:
-        raise ValueError(f"{path} is not a policy: {e}") from e
+        raise CheckpointError(f"{path} is not a policy: {e}") from e
     _check_shapes(policy, problem, path)
     return policy, config, problem
 
 
 def _check_shapes(policy: Policy, problem: Problem, path: Path) -> None:
-    """One action from one observation of the problem's shape, or a ValueError saying so."""
+    """One action from one observation of the problem's shape, or a CheckpointError saying so."""
     observation_space, action_space = problem.spaces
     obs = np.zeros((1, *observation_space.shape), np.float32)
     try:
         action = np.asarray(policy.predict(obs, deterministic=True)[0])
     except Exception as e:  # any failure here means the policy does not fit the problem
-        raise ValueError(
+        raise CheckpointError(
             f"{path} does not take {problem.id}'s observations of shape "
             f"{observation_space.shape}: {e}"
         ) from e
     if action.shape != (1, *action_space.shape):
-        raise ValueError(
+        raise CheckpointError(
             f"{path} gives actions of shape {action.shape[1:]}, {problem.id} takes "
             f"{action_space.shape}"
         )
@@ -142,7 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         policy, config, problem = _target(args)
-    except (ValueError, ImportError) as e:
+    except InputError as e:  # the user's to fix; anything else is a bug
         parser.error(str(e))
     budget = config.budget if args.budget is None else args.budget
     if budget < 1 or (args.stop_after is not None and args.stop_after < 1):
