@@ -19,7 +19,10 @@ Exit codes: 0 "No counter-example found.", 3 "Counter-examples do not add new da
 (Ctrl-C) and 143 terminated (SIGTERM: ``kill``, ``timeout``, a batch system's time limit),
 both with the last whole iteration kept (resume with ``--resume``); ``--resume`` of a run
 that already ended with one of the first two statuses says so and exits 0 (a run stopped by
-k_max goes on with a larger ``--k-max``).
+k_max goes on with a larger ``--k-max``). Bad arguments are an
+:class:`~cegil_gym.errors.InputError`, a file that cannot be read or written, or a scheduler
+that does not answer; any other exception is a bug, and ends the command with its traceback
+(exit 1).
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ from typing import Any
 
 import torch
 
+from cegil_gym.errors import InputError
 from cegil_gym.executors import connect
 from cegil_gym.problems import check_problem
 from trainers import stops
@@ -133,7 +137,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 directory = Path(config.output_dir) / name
                 directory.mkdir(parents=True, exist_ok=False)
                 run = Run(config, directory, problem, executor)
-        except (ValueError, TypeError, OSError, ImportError) as e:
+        except (InputError, OSError) as e:  # the user's to fix; anything else is a bug
             parser.error(str(e))
         with stops.stop_signals():
             return _train(run, resumed=args.resume is not None)

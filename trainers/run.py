@@ -94,7 +94,8 @@ class Run:
         overrides: dict[str, Any],
         connect: Callable[[Config], Executor | None] | None = None,
     ) -> Run:
-        """Reload a run from its last checkpoint (:meth:`LoopState.load`).
+        """Reload a run from its last checkpoint (:meth:`LoopState.load`: a CheckpointError if
+        there is none or it is broken).
 
         :param overrides: settings that replace the saved ones (e.g. k_max).
         :param connect: where the resumed run's parallel work goes, from its settings (the

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.base_class import BasePolicy
 
+from cegil_gym.errors import CheckpointError
 from cegil_gym.problems import Problem
 from trainers.certificate import Certificate
 from trainers.dataset import Dataset
@@ -94,15 +95,15 @@ class LoopState:
         Its files are those ``checkpoint.json`` records, checked by SHA-256
         (:func:`trainers.storage.load_checkpoint`).
 
-        :raises ValueError: no checkpoint, or a file that is not the checkpoint's.
+        :raises CheckpointError: no checkpoint, a file that is not the checkpoint's, or a
+            report that cannot be read.
         """
-        if not (directory / CHECKPOINT).exists():
-            raise ValueError(
-                f"{directory} holds no finished iteration to resume (no {CHECKPOINT}); "
-                "start a new run instead"
-            )
         checkpoint = load_checkpoint(directory)
-        report = json.loads((directory / "report.json").read_text())
+        try:
+            report = json.loads((directory / "report.json").read_text())
+            history = [IterationReport(**r) for r in report["iterations"]]
+        except (json.JSONDecodeError, KeyError, TypeError) as e:
+            raise CheckpointError(f"{directory}/report.json is not a run's report: {e}") from e
         with np.load(directory / "state.npz") as arrays:
             starts, visited = arrays["starts"], arrays["visited"]
         policy = directory / "policy.pt"
@@ -112,7 +113,7 @@ class LoopState:
             policy=load_policy(policy) if policy.exists() else None,
             iteration=checkpoint["iteration"],
             visited=visited,
-            history=[IterationReport(**r) for r in report["iterations"]],
+            history=history,
             certificate=Certificate(**report["certificate"]) if report.get("certificate") else None,
         )
         return state, report["config"]

@@ -27,6 +27,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from cegil_gym.errors import SpecificationError
 from cegil_gym.stl.syntax import (
     COMPARISONS,
     KEYWORDS,
@@ -50,7 +51,7 @@ from cegil_gym.stl.syntax import (
 )
 
 
-class STLSyntaxError(ValueError):
+class STLSyntaxError(SpecificationError):
     """A malformed formula; the message names line and column and points at the column.
 
     :param message: what is wrong.
@@ -265,7 +266,7 @@ class _Parser:
         self.advance()
         try:
             return Interval(lo, hi)
-        except ValueError as err:
+        except SpecificationError as err:
             raise self.error(str(err), opening) from None
 
     def bound(self, allow_inf: bool) -> Bound | None:
