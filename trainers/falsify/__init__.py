@@ -300,8 +300,9 @@ def _cross_entropy(f: _Objective, rng: np.random.Generator, batch_size: int) -> 
     d = int(f.free.sum())
     f(qmc.LatinHypercube(d, seed=rng).random(batch_size))
     uniform = round(EXPLORATION * batch_size)
+    tried = np.zeros((0, d))  # every start so far in [0, 1]^d, extended by each new batch
     while not f.done:
-        tried = to_unit(f.x0, np.array(f.starts))
+        tried = np.concatenate([tried, to_unit(f.x0, np.array(f.starts[len(tried) :]))])
         elite = np.argsort(f.rho, kind="stable")[: max(SMALLEST_ELITE, int(ELITE * f.used))]
         scale = np.clip(tried[elite].std(axis=0), *KERNEL_SCALE)
         centres = tried[rng.choice(elite, batch_size - uniform)]
