@@ -390,11 +390,16 @@ def table(results: dict[str, Trials], problem: Problem, budget: int) -> str:
         n = len(r.first)
         corner = f"{from_corners(r, problem)}/{n}" if name in CORNER_PHASE else "-"
         cells = "-" if r.cells is None else f"{r.cells.mean():.1f}"
-        median_ratio = np.median(r.sims) / np.median(base.sims)
+        if r.cap < budget and not (r.first > 0).any():  # the corners, none violating: no count
+            sims = "| - | - | - | - "
+        else:
+            median_ratio = np.median(r.sims) / np.median(base.sims)
+            sims = (
+                f"| {r.sims.mean():.1f} | {np.median(r.sims):.1f} "
+                f"| {_mean_ratio(results, name):.2f}x | {median_ratio:.2f}x "
+            )
         lines.append(
-            f"| {name} | {n} | {r.fr_at(budget):.2f} "
-            f"| {corner} | {r.sims.mean():.1f} | {np.median(r.sims):.1f} "
-            f"| {_mean_ratio(results, name):.2f}x | {median_ratio:.2f}x "
+            f"| {name} | {n} | {r.fr_at(budget):.2f} | {corner} {sims}"
             f"| {cells} | {np.median(r.wall_s):.2f} |"
         )
     return "\n".join(lines)

@@ -201,6 +201,22 @@ def test_corner_row_is_the_first_violating_corner() -> None:
     np.testing.assert_array_equal(trials.first, [violating[0] + 1])
 
 
+def test_a_corner_row_without_a_violating_corner_counts_no_simulations() -> None:
+    """No corner violates: the row says "-", not its cap (the 16 corners) as sims to a first
+    counter-example that it never found."""
+    problem = make_problem("FlyingRobot-v0")
+    uniform = bench_falsify.Trials(np.array([5, 0]), 2000, np.zeros(2))
+    corner = bench_falsify.Trials(np.array([0]), 16, np.zeros(1))
+    results = {bench_falsify.BASELINE: uniform, bench_falsify.CORNER_ROW: corner}
+    lines = bench_falsify.table(results, problem, 2000).splitlines()
+    assert lines[3].startswith(
+        f"| {bench_falsify.CORNER_ROW} | 1 | 0.00 | 0/1 | - | - | - | - | - |"
+    )
+    assert lines[2].startswith(
+        f"| {bench_falsify.BASELINE} | 2 | 0.50 | - | 1002.5 | 1002.5 | 1.00x |"
+    )
+
+
 def test_from_corners_counts_first_counter_examples_within_the_corners() -> None:
     problem = make_problem("FlyingRobot-v0")
     n = bench_falsify.corner_count(problem)
