@@ -173,14 +173,16 @@ def work_table(rows: Sequence[dict[str, Any]], costs: dict[str, float]) -> str:
     """Each run's work per phase, its cost at ``costs`` and its wall time (both in s)."""
     lines = [
         "| seed | iterations | expert solves | sample-epochs | validation starts | "
-        "falsifier simulations | networks judged | modelled s | wall of the iterations s |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "falsifier simulations | final-search simulations | networks judged | modelled s | "
+        "wall of the iterations s |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         w = work.run_work(r["report_iterations"])
         lines.append(
             f"| {r['seed']} | {r['iterations']} | {w['expert']:,} | {w['training']:,} | "
-            f"{w['validation']:,} | {w['falsification']:,} | {w['judging']} | "
+            f"{w['validation']:,} | {w['falsification']:,} | {w['final search']:,} | "
+            f"{w['judging']} | "
             f"{work.modelled_seconds(w, costs):.0f} | {r['wall']:.0f} |"
         )
     return "\n".join(lines)
