@@ -45,12 +45,13 @@ from benchmarks.common import (
     run_trainer,
     write_section,
 )
-from cegil_gym.problems import make_problem
+from cegil_gym.problems import Problem, make_problem
 from trainers.cegil_dagger import EXIT_CODES, config_from_flags
-from trainers.certificate import certify
+from trainers.certificate import Certificate, certify
 from trainers.config import Config
-from trainers.policies import load_policy
+from trainers.evaluate import load_controller
 from trainers.run import NO_COUNTER_EXAMPLE
+from trainers.storage import write_json
 
 FRESH_SEED = 20261215
 """Seed of the judging starts: not the held-out certificate's (12345), nor a run's streams."""
@@ -104,7 +105,7 @@ def judge_run(run_dir: Path, samples: int, code: int | None = None) -> dict[str,
     problem_id = config.get("problem", config.get("env_id"))
     kwargs = config.get("problem_kwargs", {"dynamics": config.get("dynamics", "differential")})
     problem = make_problem(problem_id, **kwargs)
-    fresh, _ = certify(load_policy(run_dir / "policy.pt"), problem, samples, seed=FRESH_SEED)
+    fresh = fresh_verdict(run_dir, problem, samples)
     return {
         "seed": config["seed"],
         "status": rows[-1]["status"],
@@ -118,6 +119,19 @@ def judge_run(run_dir: Path, samples: int, code: int | None = None) -> dict[str,
         "certificate": report.get("certificate"),
         "report_iterations": rows,
     }
+
+
+def fresh_verdict(run_dir: Path, problem: Problem, samples: int) -> Certificate:
+    """The final network's verdict on ``samples`` fresh starts (seed :data:`FRESH_SEED`):
+    the deployed controller (its NumPy form), as the run's certificate judged it. Kept in
+    the run directory, so that a benchmark stopped part way does not judge again (a million
+    starts take minutes)."""
+    path = run_dir / f"fresh_{FRESH_SEED}_{samples}.json"
+    if path.exists():
+        return Certificate(**json.loads(path.read_text()))
+    fresh, _ = certify(load_controller(run_dir / "policy.pt"), problem, samples, seed=FRESH_SEED)
+    write_json(path, fresh.to_dict())
+    return fresh
 
 
 def missed_by_the_falsifier(rows: Sequence[Mapping[str, Any]]) -> dict[str, int]:

@@ -343,7 +343,8 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     before = BENCHMARKS_MD.read_text()
     bench_seeds.main(["--quick", "--seeds", "0", "--output-dir", str(tmp_path)])
     out = capsys.readouterr().out
-    assert len(list(tmp_path.iterdir())) == 1
+    (run,) = tmp_path.iterdir()
+    assert (run / f"fresh_{bench_seeds.FRESH_SEED}_64.json").exists()  # kept: judged once
     assert "64 fresh starts (min rho)" in out and "seeds ended" in out
     assert "| seed | iterations | expert solves | sample-epochs |" in out
     bench_seeds.main(["--quick", "--seeds", "0", "--output-dir", str(tmp_path)])
