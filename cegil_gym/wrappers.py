@@ -18,7 +18,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from cegil_gym.errors import ConfigurationError
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.specs import PSTLSpec
-from cegil_gym.stl import robustness
+from cegil_gym.stl import robustness, violated
 
 REWARDS = ("env", "robustness")
 
@@ -131,7 +131,7 @@ class STLMonitor(_Requirement, gym.Wrapper):
             reward = 0.0
         if terminated or truncated:
             rho = self.robustness()
-            info = {**info, "stl": {"robustness": rho, "violated": rho < 0}}
+            info = {**info, "stl": {"robustness": rho, "violated": violated(rho)}}
             if self.reward_mode == "robustness":
                 reward = rho
         return obs, reward, terminated, truncated, info
@@ -221,7 +221,7 @@ class VectorSTLMonitor(_Requirement, VectorWrapper):
         verdict = {
             "robustness": rho,
             "_robustness": ended.copy(),
-            "violated": rho < 0,
+            "violated": violated(rho),
             "_violated": ended.copy(),
         }
         return {"stl": verdict, "_stl": ended.copy()}

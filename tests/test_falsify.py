@@ -14,7 +14,8 @@ from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import trace_robustness
 from cegil_gym.specs import PSTLParameter, PSTLSpec
 from cegil_gym.stl import parse
-from trainers.falsify import DEFAULT_METHOD, METHODS, falsify, nelder_mead
+from trainers.certificate import Certificate, judge
+from trainers.falsify import DEFAULT_METHOD, METHODS, falsify, from_unit, nelder_mead
 
 FLYING_ROBOT = make_problem("FlyingRobot-v0")
 X0 = FLYING_ROBOT.x0
@@ -104,6 +105,34 @@ def test_cross_entropy_keeps_exploring_a_loop_that_never_violates():
     u = (result.starts[:, FREE] - X0.low[FREE]) / SPAN
     far = np.linalg.norm(u - TARGET, axis=1) > 0.5
     assert 0.1 < far.mean() < 0.5  # and looked elsewhere too, a quarter of the batch uniform
+
+
+def nan_inside(states: np.ndarray) -> dict[str, np.ndarray]:
+    """y = the distance to TARGET, except NaN (a signal gone non-finite) within 0.3."""
+    y = distance_signals(states)["y"]
+    return {"y": np.where(y < 0.3, np.nan, y)}
+
+
+NAN_BALL = dataclasses.replace(
+    FLYING_ROBOT,
+    spec=PSTLSpec(parse("always(y >= r)"), (PSTLParameter("r", 0, 0, 1, -1),), nan_inside),
+)
+
+
+def test_a_nan_robustness_is_a_violation_everywhere_it_is_counted():
+    """A trace whose signals were not finite (rho NaN) is not one that satisfies: the
+    falsifier, the judging and the certificate all count it."""
+    starts = from_unit(X0, TARGET + np.array([[0, 0, 0, 0], [0.5, 0, 0, 0], [0, 0.01, 0, 0]]))
+    judgement = judge(Coast(), NAN_BALL, starts, keep_counter_examples=True)
+    assert np.isnan(judgement.robustness[[0, 2]]).all() and judgement.robustness[1] > 0
+    assert judgement.violations == 2 and len(judgement.counter_examples) == 2
+    certificate = Certificate.from_robustness(judgement.robustness, 0.95, seed=0)
+    assert certificate.violations == 2 and np.isnan(certificate.rho_min)
+    # the first round of a stopping validation ends at its first (NaN) violation
+    assert judge(Coast(), NAN_BALL, starts, batch_size=1, stop_at_violation=True).violations
+    result = falsify(Coast(), NAN_BALL, budget=2000, method="random", stop_after=1, seed=0)
+    assert len(result.counter_examples) == 1 and np.isnan(result.min_robustness)
+    assert np.isnan(result.counter_examples[0].robustness)
 
 
 @pytest.mark.parametrize("method", METHODS)

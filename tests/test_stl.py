@@ -35,6 +35,7 @@ from cegil_gym.stl import (
     robustness,
     robustness_trace,
     sliding,
+    violated,
 )
 
 PHI = parse(FLYING_ROBOT_FORMULA)
@@ -556,3 +557,10 @@ def test_substitute_and_names() -> None:
     assert concrete.names == {"y"}
     y = {"y": reference_trace()}
     assert robustness(concrete, y, 0.1) == robustness(PHI, y, 0.1, P_BAR)
+
+
+def test_a_nan_signal_violates():
+    """One NaN makes ``always`` NaN; the trace does not satisfy, and ``violated`` says so."""
+    rho = robustness(parse("always(y <= 1)"), {"y": [0.5, 0.6, np.nan, 5, 0.2]}, 0.1, {})
+    assert np.isnan(rho) and violated(rho) and not violated(0.0) and violated(-1e-9)
+    np.testing.assert_array_equal(violated(np.array([1.0, np.nan, -1.0])), [False, True, True])

@@ -29,6 +29,7 @@ from cegil_gym.errors import ConfigurationError
 from cegil_gym.executors import Executor
 from cegil_gym.problems import Box, Problem
 from cegil_gym.rollout import Policy, Trajectory, rollout
+from cegil_gym.stl import violated, worst_first
 
 HELD_OUT_SEED = 12345
 """Seed of the held-out certificate starts: the same documented set for every learner."""
@@ -74,7 +75,7 @@ class Judgement:
 
     @property
     def violations(self) -> int:
-        return int((self.robustness < 0).sum())
+        return int(violated(self.robustness).sum())
 
     @property
     def worst_start(self) -> np.ndarray:
@@ -127,7 +128,7 @@ def judge(
         if index >= judged:
             continue  # running when the last round became known: past the prefix
         results.append((rho, kept))
-        if stop_at_violation and (rho < 0).any():  # the first one's round end is the least
+        if stop_at_violation and violated(rho).any():  # the first one's round end is the least
             judged = min(judged, (index // per_round + 1) * per_round)
     rho = np.concatenate([r for r, _ in results]) if results else np.zeros(0)
     cex = [t for _, kept in results for t in kept]
@@ -140,11 +141,11 @@ def _judge_batch(
     """rho of each start of one batch, and its violating traces if kept."""
     traces = rollout(policy, problem, starts, robustness=True)
     rho = np.array([t.robustness for t in traces], dtype=np.float64)
-    return rho, [t for t in traces if keep_counter_examples and t.robustness < 0]
+    return rho, [t for t in traces if keep_counter_examples and violated(t.robustness)]
 
 
 def _rho(trace: Trajectory) -> float:
-    return float(trace.robustness)
+    return worst_first(float(trace.robustness))
 
 
 def validate(
@@ -194,7 +195,7 @@ class Certificate:
 
     @classmethod
     def from_robustness(cls, robustness: np.ndarray, confidence: float, seed: int) -> Certificate:
-        k, n = int((robustness < 0).sum()), len(robustness)
+        k, n = int(violated(robustness).sum()), len(robustness)
         q01, median = np.quantile(robustness, [0.01, 0.5])
         return cls(
             samples=n,

@@ -31,6 +31,7 @@ from stable_baselines3.common.policies import BasePolicy
 from cegil_gym.deploy import OPSET, ExportedPolicy, Network
 from cegil_gym.errors import CegilError
 from cegil_gym.problems import Problem, make_problem
+from cegil_gym.stl import violated
 from trainers.certificate import HELD_OUT_SEED, judge, uniform_starts
 from trainers.dataset import Dataset
 from trainers.policies import act, load_policy, network_of
@@ -124,7 +125,7 @@ def check_closed_loop(
     difference = np.where(robustness == reference, 0.0, np.abs(robustness - reference))
     tolerance = rho_tolerance(reference)
     excess = difference - tolerance
-    flipped = np.flatnonzero((robustness < 0) != (reference < 0))
+    flipped = np.flatnonzero(violated(robustness) != violated(reference))
     bad = flipped[0] if flipped.size else int(np.argmax(excess))
     if flipped.size or excess[bad] > 0:
         raise ExportCheckError(
@@ -137,7 +138,7 @@ def check_closed_loop(
                 else f"(|difference| {difference[bad]:.3e} > {tolerance[bad]:.3e})"
             )
         )
-    return ClosedLoopCheck(samples, seed, int((reference < 0).sum()), float(difference.max()))
+    return ClosedLoopCheck(samples, seed, int(violated(reference).sum()), float(difference.max()))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -46,6 +46,7 @@ from cegil_gym.problems import Box, Problem, make_problem
 from cegil_gym.rollout import Policy, rollout
 from cegil_gym.specs import PSTLSpec
 from cegil_gym.stl.mining import ParetoFront, check_monotone, mine_front, similarity_from_fronts
+from cegil_gym.stl.semantics import violated
 from cegil_gym.stl.syntax import Formula, Predicate, Var
 from trainers.certificate import Certificate, certify, uniform_starts
 from trainers.config import Config
@@ -382,7 +383,7 @@ def plot_robustness(path: Path, robustness: np.ndarray) -> None:
     ax = fig.add_subplot()
     ax.hist(robustness, bins=40, color="tab:blue")
     ax.axvline(0.0, color="tab:red", lw=1.5)
-    violations = int((robustness < 0).sum())
+    violations = int(violated(robustness).sum())
     ax.set(
         xlabel="rho(Phi(p_bar)) at t = 0",
         ylabel="starts",

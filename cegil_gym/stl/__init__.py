@@ -8,7 +8,13 @@ Grammar and precedence: :mod:`cegil_gym.stl.parser`; semantics: :mod:`cegil_gym.
 """
 
 from cegil_gym.stl.parser import STLSyntaxError, parse
-from cegil_gym.stl.semantics import UnknownNameError, robustness, robustness_trace
+from cegil_gym.stl.semantics import (
+    UnknownNameError,
+    robustness,
+    robustness_trace,
+    violated,
+    worst_first,
+)
 from cegil_gym.stl.syntax import (
     Abs,
     Always,
@@ -52,4 +58,6 @@ __all__ = [
     "parse",
     "robustness",
     "robustness_trace",
+    "violated",
+    "worst_first",
 ]

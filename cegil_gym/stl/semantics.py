@@ -405,3 +405,18 @@ def robustness(
     """
     rho = _evaluate(formula, signals, dt, params, lengths, at_zero=True)
     return float(rho) if rho.ndim == 0 else rho
+
+
+def violated(rho: ArrayLike) -> bool | np.ndarray:
+    """Whether robustness ``rho`` says the trace violates: rho < 0, or rho NaN.
+
+    A NaN robustness comes from a signal that was not finite (one NaN makes ``always`` NaN);
+    such a trace is not one that satisfies, so every count of violations uses this test.
+    """
+    verdict = ~(np.asarray(rho) >= 0)
+    return bool(verdict) if verdict.ndim == 0 else verdict
+
+
+def worst_first(rho: float) -> float:
+    """Sort key of a trace's robustness, lowest first, a NaN (a violation) before all."""
+    return -np.inf if np.isnan(rho) else rho

@@ -30,6 +30,7 @@ from tqdm.auto import tqdm
 from cegil_gym.errors import ConfigurationError, ProblemError
 from cegil_gym.problems import Box, Problem
 from cegil_gym.rollout import Policy, Trajectory, rollout
+from cegil_gym.stl import violated, worst_first
 
 METHODS = ("cross-entropy", "global-nelder-mead", "cmaes", "random")
 DEFAULT_METHOD = "cross-entropy"
@@ -116,13 +117,14 @@ class _Objective:
         rho = np.array([t.robustness for t in trajectories])
         self.starts.extend(t.initial_state for t in trajectories)
         self.rho.extend(rho.tolist())
-        self.counter_examples.extend(t for t, r in zip(trajectories, rho, strict=True) if r < 0)
+        bad = violated(rho)
+        self.counter_examples.extend(t for t, v in zip(trajectories, bad, strict=True) if v)
         self.bar.update(len(rho))
         self.bar.set_postfix(cex=len(self.counter_examples), min_rho=f"{min(self.rho):.3g}")
         return rho
 
     def result(self) -> FalsificationResult:
-        cex = sorted(self.counter_examples, key=lambda t: t.robustness)
+        cex = sorted(self.counter_examples, key=lambda t: worst_first(t.robustness))
         starts = np.array(self.starts).reshape(-1, self.x0.dim)
         return FalsificationResult(cex, self.used, starts, np.array(self.rho))
 

@@ -27,6 +27,7 @@ import torch
 from cegil_gym.errors import CheckpointError, ConfigurationError, InputError, MissingExtraError
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.rollout import Policy
+from cegil_gym.stl import violated
 from trainers.config import Config, configure
 from trainers.evaluate import load_controller
 from trainers.falsify import DEFAULT_METHOD, METHODS, FalsificationResult, falsify
@@ -111,7 +112,7 @@ def _check_shapes(policy: Policy, problem: Problem, path: Path) -> None:
 
 def summary(result: FalsificationResult, grid: StateGrid, method: str, budget: int) -> dict:
     """What the command prints: the keys of ``--json``."""
-    hits = np.flatnonzero(result.robustness < 0)
+    hits = np.flatnonzero(violated(result.robustness))
     starts = np.array([t.initial_state for t in result.counter_examples])
     worst = result.starts[int(np.argmin(result.robustness))] if result.simulations else None
     found: dict[str, Any] = {
