@@ -203,47 +203,52 @@ def work_table(rows: Sequence[dict[str, Any]], costs: dict[str, float]) -> str:
 
 
 def baseline_runs(
-    baseline: Path, seeds: Sequence[int], flags: Sequence[str]
-) -> dict[int, list[dict[str, Any]]]:
-    """The ``report.json`` iterations of each seed's finished run with ``flags`` in ``baseline``;
-    a seed without one is run there first, so that one command rebuilds both sets."""
+    baseline: Path, seeds: Sequence[int], flags: Sequence[str], samples: int
+) -> dict[int, dict[str, Any]]:
+    """The row (:func:`judge_run`, on ``samples`` fresh starts) of each seed's finished run with
+    ``flags`` in ``baseline``; a seed without one is run there first, so that one command
+    rebuilds both sets."""
     runs = {}
     for seed in seeds:
         run_dir = finished_run(baseline, seed, flags)
         if run_dir is None:
             print(f"baseline: seed {seed} with {list(flags)} into {baseline}", flush=True)
             run_dir, _, _ = run_trainer([*flags, "--seed", str(seed)], baseline)
-        runs[seed] = work.run_iterations(run_dir)
+        runs[seed] = judge_run(run_dir, samples)
     return runs
 
 
-def comparison(rows: Sequence[dict[str, Any]], baseline: dict[int, list[dict[str, Any]]]) -> str:
+def comparison(rows: Sequence[dict[str, Any]], baseline: dict[int, dict[str, Any]]) -> str:
     """The runs against the baseline's of the same seeds, both priced at the unit costs of all
-    of them: per seed and in total, iterations and modelled seconds, and their ratio."""
-    costs = work.unit_costs([*baseline.values(), *(r["report_iterations"] for r in rows)])
+    of them: per seed and in total, iterations, the iterations the falsifier missed, the
+    final network's violations of the fresh starts, modelled seconds and their ratio."""
+    costs = work.unit_costs(r["report_iterations"] for r in [*baseline.values(), *rows])
     lines = [
         "| seed | iterations, baseline / these | missed by the falsifier (found by the "
-        "validation), baseline / these | modelled s, baseline | modelled s, these "
+        f"validation), baseline / these | violations of the {rows[0]['fresh'].samples:,} fresh "
+        "starts, baseline / these | modelled s, baseline | modelled s, these "
         "| these / baseline |",
-        "|---:|---:|---:|---:|---:|---:|",
+        "|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    totals, missed = [0.0, 0.0], [0, 0]
+    totals, missed, fresh = [0.0, 0.0], [0, 0], [0, 0]
     for r in rows:
-        before = baseline[r["seed"]]
+        pair = (baseline[r["seed"]], r)
         seconds = [
-            work.modelled_seconds(work.run_work(its), costs)
-            for its in (before, r["report_iterations"])
+            work.modelled_seconds(work.run_work(x["report_iterations"]), costs) for x in pair
         ]
         totals = [t + s for t, s in zip(totals, seconds, strict=True)]
-        pair = [missed_by_the_falsifier(before)["validation"], r["missed"]["validation"]]
-        missed = [m + n for m, n in zip(missed, pair, strict=True)]
+        misses = [x["missed"]["validation"] for x in pair]
+        missed = [m + n for m, n in zip(missed, misses, strict=True)]
+        violations = [x["fresh"].violations for x in pair]
+        fresh = [m + n for m, n in zip(fresh, violations, strict=True)]
         lines.append(
-            f"| {r['seed']} | {before[-1]['iteration']} / {r['iterations']} | {pair[0]} / "
-            f"{pair[1]} | {seconds[0]:.0f} | {seconds[1]:.0f} | {seconds[1] / seconds[0]:.3f} |"
+            f"| {r['seed']} | {pair[0]['iterations']} / {r['iterations']} | {misses[0]} / "
+            f"{misses[1]} | {violations[0]} / {violations[1]} | {seconds[0]:.0f} | "
+            f"{seconds[1]:.0f} | {seconds[1] / seconds[0]:.3f} |"
         )
     lines.append(
-        f"| all | - | {missed[0]} / {missed[1]} | {totals[0]:.0f} | {totals[1]:.0f} "
-        f"| {totals[1] / totals[0]:.3f} |"
+        f"| all | - | {missed[0]} / {missed[1]} | {fresh[0]} / {fresh[1]} | {totals[0]:.0f} | "
+        f"{totals[1]:.0f} | {totals[1] / totals[0]:.3f} |"
     )
     return "\n".join(lines) + f"\n\nUnit costs over both sets: {work.describe_costs(costs)}."
 
@@ -269,9 +274,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     defaults = QUICK_TRAINER_FLAGS if args.quick else []
     extra = shlex.split(args.trainer_flags)
     baseline_flags = [*defaults, *shlex.split(args.baseline_flags)]
-    baseline = baseline_runs(args.baseline, args.seeds, baseline_flags) if args.baseline else None
     flags = [*defaults, *extra]
     samples = 64 if args.quick else args.fresh
+    baseline = (
+        baseline_runs(args.baseline, args.seeds, baseline_flags, samples) if args.baseline else None
+    )
     load_before = os.getloadavg()[0]
     rows = []
     with contextlib.ExitStack() as stack:

@@ -13,9 +13,7 @@ Everything is read from the runs' ``report.json`` (:func:`iteration_work`).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable, Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 from trainers.policies import VAL_FRACTION
@@ -63,11 +61,6 @@ def total(works: Iterable[Work]) -> Work:
     """The phases' work summed over iterations (or runs)."""
     works = list(works)
     return {phase: sum(w[phase] for w in works) for phase in UNITS}
-
-
-def run_iterations(run_dir: Path) -> list[dict[str, Any]]:
-    """The iterations of a run's ``report.json``."""
-    return json.loads((Path(run_dir) / "report.json").read_text())["iterations"]
 
 
 def run_work(iterations: Sequence[Mapping[str, Any]]) -> Work:

@@ -363,6 +363,7 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     assert len(list(tmp_path.iterdir())) == 2
     compared = capsys.readouterr().out
     assert "| seed | iterations, baseline / these |" in compared
+    assert "violations of the 64 fresh starts, baseline / these" in compared
     assert any(line.startswith("| all | - | ") for line in compared.splitlines())
     # A baseline seed missing there is run with the baseline's flags, then compared.
     bench_seeds.main(["--quick", "--seeds", "1", "--output-dir", str(tmp_path), *lever])
