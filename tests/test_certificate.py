@@ -133,10 +133,24 @@ def test_judging_on_workers_equals_judging_here() -> None:
     ]
 
 
-@pytest.mark.parametrize(("executor", "judged"), [(None, 6 * 16), (JoblibExecutor(2), 8 * 16)])
-def test_judging_stops_at_the_round_that_holds_the_first_violation(executor, judged) -> None:
-    """Rounds of two batches per worker: one process judges batches 0-1, 2-3, 4-5 and stops
-    at the violation in batch 5; two workers judge 0-3 and 4-7. A clean set is judged whole."""
+class _InProcess:
+    """An executor that claims ``workers`` and runs its tasks here, in order."""
+
+    task_size = 1
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+
+    def map(self, fn, tasks):
+        return (fn(*task) for task in tasks)
+
+
+@pytest.mark.parametrize("executor", [None, JoblibExecutor(2), _InProcess(4), _InProcess(8)])
+def test_judging_stops_at_the_round_that_holds_the_first_violation(executor) -> None:
+    """Rounds of four batches, whatever the workers: batches 0-3 and 4-7 are judged, the
+    violation in batch 5 stops it there, the same starts and counter-examples on one process,
+    two workers or eight. A clean set is judged whole."""
+    judged = 8 * 16
     threshold = 6.1
     problem = dataclasses.replace(make_problem("FlyingRobot-v0"), spec=_norm_spec(threshold))
     policy = make_policy("imitation", *problem.spaces)

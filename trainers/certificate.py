@@ -37,6 +37,10 @@ BATCH_SIZE = 2048
 """Closed loops simulated together (the vector env): as fast per loop as 4,096 a batch at half
 the memory (docs/design.md, "Why the defaults are what they are"). A worker process that grows
 by 300 MB past its first task is restarted by loky's leak check, with a warning in the log."""
+ROUND = 4
+"""Batches per round of a judging that stops at its first violation (8,192 starts at
+:data:`BATCH_SIZE`): a fixed count, so that which starts are judged, and which
+counter-examples go on to fixAndMerge, is the same on any executor and worker count."""
 
 
 def uniform_starts(x0: Box, samples: int, rng: np.random.Generator) -> np.ndarray:
@@ -98,7 +102,7 @@ def judge(
     With an ``executor`` of several workers the batches run there, the policy pickled to
     each: the same batches, so the same rho, as in this process.
 
-    With ``stop_at_violation`` the batches count in rounds, two per worker, and the first
+    With ``stop_at_violation`` the batches count in rounds of :data:`ROUND`, and the first
     round that holds a violation is the last: the judgement covers the starts judged so far
     (a prefix of ``starts``, the same whatever the workers' timing). The batches are drawn
     by the executor as workers free up, so no worker waits for a round to end; once the last
@@ -107,7 +111,6 @@ def judge(
     batches = [starts[b : b + batch_size] for b in range(0, len(starts), batch_size)]
     tasks = [(policy, problem, batch, keep_counter_examples) for batch in batches]
     workers = 1 if executor is None else executor.workers
-    per_round = 2 * workers
     judged = len(tasks)  # lowered to the end of the first round that holds a violation
 
     def until_judged() -> Iterator[tuple[Any, ...]]:
@@ -129,7 +132,7 @@ def judge(
             continue  # running when the last round became known: past the prefix
         results.append((rho, kept))
         if stop_at_violation and violated(rho).any():  # the first one's round end is the least
-            judged = min(judged, (index // per_round + 1) * per_round)
+            judged = min(judged, (index // ROUND + 1) * ROUND)
     rho = np.concatenate([r for r, _ in results]) if results else np.zeros(0)
     cex = [t for _, kept in results for t in kept]
     return Judgement(starts[: len(rho)], rho, sorted(cex, key=_rho))

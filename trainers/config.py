@@ -79,8 +79,8 @@ class Config:
     )
     validation_stop: bool = field(
         default=True,
-        metadata={"help": "end a validation at the first round of batches (2,048 starts each, "
-                  "two per worker) that holds a violation; a clean one judges every start"},
+        metadata={"help": "end a validation at the first round of four batches (2,048 starts "
+                  "each) that holds a violation; a clean one judges every start"},
     )  # fmt: skip
     final_search: int = field(
         default=20_000,
