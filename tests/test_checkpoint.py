@@ -15,7 +15,13 @@ import numpy as np
 import pytest
 import torch
 
+from trainers import storage
 from trainers.cegil_dagger import EXIT_INTERRUPTED, _interrupted
+from trainers.evaluate import main as evaluate_main
+from trainers.export import main as export_main
+from trainers.falsify.__main__ import main as falsify_main
+from trainers.policies import save_policy
+from trainers.report import main as report_main
 from trainers.run import Run
 from trainers.storage import CHECKPOINT
 
@@ -94,6 +100,39 @@ def test_a_file_of_another_iteration_is_refused_by_name(
     run.state.dataset.subset(np.arange(3)).save(directory / "dataset.npz")  # not the checkpoint's
     with pytest.raises(ValueError, match=r"dataset\.npz differs from the file .* two iterations"):
         Run.resume(directory, {})
+
+
+def test_commands_refuse_a_policy_of_another_iteration(
+    tiny_run: tuple[Path, int], tmp_path: Path, capsys
+) -> None:
+    """evaluate, export, report and falsify read a run as the trainer committed it: a
+    policy.pt that is not the checkpoint's (a kill mid-commit, an edit) is named, exit 2."""
+    directory = _copy(tiny_run, tmp_path)
+    run = Run.resume(directory, {})
+    policy = run.state.policy
+    with torch.no_grad():
+        next(policy.parameters()).add_(1.0)
+    save_policy(policy, directory / "policy.pt")
+    for main in (evaluate_main, export_main, report_main, falsify_main):
+        with pytest.raises(SystemExit) as stop:
+            main([str(directory)])
+        assert stop.value.code == 2, main
+        assert "policy.pt differs from the file" in capsys.readouterr().err, main
+
+
+def test_ctrl_c_just_after_the_replace_stays_a_ctrl_c(tmp_path: Path, monkeypatch) -> None:
+    """The temporary file is gone once replaced: the interrupt, not a FileNotFoundError."""
+    replace = os.replace
+
+    def replace_then_interrupt(src, dst):
+        replace(src, dst)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(storage.os, "replace", replace_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        storage.write_json(tmp_path / "a.json", {"new": 1})
+    assert json.loads((tmp_path / "a.json").read_text()) == {"new": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["a.json"]
 
 
 def test_a_checkpoint_from_before_the_hashes_still_resumes(

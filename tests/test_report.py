@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -26,6 +27,7 @@ from trainers.report import (
     main,
 )
 from trainers.run import Run
+from trainers.storage import CHECKPOINT
 
 from .conftest import monitored_episode
 
@@ -76,9 +78,18 @@ def test_per_iteration_fronts_from_the_cached_expert(run_dir: Path) -> None:
     for row in run["iterations"]:
         row["front"], row["sigma"] = front.to_dict(), sigma
     report_path.write_text(json.dumps(run))
+    _recommit(run_dir, "report.json")  # the report reads a run as the trainer committed it
     assert ParetoFront.from_dict(run["iterations"][0]["front"]).points.shape == front.points.shape
     assert main([str(run_dir), *REPORT]) == 0
     assert (run_dir / PICTURES["fronts"]).stat().st_size > 1000
+
+
+def _recommit(run_dir: Path, name: str) -> None:
+    """Record the edited file ``name`` in the run's checkpoint, as a commit would."""
+    path = run_dir / CHECKPOINT
+    record = json.loads(path.read_text())
+    record["files"][name] = hashlib.sha256((run_dir / name).read_bytes()).hexdigest()
+    path.write_text(json.dumps(record))
 
 
 def _no_expert(**env_kwargs: object) -> None:
@@ -132,6 +143,7 @@ def test_report_rejects_a_bad_scheduler_and_lets_a_bug_through(
     config = {"torch_threads": torch.get_num_threads()}  # main sets it: leave it as it is
     (tmp_path / "report.json").write_text(json.dumps({"config": config}))
     (tmp_path / "policy.pt").write_bytes(b"")
+    (tmp_path / CHECKPOINT).write_text(json.dumps({"iteration": 1, "files": {}}))
     with pytest.raises(SystemExit) as stop:
         main([str(tmp_path), "--scheduler", "local:0"])
     assert stop.value.code == 2 and "'local:N' needs N >= 1" in capsys.readouterr().err

@@ -13,7 +13,6 @@ the certificate is that of the deployed artefact itself.
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -21,12 +20,14 @@ import numpy as np
 import torch
 
 from cegil_gym.deploy import ExportedPolicy
+from cegil_gym.errors import CheckpointError
 from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import Policy
 from trainers.certificate import HELD_OUT_SEED, Judgement, certify, judge
 from trainers.config import Config
 from trainers.falsify import corners, from_unit
 from trainers.policies import load_policy, numpy_form
+from trainers.state import read_report
 
 
 def corner_starts(x0: Box) -> np.ndarray:
@@ -67,10 +68,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     path = args.policy or args.run_dir / "policy.pt"
     try:
-        config = json.loads((args.run_dir / "report.json").read_text())["config"]
+        config = read_report(args.run_dir)[1]["config"]
+    except CheckpointError as e:
+        parser.error(str(e))
+    try:
         policy = load_controller(path)
     except (OSError, KeyError, ValueError) as e:
-        parser.error(f"{args.run_dir} is not a finished run directory or {path} no policy: {e}")
+        parser.error(f"{path} is no policy: {e}")
     samples = args.samples
     if samples is None:
         samples = config.get("certificate") or Config.certificate

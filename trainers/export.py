@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import io
-import json
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -29,12 +28,13 @@ import torch
 from stable_baselines3.common.policies import BasePolicy
 
 from cegil_gym.deploy import OPSET, ExportedPolicy, Network
-from cegil_gym.errors import CegilError
+from cegil_gym.errors import CegilError, CheckpointError
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.stl import violated
 from trainers.certificate import HELD_OUT_SEED, judge, uniform_starts
 from trainers.dataset import Dataset
 from trainers.policies import act, load_policy, network_of
+from trainers.state import read_report
 from trainers.storage import atomic_write
 
 FORMATS = {"onnx": ".onnx", "numpy": ".npz"}
@@ -155,7 +155,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if output.suffix != FORMATS[args.format]:
         parser.error(f"--format {args.format} writes a {FORMATS[args.format]} file, not {output}")
     try:
-        config = json.loads((args.run_dir / "report.json").read_text())["config"]
+        config = read_report(args.run_dir)[1]["config"]
+    except CheckpointError as e:
+        parser.error(str(e))
+    try:
         policy = load_policy(args.run_dir / "policy.pt")
         dataset = Dataset.load(args.run_dir / "dataset.npz")
     except (OSError, KeyError, ValueError) as e:

@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from cegil_gym.errors import InputError, SpecificationError
+from cegil_gym.errors import CheckpointError, InputError, SpecificationError
 from cegil_gym.executors import Executor, connect
 from cegil_gym.problems import Box, Problem, make_problem
 from cegil_gym.rollout import Policy, rollout
@@ -51,6 +51,7 @@ from cegil_gym.stl.syntax import Formula, Predicate, Var
 from trainers.certificate import Certificate, certify, uniform_starts
 from trainers.config import Config
 from trainers.policies import load_policy, numpy_form
+from trainers.state import read_report
 from trainers.storage import atomic_write
 
 if TYPE_CHECKING:
@@ -420,7 +421,7 @@ def report(
     :param n_jobs: worker processes for the expert.
     :param executor: where the expert runs instead (a Dask cluster, ``--scheduler``).
     """
-    run = json.loads((directory / "report.json").read_text())
+    _, run = read_report(directory)
     config = Config(**run["config"])
     problem = make_problem(config.problem, **config.problem_kwargs)
     policy = numpy_form(load_policy(directory / "policy.pt"))  # as the trainer judged it
@@ -525,12 +526,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         "python -m trainers.cegil_dagger --help)",
     )
     args = parser.parse_args(argv)
-    if not (args.run_dir / "report.json").exists() or not (args.run_dir / "policy.pt").exists():
-        parser.error(f"{args.run_dir} is not a finished run directory (report.json, policy.pt)")
+    try:
+        _, run = read_report(args.run_dir)
+    except CheckpointError as e:
+        parser.error(str(e))
+    if not (args.run_dir / "policy.pt").exists():
+        parser.error(f"{args.run_dir} is not a finished run directory: no policy.pt")
     # As the run did: more OpenMP threads than free cores slow batched rollouts many times over.
-    torch.set_num_threads(
-        json.loads((args.run_dir / "report.json").read_text())["config"]["torch_threads"]
-    )
+    torch.set_num_threads(run["config"]["torch_threads"])
     with ExitStack() as stack:
         try:
             executor = stack.enter_context(connect(args.scheduler))

@@ -98,11 +98,10 @@ class LoopState:
         :raises CheckpointError: no checkpoint, a file that is not the checkpoint's, or a
             report that cannot be read.
         """
-        checkpoint = load_checkpoint(directory)
+        checkpoint, report = read_report(directory)
         try:
-            report = json.loads((directory / "report.json").read_text())
             history = [IterationReport(**r) for r in report["iterations"]]
-        except (json.JSONDecodeError, KeyError, TypeError) as e:
+        except (KeyError, TypeError) as e:
             raise CheckpointError(f"{directory}/report.json is not a run's report: {e}") from e
         with np.load(directory / "state.npz") as arrays:
             starts, visited = arrays["starts"], arrays["visited"]
@@ -117,6 +116,24 @@ class LoopState:
             certificate=Certificate(**report["certificate"]) if report.get("certificate") else None,
         )
         return state, report["config"]
+
+
+def read_report(directory: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The last checkpoint's record and the run's ``report.json``, as the trainer committed
+    them: every file of the checkpoint is checked by SHA-256 first
+    (:func:`trainers.storage.load_checkpoint`), so that the ``policy.pt`` or ``dataset.npz``
+    a command reads beside the report is of the same iteration, even after a kill mid-commit.
+
+    :raises CheckpointError: no finished run there, a file not the checkpoint's, or a report
+        that is not JSON with the run's ``config``.
+    """
+    checkpoint = load_checkpoint(directory)
+    try:
+        report = json.loads((directory / "report.json").read_text())
+        report["config"]
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise CheckpointError(f"{directory}/report.json is not a run's report: {e}") from e
+    return checkpoint, report
 
 
 def saved_iteration(directory: Path) -> int | None:

@@ -3,6 +3,7 @@ dataset, policy or report, nor a directory whose files come from two iterations.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -31,7 +32,8 @@ def atomic_write(path: str | os.PathLike[str]) -> Iterator[IO[bytes]]:
             yield fh
         os.replace(tmp, path)
     except BaseException:
-        os.unlink(tmp)
+        with contextlib.suppress(FileNotFoundError):  # a Ctrl-C just after the replace
+            os.unlink(tmp)
         raise
 
 
@@ -74,8 +76,8 @@ def require_checkpoint(directory: Path) -> None:
     """
     if not (directory / CHECKPOINT).exists():
         raise CheckpointError(
-            f"{directory} holds no finished iteration to resume (no {CHECKPOINT}); "
-            "start a new run instead"
+            f"{directory} is not a finished run directory: it holds no finished iteration "
+            f"(no {CHECKPOINT}); to resume, start a new run instead"
         )
 
 

@@ -32,6 +32,7 @@ from trainers.config import Config, configure
 from trainers.evaluate import load_controller
 from trainers.falsify import DEFAULT_METHOD, METHODS, FalsificationResult, falsify
 from trainers.grid import StateGrid
+from trainers.state import read_report
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -71,9 +72,9 @@ def _target(args: argparse.Namespace) -> tuple[Policy, Config, Problem]:
                 f"its own problem ({args.target}/report.json)"
             )
         try:
-            config = Config(**json.loads((args.target / "report.json").read_text())["config"])
-        except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
-            raise CheckpointError(f"{args.target} is not a run directory (report.json): {e}") from e
+            config = Config(**read_report(args.target)[1]["config"])
+        except TypeError as e:
+            raise CheckpointError(f"{args.target}/report.json is not a run's report: {e}") from e
         problem = make_problem(config.problem, **config.problem_kwargs)
         path = args.target / "policy.pt"
     elif args.target.is_file():
