@@ -240,7 +240,7 @@ def test_summary_lines_and_evaluation(tiny_run, capsys):
     under STLMonitor in gym.make."""
     directory, _ = tiny_run
     rows = json.loads((directory / "report.json").read_text())["iterations"]
-    code = evaluate_main([str(directory), "--samples", "40"])
+    code = evaluate_main([str(directory), "--samples", "40", "--seed", str(HELD_OUT_SEED)])
     out = capsys.readouterr().out
 
     problem, policy = make_problem("FlyingRobot-v0"), load_policy(directory / "policy.pt")

@@ -7,6 +7,7 @@ import csv
 import dataclasses
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -278,11 +279,16 @@ def test_certificate_in_the_report_and_evaluate_prints_the_same(tiny_run, capsys
     page = (directory / "report.md").read_text()
     assert f"{cert['upper_bound']:.2e}" in page and "not a guarantee for every start" in page
 
-    code = evaluate_main([str(directory)])
+    code = evaluate_main([str(directory), "--seed", str(HELD_OUT_SEED)])  # the replay
     out = capsys.readouterr().out
     assert f"certificate: {Certificate(**cert).summary()}" in out
     assert "corners of X0:" in out
     assert code == (0 if cert["violations"] == 0 and "corners of X0: 0 of" in out else 1)
+    seeds = []
+    for _ in range(2):  # by default, fresh starts: a new seed each time, printed
+        evaluate_main([str(directory), "--samples", "50"])
+        seeds.append(re.search(r"\(seed (\d+)\)", capsys.readouterr().out).group(1))
+    assert seeds[0] != seeds[1] and str(HELD_OUT_SEED) not in seeds
     evaluate_main([str(directory), "--samples", "50", "--confidence", "0.99"])
     assert "of 50 uniform starts" in capsys.readouterr().out
 

@@ -94,7 +94,7 @@ def test_evaluate_certifies_the_exported_file(
     run_dir, _ = tiny_run
     printed = {}
     for name, path in (("pt", run_dir / "policy.pt"), ("onnx", exports["onnx"][0])):
-        evaluate.main([str(run_dir), "--policy", str(path), "--samples", "64"])
+        evaluate.main([str(run_dir), "--policy", str(path), "--samples", "64", "--seed", "7"])
         printed[name] = capsys.readouterr().out
     assert printed["onnx"].startswith("certificate: ") and "corners of X0: " in printed["onnx"]
     assert verdicts(printed["onnx"]) == verdicts(printed["pt"])

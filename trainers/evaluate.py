@@ -1,8 +1,11 @@
 """``python -m trainers.evaluate RUN_DIR``: an independent check of a trained policy.
 
-Simulates the saved policy from N i.i.d. uniform starts of X0 (the held-out certificate set:
-by default the run's own certificate samples, seed and confidence, so it prints the bound the
-trainer wrote) and from every corner of X0, in batches through the vector env. Prints the
+Simulates the saved policy from N i.i.d. uniform starts of X0 and from every corner of X0, in
+batches through the vector env. By default the starts are fresh: drawn from a new seed at each
+call (printed, so ``--seed N`` replays them), never the trainer's, so the check is independent
+of everything the run saw; ``--seed 12345`` replays the run's own held-out certificate set and
+prints the bound the trainer wrote. N and the confidence are the run's certificate's unless
+``--samples`` / ``--confidence`` say otherwise. Prints the
 certificate (the Clopper-Pearson upper bound on the probability that a start drawn uniformly
 from X0 violates Phi(p_bar); not a guarantee for every start), the corners' verdict and the
 worst start. Exit code 0 if no start violates, 1 otherwise. ``--policy`` judges another file
@@ -28,6 +31,12 @@ from trainers.config import Config
 from trainers.falsify import corners, from_unit
 from trainers.policies import load_policy, numpy_form
 from trainers.state import read_report
+
+
+def fresh_seed() -> int:
+    """A seed from the OS's entropy, short enough to type back (``--seed``); 1 in 4 billion
+    it is the certificate's, and then the output says so (it prints the seed)."""
+    return int(np.random.SeedSequence().generate_state(1)[0])
 
 
 def corner_starts(x0: Box) -> np.ndarray:
@@ -57,8 +66,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--samples", type=int, help="i.i.d. uniform starts in X0 (default: the run's certificate)"
     )
     parser.add_argument(
-        "--seed", type=int, default=HELD_OUT_SEED, help="seed of the uniform starts"
-    )
+        "--seed", type=int,
+        help=f"seed of the uniform starts (default: a fresh one, printed; {HELD_OUT_SEED}: the "
+        "run's certificate set)",
+    )  # fmt: skip
     parser.add_argument(
         "--confidence", type=float, help="1 - delta of the bound (default: the run's)"
     )
@@ -88,7 +99,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     # As the run did: more OpenMP threads than free cores slow batched rollouts many times over.
     torch.set_num_threads(config["torch_threads"])
     problem = make_problem(config["problem"], **config["problem_kwargs"])
-    certificate, uniform = certify(policy, problem, samples, confidence=confidence, seed=args.seed)
+    seed = fresh_seed() if args.seed is None else args.seed
+    certificate, uniform = certify(policy, problem, samples, confidence=confidence, seed=seed)
     at_corners = judge(policy, problem, corner_starts(problem.x0))
     print(f"certificate: {certificate.summary()}")
     print(f"uniform starts: {worst(uniform)}")

@@ -7,7 +7,8 @@ byte the file that is then written:
 
 1. on every observation of the run's ``dataset.npz``, its action against the torch policy's:
    max |difference| <= 1e-5;
-2. in closed loop from 1,000 uniform starts of X0 (the certificate's seed): the same verdict on
+2. in closed loop from 1,000 uniform starts of X0 (seed :data:`EXPORT_SEED`, not the
+   certificate's, so held out from everything the run judged): the same verdict on
    Phi(p_bar) as the torch policy from every start, and rho within 1e-3 + 1e-4 |rho|.
 
 A failed check writes nothing, names the figure (and the start) and exits 1.
@@ -31,7 +32,7 @@ from cegil_gym.deploy import OPSET, ExportedPolicy, Network
 from cegil_gym.errors import CegilError, CheckpointError
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.stl import violated
-from trainers.certificate import HELD_OUT_SEED, judge, uniform_starts
+from trainers.certificate import judge, uniform_starts
 from trainers.dataset import Dataset
 from trainers.policies import act, load_policy, network_of
 from trainers.state import read_report
@@ -50,6 +51,8 @@ differences of ~1e-7 per action grow along a closed loop of hundreds of steps wi
 the trace (docs/design.md, "Why the defaults are what they are")."""
 CLOSED_LOOP_STARTS = 1000
 """Uniform starts of X0 of the closed-loop check (~1 s for both policies)."""
+EXPORT_SEED = 31415
+"""Seed of the closed-loop check's starts: not the certificate's (12345) nor a run's streams."""
 
 
 class ExportCheckError(CegilError, RuntimeError):
@@ -111,7 +114,7 @@ def check_closed_loop(
     exported: ExportedPolicy,
     problem: Problem,
     samples: int = CLOSED_LOOP_STARTS,
-    seed: int = HELD_OUT_SEED,
+    seed: int = EXPORT_SEED,
 ) -> ClosedLoopCheck:
     """Both policies in closed loop from the same uniform starts of X0.
 
