@@ -101,6 +101,16 @@ class Network:
         set_("biases", tuple(map(_float32, self.biases)))
         set_("activations", tuple(map(str, self.activations)))
         set_("squash", bool(self.squash))
+        arrays = {"mean": self.mean, "std": self.std}
+        arrays.update({f"weight_{i}": w for i, w in enumerate(self.weights)})
+        arrays.update({f"bias_{i}": b for i, b in enumerate(self.biases)})
+        for name, array in arrays.items():
+            bad = int((~np.isfinite(array)).sum())
+            if bad:
+                raise ValueError(
+                    f"Network's {name} holds {bad:,} NaN or infinite entries of {array.size:,}: "
+                    "a fit that diverged, or a damaged file"
+                )
         if not self.weights or len(self.biases) != len(self.weights):
             raise ValueError(
                 f"Network needs one bias per weight matrix, at least one layer; got "
@@ -191,16 +201,19 @@ class Network:
             if missing:
                 raise CheckpointError(f"{file!r} is not a cegil-gym network: no {sorted(missing)}")
             n = sum(name.startswith("weight_") for name in data.files)
-            return cls(
-                mean=data["mean"],
-                std=data["std"],
-                weights=tuple(data[f"weight_{i}"] for i in range(n)),
-                biases=tuple(data[f"bias_{i}"] for i in range(n)),
-                activations=tuple(data["activations"].tolist()),
-                squash=bool(data["squash"]),
-                low=data["low"],
-                high=data["high"],
-            )
+            try:
+                return cls(
+                    mean=data["mean"],
+                    std=data["std"],
+                    weights=tuple(data[f"weight_{i}"] for i in range(n)),
+                    biases=tuple(data[f"bias_{i}"] for i in range(n)),
+                    activations=tuple(data["activations"].tolist()),
+                    squash=bool(data["squash"]),
+                    low=data["low"],
+                    high=data["high"],
+                )
+            except ValueError as e:
+                raise CheckpointError(f"{file!r} is not a usable network: {e}") from e
 
     def to_onnx(self) -> bytes:
         """The network as a serialised ONNX model of standard operators, opset :data:`OPSET`.

@@ -152,6 +152,13 @@ class Problem:
                 f"problem {self.id!r}: need 0 < dt <= control_period, got {self.dt} and "
                 f"{self.control_period}"
             )
+        substeps = self.control_period / self.dt
+        if abs(substeps - round(substeps)) > 1e-9 * substeps:
+            raise ProblemError(
+                f"problem {self.id!r}: control_period {self.control_period} is not a whole "
+                f"number of trace periods dt = {self.dt} ({substeps:.6g} of them): the trace "
+                "would be sampled on the wrong time axis"
+            )
         if self.phase_plane is not None and not set(self.phase_plane) <= set(self.state_names):
             raise ProblemError(
                 f"problem {self.id!r}: phase_plane {self.phase_plane} names no states of "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import sys
 from contextlib import redirect_stdout
@@ -15,6 +16,7 @@ import torch
 
 import cegil_gym  # noqa: F401  (registers the envs)
 from cegil_gym.deploy import BLOCK_ROWS, OPSET, ExportedPolicy, Network
+from cegil_gym.errors import CheckpointError
 from cegil_gym.problems import make_problem
 from trainers import evaluate, export
 from trainers.export import (
@@ -219,6 +221,20 @@ def _npz(**arrays: np.ndarray) -> io.BytesIO:
     np.savez(buffer, **arrays)
     buffer.seek(0)
     return buffer
+
+
+def test_a_network_with_nan_or_inf_weights_is_refused_by_name() -> None:
+    good = Network(np.zeros(2), np.ones(2), (np.eye(2),), (np.zeros(2),), (), True,
+                   -np.ones(2), np.ones(2))  # fmt: skip
+    weight = np.eye(2)
+    weight[0, 1] = np.nan
+    with pytest.raises(ValueError, match=r"weight_0 holds 1 NaN or infinite entries of 4"):
+        dataclasses.replace(good, weights=(weight,))
+    broken = good.to_npz()  # a saved file whose bias went infinite
+    arrays = dict(np.load(io.BytesIO(broken)))
+    arrays["bias_0"] = np.array([np.inf, 0.0], np.float32)
+    with pytest.raises(CheckpointError, match=r"not a usable network: Network's bias_0 holds 1"):
+        Network.load(_npz(**arrays))
 
 
 @pytest.mark.parametrize("module", ["onnx", "onnxruntime"])

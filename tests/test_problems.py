@@ -72,6 +72,10 @@ def test_problems_reject_inconsistent_sets() -> None:
         dataclasses.replace(robot, state_names=robot.state_names[:5])
     with pytest.raises(ValueError, match="phase_plane"):
         dataclasses.replace(robot, phase_plane=("x1", "speed"))
+    with pytest.raises(ValueError, match=r"control_period 0.25 is not a whole number of trace "
+                       r"periods dt = 0.1 \(2.5 of them\)"):  # fmt: skip
+        dataclasses.replace(robot, dt=0.1, control_period=0.25)
+    assert dataclasses.replace(robot, dt=0.1, control_period=0.3).control_period == 0.3
 
 
 class _ScalarExpert:

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import shutil
 import signal
 import sys
@@ -47,7 +46,7 @@ from cegil_gym.problems import check_problem
 from trainers import stops
 from trainers.bc import BC
 from trainers.cegil import CEGIL
-from trainers.config import Config, configure, load_toml, parse_eps
+from trainers.config import Config, configure, json_object, load_toml, parse_eps
 from trainers.dagger import DAGGER
 from trainers.policies import make_policy
 from trainers.report import report
@@ -83,7 +82,7 @@ def _parser() -> argparse.ArgumentParser:
                 help=f.metadata["help"],
             )
         else:
-            kinds = {"int": int, "float": float, "Eps": parse_eps, "dict[str, Any]": json.loads}
+            kinds = {"int": int, "float": float, "Eps": parse_eps, "dict[str, Any]": json_object}
             kind = kinds.get(str(f.type), str)
             parser.add_argument(
                 flag,

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import difflib
+import json
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -260,6 +262,19 @@ def load_toml(path: Path) -> dict[str, Any]:
             )
         settings[name] = value
     return settings
+
+
+def json_object(text: str) -> dict[str, Any]:
+    """``--problem-kwargs``'s argument: a JSON object, or an error that says where it breaks."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise argparse.ArgumentTypeError(
+            f"not valid JSON: {e.msg} at column {e.colno} of {text!r}"
+        ) from e
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"needs a JSON object {{...}}, got {text!r}")
+    return value
 
 
 def configure(settings: Mapping[str, Any]) -> tuple[Config, Problem]:

@@ -28,7 +28,7 @@ from cegil_gym.errors import CheckpointError, ConfigurationError, InputError, Mi
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.rollout import Policy
 from cegil_gym.stl import violated
-from trainers.config import Config, configure
+from trainers.config import Config, configure, json_object
 from trainers.evaluate import load_controller
 from trainers.falsify import DEFAULT_METHOD, METHODS, FalsificationResult, falsify
 from trainers.grid import StateGrid
@@ -45,7 +45,7 @@ def _parser() -> argparse.ArgumentParser:
         "directory says its own"
     )  # fmt: skip
     parser.add_argument(
-        "--problem-kwargs", type=json.loads, default=None,
+        "--problem-kwargs", type=json_object, default=None,
         help="keyword arguments of the problem's factory, JSON (with --problem)",
     )  # fmt: skip
     parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD)
