@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from trainers.environment import cpu_name
 from trainers.quick import QUICK_TRAINER_FLAGS as QUICK_TRAINER_FLAGS  # the quick modes' run
 
 BENCHMARKS_MD = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
@@ -24,16 +25,8 @@ BENCHMARKS_MD = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
 
 def machine() -> str:
     """One line naming the CPU, core count, OS and Python of this machine."""
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     return (
-        f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
+        f"{cpu_name()}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
         f"Python {platform.python_version()}; float32 4096 x 256 x 256 products at "
         f"{matmul_gflops():.0f} GFLOP/s now"
     )

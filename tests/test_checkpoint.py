@@ -17,6 +17,7 @@ import torch
 
 from trainers import storage
 from trainers.cegil_dagger import EXIT_INTERRUPTED, _interrupted
+from trainers.cegil_dagger import main as cegil_main
 from trainers.evaluate import main as evaluate_main
 from trainers.export import main as export_main
 from trainers.falsify.__main__ import main as falsify_main
@@ -118,6 +119,34 @@ def test_commands_refuse_a_policy_of_another_iteration(
             main([str(directory)])
         assert stop.value.code == 2, main
         assert "policy.pt differs from the file" in capsys.readouterr().err, main
+
+
+def test_a_resume_changes_only_what_does_not_change_an_iteration(
+    tiny_run: tuple[Path, int], tmp_path: Path, capsys
+) -> None:
+    """--seed, --state-eps, --problem... mid-run would mix two runs: refused by flag, exit 2.
+    The settings a resume may change are recorded with the iteration they apply from."""
+    directory = _copy(tiny_run, tmp_path)
+    saved = json.loads((directory / "report.json").read_text())
+    first = saved["sessions"][0]
+    assert first["from_iteration"] == 1 and first["overrides"] == {}
+    assert first["environment"]["libraries"]["torch"] and first["environment"]["torch_threads"]
+    for flags, named in (
+        (["--seed", "7"], "--seed cannot change on --resume"),
+        (["--state-eps", "0.3"], "--state-eps cannot change"),
+        (["--problem", "AdaptiveCruise-v0"], "--problem"),
+        (["--certificate", "50"], "--certificate cannot change"),
+    ):
+        with pytest.raises(SystemExit) as stop:
+            cegil_main(["--resume", str(directory), *flags])
+        assert stop.value.code == 2 and named in capsys.readouterr().err, flags
+    k = saved["iterations"][-1]["iteration"]
+    # a setting given at its saved value changes nothing, and passes
+    run = Run.resume(directory, {"k_max": k + 3, "seed": saved["config"]["seed"]})
+    run.save()
+    sessions = json.loads((directory / "report.json").read_text())["sessions"]
+    assert len(sessions) == 2 and sessions[0] == first
+    assert sessions[1]["from_iteration"] == k + 1 and sessions[1]["overrides"] == {"k_max": k + 3}
 
 
 def test_ctrl_c_just_after_the_replace_stays_a_ctrl_c(tmp_path: Path, monkeypatch) -> None:

@@ -20,11 +20,13 @@ import numpy as np
 from stable_baselines3.common.base_class import BasePolicy
 from stable_baselines3.common.logger import Logger, configure
 
+from cegil_gym.errors import ConfigurationError
 from cegil_gym.executors import Executor
 from cegil_gym.problems import Problem, make_problem
 from trainers.certificate import Certificate, certify
 from trainers.config import Config
 from trainers.dataset import Dataset
+from trainers.environment import environment
 from trainers.grid import coverage
 from trainers.helpers import Helpers
 from trainers.iteration import IterationReport, IterationWork
@@ -82,7 +84,10 @@ class Run:
         self.config, self.dir = config, directory
         problem = problem or make_problem(config.problem, **config.problem_kwargs)
         self.paper = Helpers(problem, config, directory, executor)
-        self.state = state or LoopState.empty(problem)
+        if state is None:
+            state = LoopState.empty(problem)
+            state.sessions.append(_session(1, {}, config))
+        self.state = state
         self.logger: Logger = configure(str(directory), ["csv", *_tensorboard()])
         for row in self.state.history:  # SB3's CSV logger starts a new file: write them back
             self._log(row)
@@ -97,12 +102,31 @@ class Run:
         """Reload a run from its last checkpoint (:meth:`LoopState.load`: a CheckpointError if
         there is none or it is broken).
 
-        :param overrides: settings that replace the saved ones (e.g. k_max).
+        :param overrides: settings that replace the saved ones: only those of
+            :data:`RESUMABLE` may differ from them; the ones that do are recorded in the
+            report's ``sessions`` with the iteration they apply from.
         :param connect: where the resumed run's parallel work goes, from its settings (the
             command line connects to ``scheduler``); None: joblib with ``n_jobs``.
+        :raises ConfigurationError: a setting that may not change mid-run, named as its flag.
         """
         state, saved = LoopState.load(directory)
-        config = Config(**{**saved, **overrides})
+        before, config = Config(**saved), Config(**{**saved, **overrides})
+        changed = {
+            name: value
+            for name, value in dataclasses.asdict(config).items()
+            if value != getattr(before, name)
+        }
+        fixed = sorted(set(changed) - RESUMABLE)
+        if fixed:
+            flags = ", ".join(f"--{name.replace('_', '-')}" for name in fixed)
+            allowed = ", ".join(f"--{name.replace('_', '-')}" for name in sorted(RESUMABLE))
+            raise ConfigurationError(
+                f"{flags} cannot change on --resume: the run's iterations so far were made "
+                f"with {', '.join(f'{n} = {getattr(before, n)!r}' for n in fixed)}, and the "
+                f"rest must be too; a resume may change only {allowed} (start a new run to "
+                "change anything else)"
+            )
+        state.sessions.append(_session(state.iteration + 1, changed, config))
         return cls(config, directory, executor=connect(config) if connect else None, state=state)
 
     @property
@@ -198,6 +222,20 @@ class Run:
     def saved_iteration(self) -> int | None:
         """The iteration of the last checkpoint on disk: what ``--resume`` goes on from."""
         return saved_iteration(self.dir)
+
+
+RESUMABLE = frozenset({"k_max", "n_jobs", "scheduler", "progress"})
+"""The settings a ``--resume`` may change: how far the loop goes and where and how visibly its
+work runs, none of which changes what an iteration computes."""
+
+
+def _session(from_iteration: int, changed: dict[str, Any], config: Config) -> dict[str, Any]:
+    """The record of one process running the loop (LoopState's ``sessions``)."""
+    return {
+        "from_iteration": from_iteration,
+        "overrides": changed,
+        "environment": environment(config.torch_threads),
+    }
 
 
 def _tensorboard() -> list[str]:

@@ -30,6 +30,9 @@ class LoopState:
     :param visited: the state-grid cells the expert's traces and the rollouts passed through.
     :param history: one report per finished iteration.
     :param certificate: the final network's, once certified.
+    :param sessions: one record per process that ran the loop (the first, then each
+        ``--resume``): the iteration it went on from, the settings it changed and its host
+        and libraries (:func:`trainers.environment.environment`).
     """
 
     dataset: Dataset
@@ -39,6 +42,7 @@ class LoopState:
     visited: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     history: list[IterationReport] = field(default_factory=list)
     certificate: Certificate | None = None
+    sessions: list[dict[str, Any]] = field(default_factory=list)
 
     @classmethod
     def empty(cls, problem: Problem) -> LoopState:
@@ -85,6 +89,7 @@ class LoopState:
                 "config": config,
                 "iterations": [dataclasses.asdict(r) for r in self.history],
                 "certificate": self.certificate.to_dict() if self.certificate else None,
+                "sessions": self.sessions,
             },
         )
 
@@ -114,6 +119,7 @@ class LoopState:
             visited=visited,
             history=history,
             certificate=Certificate(**report["certificate"]) if report.get("certificate") else None,
+            sessions=report.get("sessions", []),  # none recorded before sessions were
         )
         return state, report["config"]
 

@@ -1,0 +1,55 @@
+"""What a run's numbers depend on besides its settings: the host and the libraries.
+
+The same seed can take another path on another CPU (the first fit's floating point differs
+with the BLAS kernels and thread count the host picks), so each session of a run records
+this beside the report (``report.json`` ``"sessions"``), and a figure can say whose it is.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+LIBRARIES = ("numpy", "scipy", "torch", "casadi", "gymnasium", "stable-baselines3")
+"""The libraries whose arithmetic a run's path goes through."""
+
+
+def cpu_name() -> str:
+    """The CPU's model name (Linux's /proc/cpuinfo), else what ``platform`` says."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity), not the machine's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def environment(torch_threads: int) -> dict[str, Any]:
+    """The host, the Python and library versions and the threads of this process."""
+    versions = {}
+    for name in LIBRARIES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return {
+        "cpu": cpu_name(),
+        "cores": os.cpu_count(),
+        "usable_cores": usable_cores(),
+        "system": f"{platform.system()} {platform.release()}",
+        "python": platform.python_version(),
+        "libraries": versions,
+        "torch_threads": torch_threads,
+    }
