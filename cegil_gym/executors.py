@@ -22,9 +22,11 @@ workers started by hand need a Dask config file with
 from __future__ import annotations
 
 import itertools
+import os
 import re
 import sys
 import threading
+import time
 import uuid
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -86,6 +88,7 @@ class JoblibExecutor:
         drawn but not yet returned run again on a fresh pool, then the rest, up to
         ``WORKER_RETRIES`` times. joblib draws tasks lazily (its ``pre_dispatch``)."""
         from joblib import Parallel, delayed
+        from joblib._parallel_backends import LokyBackend
         from joblib.externals.loky.process_executor import BrokenProcessPool
 
         source = iter(tasks)
@@ -100,7 +103,9 @@ class JoblibExecutor:
 
         for attempt in range(WORKER_RETRIES + 1):
             try:
-                for result in Parallel(n_jobs=self.n_jobs, return_as="generator")(jobs()):
+                backend = LokyBackend(initializer=exit_with_parent, initargs=(os.getpid(),))
+                parallel = Parallel(n_jobs=self.n_jobs, return_as="generator", backend=backend)
+                for result in parallel(jobs()):
                     unfinished.popleft()
                     yield result
                 return
@@ -113,6 +118,26 @@ class JoblibExecutor:
                     file=sys.stderr,
                     flush=True,
                 )
+
+
+def exit_with_parent(parent: int) -> None:
+    """A worker process's initializer: end the worker once ``parent``, the trainer, is gone.
+
+    loky keeps idle workers for minutes (its idle timeout), and a trainer killed by SIGKILL
+    (an OOM killer, a batch system) cannot end them; the worker is then re-parented, which a
+    daemon thread sees within :data:`PARENT_POLL` seconds.
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+PARENT_POLL = 1.0
+"""Seconds between a worker's checks that the trainer that started it is alive."""
 
 
 class DaskExecutor:

@@ -11,6 +11,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -353,3 +354,40 @@ def test_joblib_map_draws_its_tasks_as_workers_free_up(capfd) -> None:
     """So that validation's early stop ends a map cleanly, keeping the workers' experts."""
     assert_map_draws_lazily(JoblibExecutor(2))
     assert "worker" not in capfd.readouterr().err
+
+
+_ORPHAN_SCRIPT = """
+import time
+from cegil_gym.executors import JoblibExecutor
+from tests.conftest import _worker_pid
+pids = {pid for _, pid in JoblibExecutor(2).map(_worker_pid, [(i,) for i in range(8)])}
+print(*sorted(pids), flush=True)
+time.sleep(120)
+"""
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie that nobody reaps, as in some containers, does not)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc").exists(), reason="reads /proc")
+def test_workers_end_when_the_trainer_is_killed() -> None:
+    """kill -9 of the process that started the loky workers (an OOM killer, a batch system):
+    its workers end within seconds, not after loky's idle timeout of minutes."""
+    parent = subprocess.Popen(
+        [sys.executable, "-c", _ORPHAN_SCRIPT], stdout=subprocess.PIPE, text=True,
+        cwd=Path(__file__).resolve().parent.parent,
+    )  # fmt: skip
+    workers = [int(pid) for pid in parent.stdout.readline().split()]
+    assert len(workers) == 2 and all(_alive(pid) for pid in workers)
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 15
+    while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(_alive(pid) for pid in workers)
