@@ -26,7 +26,7 @@ from trainers.export import (
     network_of,
     rho_tolerance,
 )
-from trainers.policies import act, load_policy, make_policy, numpy_form
+from trainers.policies import ImitationPolicy, act, load_policy, make_policy, numpy_form
 
 STANDARD_OPS = {"Sub", "Div", "Gemm", "Relu", "Tanh", "Mul", "Add"}
 """The operators of the paper's network's graph: scaling, ReLU MLP, tanh onto the box."""
@@ -246,6 +246,29 @@ def test_a_missing_extra_is_named(module: str, monkeypatch: pytest.MonkeyPatch) 
     build = network.to_onnx if module == "onnx" else lambda: ExportedPolicy.from_onnx(model)
     with pytest.raises(ImportError, match=r'pip install "cegil-gym\[export\]"'):
         build()
+
+
+class HalfAction(ImitationPolicy):
+    """A user's network whose action is its own code's: half the network's squashed action."""
+
+    def _predict(self, observation, deterministic=True):
+        return 0.5 * super()._predict(observation, deterministic)
+
+
+def test_a_subclass_that_overrides_the_action_is_judged_as_it_acts() -> None:
+    """The loop falsifies, validates and certifies what it trained: a subclass overriding
+    ``_predict`` is simulated through its own ``predict``, not as its base network, and
+    export refuses it by name."""
+    env = gym.make("FlyingRobot-v0")
+    policy = make_policy("tests.test_export:HalfAction", env.observation_space, env.action_space)
+    assert numpy_form(policy) is policy
+    with pytest.raises(ValueError, match=r"overrides HalfAction\._predict"):
+        network_of(policy)
+    obs = np.random.default_rng(2).uniform(-4, 4, (16, 8))
+    plain = ImitationPolicy(env.observation_space, env.action_space)
+    plain.load_state_dict(policy.state_dict())
+    ours, base = policy.predict(obs)[0], numpy_form(plain).predict(obs)[0]
+    assert not np.allclose(ours, base, atol=1e-3)  # judging the base network would differ
 
 
 def test_an_adaptive_cruise_run_exports(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -245,6 +245,12 @@ def network_of(policy: BasePolicy) -> Network:
 
     :raises ValueError: a class or a layer that a Network cannot express, naming it.
     """
+    overridden = _overrides(policy)
+    if overridden:
+        raise ValueError(
+            f"cannot take {type(policy).__name__}'s action from its weights: it overrides "
+            f"{', '.join(overridden)}, so its action is its own code's, not its layers'"
+        )
     obs_dim = policy.observation_space.shape[0]
     mean, std = np.zeros(obs_dim), np.ones(obs_dim)
     if isinstance(policy, ImitationPolicy):
@@ -285,10 +291,32 @@ def network_of(policy: BasePolicy) -> Network:
     return Network(mean, std, tuple(weights), tuple(biases), tuple(activations), squash, low, high)
 
 
+_ACTION_METHODS = {
+    ImitationPolicy: ("predict", "_predict", "forward"),
+    TD3Policy: ("predict", "_predict", "forward"),
+    ActorCriticPolicy: (
+        "predict", "_predict", "forward", "get_distribution", "_get_action_dist_from_latent",
+        "extract_features",
+    ),
+}  # fmt: skip
+"""The methods through which each class :func:`network_of` knows computes its action."""
+
+
+def _overrides(policy: BasePolicy) -> list[str]:
+    """The action methods that ``policy``'s class (a user's subclass) defines anew."""
+    for base, names in _ACTION_METHODS.items():
+        if isinstance(policy, base):
+            cls = type(policy)
+            return [f"{cls.__name__}.{n}" for n in names if getattr(cls, n) is not getattr(base, n)]
+    return []
+
+
 def numpy_form(policy: Policy) -> Policy:
     """``policy`` as the trainer simulates it to judge it: its :func:`network_of` behind
     ``predict`` (NumPy, float32, the deployed controller), or ``policy`` unchanged where a
-    :class:`Network` cannot express it (or it is no SB3 policy, as the expert).
+    :class:`Network` cannot express it: a user's subclass that overrides how the action is
+    computed (then it is falsified, validated and certified through its own ``predict``, as
+    it was trained), or no SB3 policy at all (the expert).
 
     The same function as ``predict``, in float32 rounding (the same rho to 4 digits), without
     SB3's per-call overhead, which makes the falsifier's simulations faster (docs/design.md,
