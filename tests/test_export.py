@@ -56,6 +56,7 @@ def test_export_passes_both_checks_and_acts_as_torch(
 ) -> None:
     path, printed = exports[fmt]
     assert "actions: max |" in printed and "observations of dataset.npz" in printed
+    assert "closed loops from held-out starts, in a batch and one at a time" in printed
     assert "closed loop: the same verdict on Phi(p_bar)" in printed
     assert "from all 1,000 uniform starts of X0" in printed and f"wrote {path}" in printed
     policy, exported = load_policy(tiny_run[0] / "policy.pt"), ExportedPolicy.load(path)
@@ -126,6 +127,8 @@ def test_a_perturbed_weight_fails_the_checks_with_the_figure(
     with pytest.raises(ExportCheckError, match=r"the corrupted export differs from the torch "
                        r"policy by \d\.\d{3}e-0[34] > 1e-05 at observation \d+ of"):  # fmt: skip
         check_actions(policy, corrupted, dataset_obs)
+    with pytest.raises(ExportCheckError, match=r"the corrupted export differs"):
+        check_actions(policy, corrupted, dataset_obs[:20], one_at_a_time=True)
     arrays["bias_6"] = arrays["bias_6"] + np.float32(0.5)
     wrong = ExportedPolicy.from_network(Network.load(_npz(**arrays)), "the wrong export")
     with pytest.raises(ExportCheckError, match=r"in closed loop from start \d+ of 32 \(seed 7\), "

@@ -5,8 +5,10 @@ or as NumPy arrays (``--format numpy``, ``policy.npz``), both run without torch 
 :class:`cegil_gym.deploy.ExportedPolicy`. The artefact is checked before it is written, byte for
 byte the file that is then written:
 
-1. on every observation of the run's ``dataset.npz``, its action against the torch policy's:
-   max |difference| <= 1e-5;
+1. on every observation of the run's ``dataset.npz``, and on the observations of the torch
+   policy's closed loops from :data:`HELD_OUT_LOOPS` uniform starts of X0 that no run saw, its
+   action against the torch policy's: max |difference| <= 1e-5, in batches and one
+   observation at a time (the path a deployed controller takes);
 2. in closed loop from 1,000 uniform starts of X0 (seed :data:`EXPORT_SEED`, not the
    certificate's, so held out from everything the run judged): the same verdict on
    Phi(p_bar) as the torch policy from every start, and rho within 1e-3 + 1e-4 |rho|.
@@ -31,6 +33,7 @@ from stable_baselines3.common.policies import BasePolicy
 from cegil_gym.deploy import OPSET, ExportedPolicy, Network
 from cegil_gym.errors import CegilError, CheckpointError
 from cegil_gym.problems import Problem, make_problem
+from cegil_gym.rollout import rollout
 from cegil_gym.stl import violated
 from trainers.certificate import judge, uniform_starts
 from trainers.dataset import Dataset
@@ -53,6 +56,8 @@ CLOSED_LOOP_STARTS = 1000
 """Uniform starts of X0 of the closed-loop check (~1 s for both policies)."""
 EXPORT_SEED = 31415
 """Seed of the closed-loop check's starts: not the certificate's (12345) nor a run's streams."""
+HELD_OUT_LOOPS = 8
+"""Closed loops of the torch policy whose observations the action check also takes."""
 
 
 class ExportCheckError(CegilError, RuntimeError):
@@ -71,12 +76,19 @@ def export_bytes(policy: BasePolicy, fmt: str) -> tuple[bytes, ExportedPolicy]:
     return data, ExportedPolicy.from_network(Network.load(io.BytesIO(data)), "the NumPy export")
 
 
-def check_actions(policy: BasePolicy, exported: ExportedPolicy, obs: np.ndarray) -> float:
-    """Max |exported - torch| action over ``obs`` (N, obs_dim).
+def check_actions(
+    policy: BasePolicy, exported: ExportedPolicy, obs: np.ndarray, one_at_a_time: bool = False
+) -> float:
+    """Max |exported - torch| action over ``obs`` (N, obs_dim), the exported policy given them
+    as one batch or, ``one_at_a_time``, each alone as (obs_dim,).
 
     :raises ExportCheckError: above :data:`ACTION_TOLERANCE`, with the figure and where.
     """
-    difference = np.abs(exported.predict(obs)[0] - act(policy, obs)).max(axis=-1)
+    if one_at_a_time:
+        actions = np.stack([exported.predict(o)[0].reshape(-1) for o in obs])
+    else:
+        actions = exported.predict(obs)[0]
+    difference = np.abs(actions - act(policy, obs)).max(axis=-1)
     worst = int(np.argmax(difference))
     if difference[worst] > ACTION_TOLERANCE:
         raise ExportCheckError(
@@ -107,6 +119,13 @@ def rho_tolerance(reference: np.ndarray | float) -> np.ndarray:
     """The largest |rho exported - rho torch| allowed where the torch policy's rho is
     ``reference`` (finite or infinite: an infinite rho must be matched exactly)."""
     return np.nan_to_num(RHO_TOLERANCE + RHO_RTOL * np.abs(reference), posinf=0.0)
+
+
+def held_out_observations(policy: BasePolicy, problem: Problem) -> np.ndarray:
+    """The observations of ``policy``'s closed loops from :data:`HELD_OUT_LOOPS` uniform
+    starts of X0 (stream (EXPORT_SEED, 1)): states no run's data holds."""
+    starts = uniform_starts(problem.x0, HELD_OUT_LOOPS, np.random.default_rng((EXPORT_SEED, 1)))
+    return np.concatenate([t.observations for t in rollout(policy, problem, starts)])
 
 
 def check_closed_loop(
@@ -175,6 +194,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(
             f"actions: max |{what} - torch| = {difference:.2e} over the {len(dataset):,} "
             f"observations of dataset.npz (tolerance {ACTION_TOLERANCE:g})"
+        )
+        held_out = held_out_observations(policy, problem)
+        batched = check_actions(policy, exported, held_out)
+        single = check_actions(policy, exported, held_out, one_at_a_time=True)
+        print(
+            f"actions: max |{what} - torch| = {max(batched, single):.2e} over the "
+            f"{len(held_out):,} observations of {HELD_OUT_LOOPS} closed loops from held-out "
+            "starts, in a batch and one at a time"
         )
         loop = check_closed_loop(policy, exported, problem)
     except ExportCheckError as e:
