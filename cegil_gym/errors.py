@@ -75,6 +75,12 @@ class CheckpointError(InputError, ValueError):
     """A run directory, checkpoint or saved policy that cannot be used as asked."""
 
 
+class ClusterError(CegilError, RuntimeError):
+    """The Dask cluster the work ran on failed: its scheduler went away, a task killed its
+    workers over and over, or it has had no worker for too long. Not the user's input; the
+    run's finished iterations are saved and ``--resume`` goes on from them."""
+
+
 class ExpertFailure(CegilError, RuntimeError):
     """The NLP solver did not solve the NMPC's NLP; carries the observation and every attempt.
 

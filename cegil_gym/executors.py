@@ -21,6 +21,7 @@ workers started by hand need a Dask config file with
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import re
@@ -30,11 +31,12 @@ import time
 import uuid
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import CancelledError
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, TypeVar
 
-from cegil_gym.errors import ConfigurationError, MissingExtraError
+from cegil_gym.errors import ClusterError, ConfigurationError, MissingExtraError
 
 if TYPE_CHECKING:
     from distributed import Client
@@ -154,6 +156,7 @@ class DaskExecutor:
 
     def __init__(self, client: Client) -> None:
         self.client = client
+        self.address = client.scheduler.address  # for messages once the scheduler is gone
 
     @property
     def workers(self) -> int:
@@ -161,8 +164,13 @@ class DaskExecutor:
 
     def map(self, fn: Callable[..., T], tasks: Iterable[tuple[Any, ...]]) -> Iterator[T]:
         """Up to :data:`DASK_AHEAD` tasks per worker submitted at a time, one more as each
-        finishes; the results in task order. On exit the tasks not yet done are cancelled."""
-        from distributed import as_completed
+        finishes; the results in task order. On exit the tasks not yet done are cancelled.
+
+        :raises ClusterError: the scheduler went away, a task's workers were killed more
+            often than the scheduler allows (``KilledWorker``), or the cluster has had no
+            worker for :data:`NO_WORKERS_TIMEOUT` seconds (the tasks would wait forever).
+        """
+        from distributed import KilledWorker, as_completed
 
         source = iter(tasks)
         pending: deque[Any] = deque()  # submitted futures, in task order
@@ -174,14 +182,67 @@ class DaskExecutor:
                 pending.append(self.client.submit(_one_at_a_time, fn, *task, key=key))
                 finished.add(pending[-1])
 
-        submit(DASK_AHEAD * self.workers)
+        watchdog = _NoWorkersWatch(self.client, pending)
         try:
+            submit(DASK_AHEAD * self.workers)
+            watchdog.start()
             for _ in finished:
                 submit(1)
                 while pending and pending[0].done():
                     yield pending.popleft().result()
+        except KilledWorker as e:
+            raise ClusterError(
+                f"a task killed every Dask worker that ran it ({e}): the workers may run out "
+                "of memory or crash in the expert"
+            ) from e
+        except (CancelledError, OSError) as e:
+            if watchdog.gave_up:
+                raise ClusterError(
+                    f"the Dask cluster at {self.address} has had no worker "
+                    f"for {NO_WORKERS_TIMEOUT:g} s"
+                ) from e
+            raise ClusterError(
+                f"the Dask scheduler at {self.address} went away ({type(e).__name__}: {e})"
+            ) from e
         finally:
-            self.client.cancel(list(pending))
+            watchdog.stop()
+            with contextlib.suppress(Exception):  # a scheduler that is gone cancels nothing
+                self.client.cancel(list(pending))
+
+
+NO_WORKERS_TIMEOUT = 120.0
+"""Seconds a Dask map waits while the cluster has no worker (all died, none started yet)
+before it gives up: long enough for a batch system to start or replace workers."""
+
+
+class _NoWorkersWatch:
+    """A daemon thread that cancels a map's futures once the cluster has had no worker for
+    :data:`NO_WORKERS_TIMEOUT` seconds, so that the map ends instead of waiting forever."""
+
+    def __init__(self, client: Client, pending: deque[Any]) -> None:
+        self.client, self.pending = client, pending
+        self.gave_up = False
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="no-workers", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._done.set()
+
+    def _watch(self) -> None:
+        since = None
+        while not self._done.wait(PARENT_POLL):
+            try:
+                workers = len(self.client.nthreads())
+            except Exception:  # the scheduler is gone: the map sees that itself
+                return
+            since = None if workers else since or time.monotonic()
+            if since is not None and time.monotonic() - since > NO_WORKERS_TIMEOUT:
+                self.gave_up = True
+                self.client.cancel(list(self.pending), reason="no workers")
+                return
 
 
 _SOLVER_LOCK = threading.Lock()

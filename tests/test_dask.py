@@ -3,6 +3,7 @@ nothing, and start-up errors (no scheduler, no Dask) and Ctrl-C behave."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import os
@@ -14,18 +15,21 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
+from cegil_gym import executors
 from cegil_gym.case_studies import flying_robot
+from cegil_gym.errors import ClusterError
 from cegil_gym.executors import DaskExecutor, connect, local_workers
 from cegil_gym.experts import FlyingRobotMPC
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.rollout import rollout
 from tests.conftest import TINY_RUN, assert_map_draws_lazily
 from trainers.cegil import epsilon_net_data
-from trainers.cegil_dagger import EXIT_INTERRUPTED
+from trainers.cegil_dagger import EXIT_CLUSTER, EXIT_INTERRUPTED
 from trainers.cegil_dagger import main as trainer_main
 from trainers.config import Config
 from trainers.dagger import label_with_expert
@@ -231,3 +235,58 @@ def test_ctrl_c_during_a_gather_stops_and_closes_the_cluster(tmp_path: Path, cap
     worker = int(marker.read_text())
     with pytest.raises(ProcessLookupError):  # the LocalCluster's worker processes are gone
         os.kill(worker, 0)
+
+
+def _sleep_then(index: int) -> int:
+    time.sleep(0.2)
+    return index
+
+
+def _kill_the_worker(index: int) -> int:
+    os._exit(1)
+
+
+@contextlib.contextmanager
+def _scheduler(workers: int, **config: object) -> Iterator[tuple[Any, DaskExecutor]]:
+    """A LocalCluster of ``workers`` processes (its scheduler in this process) and an
+    executor on it, with Dask ``config`` set while it runs."""
+    import dask
+    from distributed import Client, LocalCluster
+
+    with (
+        dask.config.set(config),
+        LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=":0") as local,
+        Client(local, timeout=5) as client,
+    ):
+        yield local, DaskExecutor(client)
+
+
+def test_a_scheduler_that_goes_away_ends_the_map_with_its_reason() -> None:
+    with _scheduler(1) as (local, executor):
+        results = executor.map(_sleep_then, [(i,) for i in range(50)])
+        assert next(results) == 0
+        local.close()
+        with pytest.raises(ClusterError, match=r"the Dask scheduler at .* went away"):
+            list(results)
+
+
+def test_a_task_that_kills_its_workers_ends_the_map_with_its_reason() -> None:
+    with (
+        _scheduler(1, **{"distributed.scheduler.allowed-failures": 0}) as (_, executor),
+        pytest.raises(ClusterError, match="a task killed every Dask worker that ran it"),
+    ):
+        list(executor.map(_kill_the_worker, [(0,)]))
+
+
+def test_no_workers_ends_the_trainer_with_the_reason_and_code_5(
+    tmp_path: Path, capsys, monkeypatch
+) -> None:
+    """A cluster that has no worker: the run ends after NO_WORKERS_TIMEOUT, exit 5, and says
+    what is kept (nothing, before the first iteration's end), not a traceback."""
+    monkeypatch.setattr(executors, "NO_WORKERS_TIMEOUT", 2.0)
+    with _scheduler(0) as (local, _):
+        address = local.scheduler_address
+        code = trainer_main([*TINY_RUN, "--scheduler", address, "--output-dir", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == EXIT_CLUSTER
+    assert "has had no worker for 2 s; no iteration had finished; start the run again" in err

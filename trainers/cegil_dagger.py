@@ -40,7 +40,7 @@ from typing import Any
 
 import torch
 
-from cegil_gym.errors import InputError
+from cegil_gym.errors import ClusterError, InputError
 from cegil_gym.executors import connect
 from cegil_gym.problems import check_problem
 from trainers import stops
@@ -53,6 +53,7 @@ from trainers.report import report
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Algorithm, Run
 
 EXIT_CODES = {NO_COUNTER_EXAMPLE: 0, NO_NEW_DATA: 3, NEW_DATA: 4}
+EXIT_CLUSTER = 5
 EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 143
 ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (CEGIL, DAGGER, BC)}
@@ -68,7 +69,8 @@ def _parser() -> argparse.ArgumentParser:
         description="Counter-example guided imitation learning of the NMPC expert (Dang et al.).",
         epilog="Exit codes: 0 no counter-example found (or --resume of a run that already "
         "ended); 3 counter-examples add no new data; 4 k_max reached with new data; 2 bad "
-        "arguments; 130 interrupted, 143 terminated (both: use --resume).",
+        "arguments; 5 the Dask cluster failed; 130 interrupted, 143 terminated (5, 130, 143: "
+        "the finished iterations are kept, use --resume).",
     )
     parser.add_argument("--config", type=Path, help="TOML file of settings (flags override it)")
     parser.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR")
@@ -173,6 +175,8 @@ def _train(run: Run, resumed: bool) -> int:
             stops.check()
     except KeyboardInterrupt:
         return _interrupted(run, resumed)
+    except ClusterError as e:
+        return _cluster_failed(run, e)
     elapsed = time.perf_counter() - started
     try:
         with _interrupts():
@@ -233,6 +237,19 @@ def _interrupted(run: Run, resumed: bool) -> int:
             file=sys.stderr,
         )
     return _stop_code()
+
+
+def _cluster_failed(run: Run, error: ClusterError) -> int:
+    """One line on what the cluster did and what is kept, instead of a traceback."""
+    saved = run.saved_iteration()
+    kept = (
+        f"iteration {saved} is the last finished one, saved in {run.dir}: once the cluster "
+        f"is back, continue with --resume {run.dir}"
+        if saved is not None
+        else "no iteration had finished; start the run again once the cluster is back"
+    )
+    print(f"\n{error}; {kept}", file=sys.stderr, flush=True)
+    return EXIT_CLUSTER
 
 
 def _stop_code() -> int:
