@@ -30,6 +30,7 @@ from trainers.evaluate import main as evaluate_main
 from trainers.grid import StateGrid
 from trainers.iteration import IterationWork
 from trainers.policies import fit_policy as real_fit_policy
+from trainers.policies import network_of
 from trainers.quick import QUICK_TRAINER_FLAGS
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Run
 
@@ -73,6 +74,19 @@ def test_end_to_end_run_and_resume(tiny_run, tmp_path):
     np.testing.assert_array_equal(after.obs[: len(before)], before.obs)
     logged = (copy / "progress.csv").read_text().splitlines()
     assert len(logged) == 1 + len(resumed)  # the header, then every iteration, old ones too
+
+
+def test_a_learner_of_another_size_trains_end_to_end(tmp_path):
+    """--hidden sizes the learner: the run trains, saves, resumes and judges a 2 x 32 net."""
+    code = main([*TINY_RUN, "--k-max", "1", "--hidden", "32,32", "--output-dir", str(tmp_path)])
+    directory = run_dir(tmp_path)
+    rows = json.loads((directory / "report.json").read_text())["iterations"]
+    assert code == EXIT_CODES[rows[-1]["status"]]
+    policy = load_policy(directory / "policy.pt")
+    assert policy.net_arch == [32, 32]
+    assert [w.shape for w in network_of(policy).weights] == [(8, 32), (32, 32), (32, 2)]
+    assert Run.resume(directory, {}).config.net_arch == [32, 32]
+    assert Config(hidden="paper").net_arch == [256] * 6 and Config().policy_kwargs() == {}
 
 
 def test_counter_examples_in_covered_cells_add_no_data(tmp_path):
@@ -170,6 +184,8 @@ def test_dagger_baseline_runs(tmp_path):
         (["--problem-kwargs", "{bad"], "not valid JSON: Expecting property name"),
         (["--problem-kwargs", '{"dynamics": "x"}'], "unknown dynamics 'x'"),
         (["--scheduler", "local:0"], "'local:N' needs N >= 1 worker processes"),
+        (["--hidden", "64,0"], "hidden needs one or more layer sizes >= 1"),
+        (["--hidden", "small"], "needs layer sizes such as 64,64 or a preset (paper)"),
     ],
 )
 def test_bad_arguments_exit_2_with_a_message(tmp_path, capsys, args, message):
@@ -215,6 +231,7 @@ def test_a_bug_while_setting_up_is_no_bad_argument(tmp_path, monkeypatch, target
         ("epochs = true\n", "epochs = True must be int, got bool"),
         ('eps = [0.5, "a"]\n', "eps = [0.5, 'a'] must be int or float or list"),
         ("eps = = 1\n", "not valid TOML"),
+        ("hidden = [64, 6.5]\n", "hidden = [64, 6.5] must be str or list"),
     ],
 )
 def test_toml_values_are_checked_before_any_work(tmp_path, capsys, toml, message):
@@ -229,10 +246,13 @@ def test_toml_values_are_checked_before_any_work(tmp_path, capsys, toml, message
 
 def test_toml_takes_the_flag_spelling(tmp_path):
     good = tmp_path / "good.toml"
-    good.write_text("k-max = 3\nstate_eps = 0.2\neps = [0.5, 0.5, 1, 0.4, 0.4, 0.2]\n")
+    good.write_text("k-max = 3\nstate_eps = 0.2\neps = [0.5, 0.5, 1, 0.4, 0.4, 0.2]\n"
+                    "hidden = [64, 64]\n")  # fmt: skip
     from trainers.config import load_toml
 
-    assert load_toml(good) == {"k_max": 3, "state_eps": 0.2, "eps": [0.5, 0.5, 1, 0.4, 0.4, 0.2]}
+    assert load_toml(good) == {
+        "k_max": 3, "state_eps": 0.2, "eps": [0.5, 0.5, 1, 0.4, 0.4, 0.2], "hidden": [64, 64]
+    }  # fmt: skip
 
 
 def test_summary_lines_and_evaluation(tiny_run, capsys):

@@ -46,7 +46,7 @@ from cegil_gym.problems import check_problem
 from trainers import stops
 from trainers.bc import BC
 from trainers.cegil import CEGIL
-from trainers.config import Config, configure, json_object, load_toml, parse_eps
+from trainers.config import Config, configure, json_object, load_toml, parse_eps, parse_hidden
 from trainers.dagger import DAGGER
 from trainers.policies import make_policy
 from trainers.report import report
@@ -84,7 +84,13 @@ def _parser() -> argparse.ArgumentParser:
                 help=f.metadata["help"],
             )
         else:
-            kinds = {"int": int, "float": float, "Eps": parse_eps, "dict[str, Any]": json_object}
+            kinds = {
+                "int": int,
+                "float": float,
+                "Eps": parse_eps,
+                "dict[str, Any]": json_object,
+                "Hidden | None": parse_hidden,
+            }
             kind = kinds.get(str(f.type), str)
             parser.add_argument(
                 flag,
@@ -132,7 +138,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             else:
                 config, problem = configure(settings)
                 check_problem(problem)
-                make_policy(config.policy, *problem.spaces)  # a bad --policy fails here, not later
+                # a bad --policy or --hidden fails here, not later
+                make_policy(config.policy, *problem.spaces, **config.policy_kwargs())
                 executor = cluster.enter_context(connect(config.scheduler))  # before the run dir
                 name = f"{problem.id}__{config.algorithm}__{config.seed}__{int(time.time())}"
                 directory = Path(config.output_dir) / name

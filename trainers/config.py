@@ -19,13 +19,32 @@ from cegil_gym.errors import ConfigurationError, ProblemError
 from cegil_gym.executors import local_workers
 from cegil_gym.problems import Problem, list_problems, make_problem
 from trainers.falsify import DEFAULT_METHOD, METHODS
-from trainers.policies import SCHEDULES
+from trainers.policies import DEFAULT_NET_ARCH, SCHEDULES
 
 ALGORITHMS = ("cegil", "dagger", "bc")
 """The trainer's ``--algorithm`` choices (their step functions: ``trainers.cegil_dagger``)."""
 
 Eps = float | list[float]
 """A half side for every dimension, or one per dimension (in the problem's state units)."""
+
+
+Hidden = str | list[int]
+"""The learner's hidden layer sizes, or the name of a preset of :data:`HIDDEN_PRESETS`."""
+HIDDEN_PRESETS: dict[str, list[int]] = {"paper": list(DEFAULT_NET_ARCH)}
+"""Named learner sizes: ``paper``, the paper's 6 x 256 ReLU network."""
+
+
+def parse_hidden(text: str) -> Hidden:
+    """The command-line form of :data:`Hidden`: ``"64,64"`` -> [64, 64], ``"paper"`` as is."""
+    if text in HIDDEN_PRESETS:
+        return text
+    try:
+        return [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"needs layer sizes such as 64,64 or a preset ({', '.join(HIDDEN_PRESETS)}), "
+            f"got {text!r}"
+        ) from None
 
 
 def parse_eps(text: str) -> Eps:
@@ -112,6 +131,11 @@ class Config:
         default="imitation",
         metadata={"help": "learner: imitation, ppo, td3 or package.module:Class"},
     )
+    hidden: Hidden | None = field(
+        default=None,
+        metadata={"help": "the learner's hidden layer sizes, e.g. 64,64, or a preset: paper "
+                  "(6 x 256); default: the policy's own (imitation: paper)"},
+    )  # fmt: skip
     epochs: int = field(
         default=150,
         metadata={"help": "most epochs of the first fit; its cosine schedule spans them"},
@@ -191,6 +215,12 @@ class Config:
                 raise ConfigurationError(
                     f"{name} must be one of {SCHEDULES}, got {getattr(self, name)!r}"
                 )
+        net_arch = self.net_arch
+        if net_arch is not None and (not net_arch or min(net_arch) < 1):
+            raise ConfigurationError(
+                f"hidden needs one or more layer sizes >= 1 or a preset "
+                f"({', '.join(HIDDEN_PRESETS)}), got {self.hidden!r}"
+            )
         if self.method not in METHODS:
             raise ConfigurationError(f"method must be one of {METHODS}, got {self.method!r}")
         for name in ("eps", "state_eps", "fine_eps", "lr", "warm_lr"):
@@ -217,12 +247,31 @@ class Config:
             if getattr(self, name) < 1:
                 raise ConfigurationError(f"{name} must be >= 1, got {getattr(self, name)}")
 
+    @property
+    def net_arch(self) -> list[int] | None:
+        """``hidden`` as layer sizes (a preset's), None for the policy's own default.
+
+        :raises ConfigurationError: a preset name that is none of :data:`HIDDEN_PRESETS`.
+        """
+        if self.hidden is None or isinstance(self.hidden, list):
+            return self.hidden
+        if self.hidden not in HIDDEN_PRESETS:
+            raise ConfigurationError(
+                f"hidden preset must be one of {sorted(HIDDEN_PRESETS)}, got {self.hidden!r}"
+            )
+        return HIDDEN_PRESETS[self.hidden]
+
+    def policy_kwargs(self) -> dict[str, Any]:
+        """What :func:`trainers.policies.make_policy` takes besides the spaces."""
+        return {} if self.net_arch is None else {"net_arch": self.net_arch}
+
 
 _TYPES: dict[str, tuple[type, ...]] = {
     "str": (str,),
     "int": (int,),
     "float": (int, float),
     "Eps": (int, float, list),
+    "Hidden | None": (str, list),
     "bool": (bool,),
     "bool | None": (bool,),
     "dict[str, Any]": (dict,),
@@ -254,7 +303,10 @@ def load_toml(path: Path) -> dict[str, Any]:
             isinstance(value, bool) and bool not in expected
         )
         if isinstance(value, list):
-            wrong = wrong or not all(isinstance(v, int | float) for v in value)
+            numbers = int if name == "hidden" else int | float
+            wrong = wrong or not all(
+                isinstance(v, numbers) and not isinstance(v, bool) for v in value
+            )
         if wrong:
             kinds = " or ".join(t.__name__ for t in expected)
             raise ConfigurationError(

@@ -191,7 +191,11 @@ class Helpers:
         torch.manual_seed(self.config.seed + work.k)
         warm = self.config.warm_start and policy is not None
         c = self.config
-        learner = copy.deepcopy(policy) if warm else make_policy(c.policy, *self.problem.spaces)
+        learner = (
+            copy.deepcopy(policy)
+            if warm
+            else make_policy(c.policy, *self.problem.spaces, **c.policy_kwargs())
+        )
         with work.timed("training"):
             work.fit = fit_policy(
                 learner, data, batch_size=c.batch_size, seed=c.seed, progress=self.progress,
