@@ -29,10 +29,10 @@ from cegil_gym.experts import (
 )
 from cegil_gym.experts.nmpc import (
     SUCCESS_STATUSES,
-    _interrupts_kept,
     block_layout,
     stage_layout,
 )
+from cegil_gym.interrupts import interrupts_kept
 from cegil_gym.specs import flying_robot_requirement
 from cegil_gym.stl import robustness
 
@@ -292,9 +292,9 @@ def test_ctrl_c_inside_a_casadi_call_stays_a_keyboard_interrupt() -> None:
     interrupting = _Interrupting()
     with pytest.raises(RuntimeError, match="KeyboardInterrupt"):
         interrupting(1.0)
-    with pytest.raises(KeyboardInterrupt), _interrupts_kept():
+    with pytest.raises(KeyboardInterrupt), interrupts_kept():
         interrupting(1.0)
-    with pytest.raises(RuntimeError, match="not an interrupt"), _interrupts_kept():
+    with pytest.raises(RuntimeError, match="not an interrupt"), interrupts_kept():
         raise RuntimeError("not an interrupt")
 
 

@@ -33,17 +33,17 @@ import shutil
 import signal
 import sys
 import time
-from collections.abc import Iterator, Sequence
-from contextlib import ExitStack, contextmanager
+from collections.abc import Sequence
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from cegil_gym import interrupts
 from cegil_gym.errors import ClusterError, InputError
 from cegil_gym.executors import connect
 from cegil_gym.problems import check_problem
-from trainers import stops
 from trainers.bc import BC
 from trainers.cegil import CEGIL
 from trainers.config import Config, configure, json_object, load_toml, parse_eps, parse_hidden
@@ -147,7 +147,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 run = Run(config, directory, problem, executor)
         except (InputError, OSError) as e:  # the user's to fix; anything else is a bug
             parser.error(str(e))
-        with stops.stop_signals():
+        with interrupts.stop_signals():
             return _train(run, resumed=args.resume is not None)
 
 
@@ -175,20 +175,20 @@ def _train(run: Run, resumed: bool) -> int:
         return 0
     started = time.perf_counter()
     try:
-        with _interrupts():
+        with interrupts.as_keyboard_interrupt():
             status = run.learn(ALGORITHMS[run.config.algorithm])
             if run.needs_certificate():
                 run.certify()
-            stops.check()
+            interrupts.check()
     except KeyboardInterrupt:
         return _interrupted(run, resumed)
     except ClusterError as e:
         return _cluster_failed(run, e)
     elapsed = time.perf_counter() - started
     try:
-        with _interrupts():
+        with interrupts.as_keyboard_interrupt():
             report(run.dir, n_jobs=run.config.n_jobs, executor=run.paper.executor)
-            stops.check()
+            interrupts.check()
     except KeyboardInterrupt:
         return _interrupted_report(run)
     print(
@@ -199,30 +199,6 @@ def _train(run: Run, resumed: bool) -> int:
     if run.state.certificate is not None:
         print(f"certificate: {run.state.certificate.summary()}", flush=True)
     return EXIT_CODES[status]
-
-
-@contextmanager
-def _interrupts() -> Iterator[None]:
-    """Ctrl-C as a KeyboardInterrupt, also where C code or Python's own machinery turned it
-    into a SystemError or a RuntimeError."""
-    try:
-        yield
-    except (SystemError, RuntimeError) as e:
-        if not _from_interrupt(e):
-            raise
-        raise KeyboardInterrupt from e
-
-
-def _from_interrupt(error: BaseException | None) -> bool:
-    """Whether ``error`` comes from Ctrl-C. A KeyboardInterrupt raised while C code (CasADi's
-    array conversion, measured in CI) called back into Python surfaces as a SystemError; one
-    raised in a class body that an import creates (torch imports ``torch._dynamo`` at the
-    first optimizer, in iteration 1) surfaces as a RuntimeError from ``__set_name__``."""
-    while error is not None:
-        if isinstance(error, KeyboardInterrupt):
-            return True
-        error = error.__cause__ or error.__context__
-    return False
 
 
 def _interrupted(run: Run, resumed: bool) -> int:
@@ -261,12 +237,12 @@ def _cluster_failed(run: Run, error: ClusterError) -> int:
 
 def _stop_code() -> int:
     """The exit code of a stop by signal: 143 after a SIGTERM, else 130 (Ctrl-C)."""
-    return EXIT_TERMINATED if stops.terminated() else EXIT_INTERRUPTED
+    return EXIT_TERMINATED if interrupts.terminated() else EXIT_INTERRUPTED
 
 
 def _stopped() -> str:
     """How the stop reads in its message."""
-    return "terminated (SIGTERM)" if stops.terminated() else "interrupted"
+    return "terminated (SIGTERM)" if interrupts.terminated() else "interrupted"
 
 
 def _interrupted_report(run: Run) -> int:

@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from cegil_gym import interrupts
 from cegil_gym.rollout import Trajectory
-from trainers import stops
 from trainers.certificate import Judgement
 from trainers.falsify import FalsificationResult
 from trainers.policies import FitReport
@@ -45,13 +45,13 @@ class IterationWork:
     @contextmanager
     def timed(self, phase: str) -> Iterator[None]:
         """Add the wall time of the block to ``phase`` (report.json, the line), then stop if a
-        Ctrl-C came in the block and something swallowed it (:mod:`trainers.stops`)."""
+        Ctrl-C came in the block and something swallowed it (:mod:`cegil_gym.interrupts`)."""
         started = time.perf_counter()
         try:
             yield
         finally:
             self.phases[phase] = self.phases.get(phase, 0.0) + time.perf_counter() - started
-        stops.check()
+        interrupts.check()
 
     def expert(self, traces: Sequence[Trajectory], solves: int | None = None) -> None:
         """Count the expert's traces: their solves (default: their steps) and failures."""

@@ -15,14 +15,11 @@ import functools
 import hashlib
 import os
 import shutil
-import signal
 import subprocess
 import tempfile
-import threading
 import time
 import warnings
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -32,6 +29,7 @@ import numpy as np
 
 from cegil_gym.envs.plant import Plant
 from cegil_gym.errors import ConfigurationError, ExpertFailure
+from cegil_gym.interrupts import interrupts_kept
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "SOLVER_RET_SUCCESS")
 """IPOPT's two successes, and fatrop's (CasADi's unified status: fatrop has no names of its own)."""
@@ -60,49 +58,6 @@ _NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_
 """The oracle's derived functions that IPOPT evaluates (what ``generate_dependencies`` emits)."""
 _JIT_CFLAGS = ("-O1", "-fPIC", "-shared")
 """-O1: the generated C compiles in less than half -O2's time and runs as fast."""
-
-
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-"""The signals that end a run: Ctrl-C, and SIGTERM where the trainer turns it into Ctrl-C."""
-
-
-@contextmanager
-def _interrupts_kept() -> Iterator[None]:
-    """Ctrl-C during a solve ends the run, not only the solve.
-
-    CasADi catches the KeyboardInterrupt that Python's SIGINT handler raises inside IPOPT's
-    callbacks and returns a failed solve (its log says "KeyboardInterruptException"), which the
-    ladder then retried: the interrupt was lost and the run's data changed. A signal that lands
-    in one of CasADi's own function calls comes out as a RuntimeError instead, which the
-    trainer reported as a crash (exit 1, not 130). Here each of :data:`STOP_SIGNALS` whose
-    handler is Python's (SIGINT's default; SIGTERM's in the trainer) also remembers the signal,
-    and the end of the solve, failed or not, raises KeyboardInterrupt again. Only the main
-    thread can set handlers; a signal ignored or left to the OS (a joblib worker's SIGINT,
-    SIGTERM outside the trainer) stays so.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught: list[int] = []
-    handled = {s: h for s in STOP_SIGNALS if callable(h := signal.getsignal(s))}
-
-    def remember(signum: int, frame: Any) -> None:
-        caught.append(signum)
-        handled[signum](signum, frame)
-
-    for s in handled:
-        signal.signal(s, remember)
-    try:
-        yield
-    except Exception as error:
-        if caught:
-            raise KeyboardInterrupt from error
-        raise
-    finally:
-        for s, handler in handled.items():
-            signal.signal(s, handler)
-    if caught:
-        raise KeyboardInterrupt
 
 
 @dataclass(frozen=True)
@@ -655,7 +610,7 @@ class NMPC:
     ) -> dict[str, np.ndarray]:
         """One solver call from ``guess``; appends its :class:`Attempt` and counts iterations."""
         s = self._solvers
-        with _interrupts_kept():
+        with interrupts_kept():
             result = solver(p=obs, lbx=s.lbx, ubx=s.ubx, lbg=s.lbg, ubg=s.ubg, **guess)
         iterations = solver.stats()["iter_count"]
         attempts.append(Attempt(name, solver.status(), iterations))
