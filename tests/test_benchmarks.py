@@ -25,6 +25,7 @@ from benchmarks import (
     bench_expert,
     bench_falsify,
     bench_imitation,
+    bench_landscape,
     bench_learning,
     bench_main_job,
     bench_seeds,
@@ -580,3 +581,20 @@ def test_falsification_goal_applies_where_uniform_needs_100_and_asks_for_both() 
     }
     verdict = bench_falsify.goal(worse, 2000)
     assert verdict.applies and not verdict.met and "FR 0.80 against 1.00" in verdict.text
+
+
+def test_landscape_locates_violations_and_samples_the_faces(tiny_run) -> None:
+    """bench_landscape on the tiny run's network: every violating start is described, its
+    neighbourhood's shares are shares, and the face starts lie on X0's faces."""
+    u = bench_landscape.face_starts(4, 4000, np.random.default_rng(0))
+    on_face = (u == 0) | (u == 1)
+    assert (on_face.sum(axis=1) == 1).all()  # one coordinate on a face, the rest inside
+    assert np.allclose(np.bincount(on_face.argmax(axis=1)) / 4000, 0.25, atol=0.03)
+    land = bench_landscape.measure(tiny_run[0], 0, samples=256, faces=64)
+    assert land.samples == 256 and land.faces == 64 and 0 <= land.face_violations <= 64
+    assert len(land.violators) == len(land.rho) and (land.rho < 0).all()
+    assert land.needles.shape == (len(land.rho), len(bench_landscape.NEEDLE_SCALES))
+    assert ((land.needles >= 0) & (land.needles <= 1)).all()
+    rows = bench_landscape.table([land]).splitlines()
+    assert len(rows) == 2 + len(land.rho) and rows[0].count("|") == rows[1].count("|")
+    assert bench_landscape.rates([land]).splitlines()[-1].startswith("| all | ")
