@@ -7,8 +7,9 @@ there is run first, so the command rebuilds its inputs on a clean machine).
 
 For each seed's final network (X0 scaled to [0, 1]^d, as the falsifier searches it):
 
-* ``N`` uniform starts (seed :data:`LANDSCAPE_SEED`): the violating ones, each with its
-  distance to X0's nearest face and its rho;
+* ``N`` uniform starts, by default bench_seeds' own fresh ones (its seed ``FRESH_SEED``,
+  1,000,000: the violations its table counts): the violating ones, each with its distance to
+  X0's nearest face and its rho;
 * around each violating start (the :data:`DESCRIBED` worst), the share of :data:`AROUND`
   Gaussian starts that violate at the scales :data:`NEEDLE_SCALES` (how wide a violating set
   is), and their median rho (what a search sees beside it);
@@ -28,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.bench_seeds import finished_run
+from benchmarks.bench_seeds import FRESH_SAMPLES, FRESH_SEED, finished_run
 from benchmarks.common import run_trainer, write_section
 from cegil_gym.executors import JoblibExecutor
 from cegil_gym.problems import Problem, make_problem
@@ -38,7 +39,7 @@ from trainers.evaluate import load_controller
 from trainers.falsify import from_unit, to_unit
 
 LANDSCAPE_SEED = 20261222
-"""Seed of this benchmark's starts: none of the runs' streams, the certificate's or bench_seeds'."""
+"""Seed of this benchmark's own draws (the needles' and the faces' starts)."""
 NEEDLE_SCALES = (0.001, 0.003, 0.01, 0.03, 0.1)
 AROUND = 256
 """Gaussian starts per scale around each violating start."""
@@ -85,8 +86,9 @@ def measure(run_dir: Path, seed: int, samples: int, faces: int) -> Landscape:
     problem = make_problem("FlyingRobot-v0")
     policy = load_controller(run_dir / "policy.pt")
     workers = JoblibExecutor(2)
+    fresh = uniform_starts(problem.x0, samples, np.random.default_rng(FRESH_SEED))
+    uniform = judge(policy, problem, fresh, executor=workers)
     rng = np.random.default_rng((LANDSCAPE_SEED, seed))
-    uniform = judge(policy, problem, uniform_starts(problem.x0, samples, rng), executor=workers)
     bad = np.flatnonzero(uniform.robustness < 0)
     bad = bad[np.argsort(uniform.robustness[bad], kind="stable")][:DESCRIBED]
     violators = to_unit(problem.x0, uniform.starts[bad])
@@ -148,7 +150,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--output-dir", type=Path, required=True, help="bench_seeds' runs")
     parser.add_argument("--seeds", type=int, nargs="+", default=[2, 3, 4])
-    parser.add_argument("--samples", type=int, default=300_000, help="uniform starts per network")
+    parser.add_argument(
+        "--samples", type=int, default=FRESH_SAMPLES,
+        help="bench_seeds' fresh uniform starts per network (the first N)",
+    )  # fmt: skip
     parser.add_argument(
         "--faces", type=int, default=50_000, help="starts on X0's faces per network"
     )
@@ -180,7 +185,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         body,
         f"python -m benchmarks.bench_landscape --output-dir {args.output_dir}"
         + (f" --seeds {' '.join(map(str, args.seeds))}" if args.seeds != [2, 3, 4] else "")
-        + (f" --samples {args.samples}" if args.samples != 300_000 else "")
+        + (f" --samples {args.samples}" if args.samples != FRESH_SAMPLES else "")
         + (f" --faces {args.faces}" if args.faces != 50_000 else ""),
     )
 
