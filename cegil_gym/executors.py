@@ -127,19 +127,20 @@ def exit_with_parent(parent: int) -> None:
 
     loky keeps idle workers for minutes (its idle timeout), and a trainer killed by SIGKILL
     (an OOM killer, a batch system) cannot end them; the worker is then re-parented, which a
-    daemon thread sees within :data:`PARENT_POLL` seconds.
+    daemon thread sees within :data:`WATCH_POLL` seconds.
     """
 
     def watch() -> None:
         while os.getppid() == parent:
-            time.sleep(PARENT_POLL)
+            time.sleep(WATCH_POLL)
         os._exit(1)
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
-PARENT_POLL = 1.0
-"""Seconds between a worker's checks that the trainer that started it is alive."""
+WATCH_POLL = 1.0
+"""Seconds between two looks of the watching threads: a worker's at the trainer that started
+it (:func:`exit_with_parent`), a Dask map's at the cluster's workers (:class:`_NoWorkersWatch`)."""
 
 
 class DaskExecutor:
@@ -233,7 +234,7 @@ class _NoWorkersWatch:
 
     def _watch(self) -> None:
         since = None
-        while not self._done.wait(PARENT_POLL):
+        while not self._done.wait(WATCH_POLL):
             try:
                 workers = len(self.client.nthreads())
             except Exception:  # the scheduler is gone: the map sees that itself
