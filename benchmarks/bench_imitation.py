@@ -249,8 +249,7 @@ def run(
     """Train in the imitation venv, then judge; the table's rows (CEGIL's first, if given)
     and the export's ``imitation.json``."""
     from benchmarks import bench_learning
-    from trainers.config import Config
-    from trainers.policies import DEFAULT_NET_ARCH
+    from trainers.config import DEFAULT_NET_ARCH, Config
 
     folder = Path(tempfile.mkdtemp(dir=output))
     command = [python, "-m", "benchmarks.bench_imitation", "--train-imitation", str(folder),

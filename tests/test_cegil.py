@@ -76,6 +76,19 @@ def test_end_to_end_run_and_resume(tiny_run, tmp_path):
     assert len(logged) == 1 + len(resumed)  # the header, then every iteration, old ones too
 
 
+def test_settings_load_without_torch(tmp_path):
+    """Reading and checking settings (a TOML file, --help's fields) is quick: trainers.config
+    imports neither torch nor stable-baselines3."""
+    check = (
+        "import sys; from trainers.config import Config, load_toml; Config(hidden=[8]); "
+        "print(sorted({'torch', 'stable_baselines3'} & set(sys.modules)))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", check], capture_output=True, text=True, check=True
+    ).stdout
+    assert out.strip() == "[]"
+
+
 def test_a_learner_of_another_size_trains_end_to_end(tmp_path):
     """--hidden sizes the learner: the run trains, saves, resumes and judges a 2 x 32 net."""
     code = main([*TINY_RUN, "--k-max", "1", "--hidden", "32,32", "--output-dir", str(tmp_path)])

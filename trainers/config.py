@@ -10,7 +10,7 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -19,8 +19,12 @@ from cegil_gym.errors import ConfigurationError, ProblemError
 from cegil_gym.executors import local_workers
 from cegil_gym.problems import Problem, list_problems, make_problem
 from trainers.falsify import DEFAULT_METHOD, METHODS
-from trainers.policies import DEFAULT_NET_ARCH, SCHEDULES
 
+Schedule = Literal["constant", "cosine"]
+SCHEDULES: tuple[str, ...] = get_args(Schedule)
+"""Learning-rate schedules of :func:`trainers.policies.fit_policy`."""
+DEFAULT_NET_ARCH: tuple[int, ...] = (256,) * 6
+"""Hidden layers of the paper's network (Section V)."""
 ALGORITHMS = ("cegil", "dagger", "bc")
 """The trainer's ``--algorithm`` choices (their step functions: ``trainers.cegil_dagger``)."""
 

@@ -40,7 +40,7 @@ import os
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, Literal, get_args
+from typing import Any
 
 import numpy as np
 import torch
@@ -57,14 +57,10 @@ from tqdm.auto import tqdm
 from cegil_gym.deploy import ExportedPolicy, Network
 from cegil_gym.errors import CheckpointError, ConfigurationError, PolicyTypeError
 from cegil_gym.rollout import Policy
+from trainers.config import DEFAULT_NET_ARCH, SCHEDULES, Schedule
 from trainers.dataset import Dataset
 from trainers.storage import atomic_write
 
-Schedule = Literal["constant", "cosine"]
-SCHEDULES: tuple[str, ...] = get_args(Schedule)
-"""Learning-rate schedules of :func:`fit_policy`."""
-DEFAULT_NET_ARCH: tuple[int, ...] = (256,) * 6
-"""Hidden layers of the paper's network (Section V)."""
 POLICY_ALIASES: dict[str, str] = {
     "imitation": "trainers.policies:ImitationPolicy",
     "ppo": "stable_baselines3.common.policies:ActorCriticPolicy",
