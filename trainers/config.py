@@ -280,6 +280,8 @@ _TYPES: dict[str, tuple[type, ...]] = {
     "bool | None": (bool,),
     "dict[str, Any]": (dict,),
 }
+_LIST_ITEMS: dict[str, tuple[type, ...]] = {"Eps": (int, float), "Hidden | None": (int,)}
+"""What the items of a TOML list must be, for the field types that take a list."""
 
 
 def load_toml(path: Path) -> dict[str, Any]:
@@ -301,15 +303,16 @@ def load_toml(path: Path) -> dict[str, Any]:
             close = difflib.get_close_matches(name, fields, n=1)
             hint = f"; did you mean {close[0]!r}?" if close else f"; known: {sorted(fields)}"
             raise ConfigurationError(f"{path}: unknown setting {key!r}{hint}")
-        expected = _TYPES[str(fields[name].type)]
+        kind = str(fields[name].type)
+        expected = _TYPES[kind]
         # bool is an int to Python, not to a user: epochs = true is a mistake.
         wrong = not isinstance(value, expected) or (
             isinstance(value, bool) and bool not in expected
         )
         if isinstance(value, list):
-            numbers = int if name == "hidden" else int | float
+            items = _LIST_ITEMS[kind]
             wrong = wrong or not all(
-                isinstance(v, numbers) and not isinstance(v, bool) for v in value
+                isinstance(v, items) and not isinstance(v, bool) for v in value
             )
         if wrong:
             kinds = " or ".join(t.__name__ for t in expected)
