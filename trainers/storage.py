@@ -77,7 +77,7 @@ def require_checkpoint(directory: Path) -> None:
     if not (directory / CHECKPOINT).exists():
         raise CheckpointError(
             f"{directory} is not a finished run directory: it holds no finished iteration "
-            f"(no {CHECKPOINT}); to resume, start a new run instead"
+            f"(no {CHECKPOINT}), so nothing to resume: start a new run instead"
         )
 
 
