@@ -23,16 +23,17 @@ out of a search's reach".
 from __future__ import annotations
 
 import argparse
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.bench_seeds import FRESH_SAMPLES, FRESH_SEED, finished_run
+from benchmarks.bench_seeds import FRESH_SAMPLES, FRESH_SEED, finished_run, run_problem
 from benchmarks.common import run_trainer, write_section
 from cegil_gym.executors import JoblibExecutor
-from cegil_gym.problems import Problem, make_problem
+from cegil_gym.problems import Problem
 from cegil_gym.rollout import Policy
 from trainers.certificate import judge, uniform_starts
 from trainers.evaluate import load_controller
@@ -83,7 +84,7 @@ def rho_of(policy: Policy, problem: Problem, u: np.ndarray, workers: JoblibExecu
 
 def measure(run_dir: Path, seed: int, samples: int, faces: int) -> Landscape:
     """The landscape of one run's final network."""
-    problem = make_problem("FlyingRobot-v0")
+    problem = run_problem(json.loads((run_dir / "report.json").read_text())["config"])
     policy = load_controller(run_dir / "policy.pt")
     workers = JoblibExecutor(2)
     fresh = uniform_starts(problem.x0, samples, np.random.default_rng(FRESH_SEED))

@@ -101,11 +101,7 @@ def judge_run(run_dir: Path, samples: int, code: int | None = None) -> dict[str,
     report = json.loads((run_dir / "report.json").read_text())
     rows, config = report["iterations"], report["config"]
     torch.set_num_threads(config["torch_threads"])
-    # Runs made before the problem API name the env and its dynamics instead.
-    problem_id = config.get("problem", config.get("env_id"))
-    kwargs = config.get("problem_kwargs", {"dynamics": config.get("dynamics", "differential")})
-    problem = make_problem(problem_id, **kwargs)
-    fresh = fresh_verdict(run_dir, problem, samples)
+    fresh = fresh_verdict(run_dir, run_problem(config), samples)
     return {
         "seed": config["seed"],
         "status": rows[-1]["status"],
@@ -119,6 +115,14 @@ def judge_run(run_dir: Path, samples: int, code: int | None = None) -> dict[str,
         "certificate": report.get("certificate"),
         "report_iterations": rows,
     }
+
+
+def run_problem(config: Mapping[str, Any]) -> Problem:
+    """The problem a run trained on, from its report.json ``config``; runs made before the
+    problem API name the env and its dynamics instead."""
+    problem_id = config.get("problem", config.get("env_id"))
+    kwargs = config.get("problem_kwargs", {"dynamics": config.get("dynamics", "differential")})
+    return make_problem(problem_id, **kwargs)
 
 
 def fresh_verdict(run_dir: Path, problem: Problem, samples: int) -> Certificate:
