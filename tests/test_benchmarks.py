@@ -28,6 +28,7 @@ from benchmarks import (
     bench_landscape,
     bench_learning,
     bench_main_job,
+    bench_network_size,
     bench_seeds,
     bench_stl,
     work,
@@ -598,3 +599,28 @@ def test_landscape_locates_violations_and_samples_the_faces(tiny_run) -> None:
     rows = bench_landscape.table([land]).splitlines()
     assert len(rows) == 2 + len(land.rho) and rows[0].count("|") == rows[1].count("|")
     assert bench_landscape.rates([land]).splitlines()[-1].startswith("| all | ")
+
+
+def test_network_size_rows_say_which_sizes_hold(tiny_run) -> None:
+    """bench_network_size on the tiny run: its row has the phases, sigma and a batch-1 ONNX
+    time; a size holds only when every seed ended clean, and the smallest such size wins."""
+    row = bench_network_size.run_row(tiny_run[0], tiny_run[1], samples=64)
+    assert set(row["phases"]) >= {"expert", "training"} and row["onnx_ms"] > 0
+    assert bench_network_size.size_label("default") == "6 x 256 (default)"
+    assert bench_network_size.size_label("64,32") == "64 - 32"
+    clean = {**row, "code": 0, "certificate": {"violations": 0, "samples": 10}}
+    clean["fresh"] = dataclasses.replace(row["fresh"], violations=0)
+    dirty = {**clean, "fresh": dataclasses.replace(row["fresh"], violations=1)}
+    rows = [
+        {**clean, "size_flag": "default", "size": "6 x 256"},
+        {**clean, "size_flag": "32,32", "size": "2 x 32"},
+        {**dirty, "size_flag": "32,32", "size": "2 x 32"},
+        {**clean, "size_flag": "64,64", "size": "2 x 64"},
+    ]
+    sizes = ["default", "64,64", "32,32"]
+    assert bench_network_size.smallest_that_holds(rows, sizes) == "64,64"
+    assert bench_network_size.smallest_that_holds(rows[2:3], ["32,32"]) is None
+    table = bench_network_size.sizes_table(rows, sizes).splitlines()
+    assert table[4].startswith("| 2 x 32 | 1 of 2 |")  # in the order of `sizes`
+    body = bench_network_size.problem_body("FlyingRobot-v0", rows, sizes)
+    assert "**2 x 64**" in body
