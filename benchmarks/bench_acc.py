@@ -30,9 +30,10 @@ import torch
 
 from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, run_trainer, write_section
 from cegil_gym.envs.adaptive_cruise import PUBLISHED_X0_HIGH, PUBLISHED_X0_LOW
+from cegil_gym.executors import IN_PROCESS, JoblibExecutor
 from cegil_gym.peers import acc_peer
 from cegil_gym.problems import Box, Problem, make_problem
-from cegil_gym.rollout import Policy, rollout
+from cegil_gym.rollout import Policy, RolloutOptions, rollout
 from cegil_gym.stl.mining import ParetoFront, mine_front, similarity_from_fronts
 from trainers.certificate import HELD_OUT_SEED, uniform_starts
 from trainers.policies import load_policy
@@ -42,15 +43,9 @@ PROBLEM_ID = "AdaptiveCruise-v0"
 
 def judge(policy: Policy, problem: Problem, starts: np.ndarray, expert: bool) -> dict[str, Any]:
     """rho of each closed loop and the Pareto front of the traces (the expert one at a time)."""
-    traces = rollout(
-        policy,
-        problem,
-        starts,
-        robustness=True,
-        batched=not expert,
-        n_jobs=2 if expert else 1,
-        catch=problem.expert_failures,
-    )
+    options = RolloutOptions(batched=not expert, robustness=True, catch=problem.expert_failures)
+    executor = JoblibExecutor(2) if expert else IN_PROCESS
+    traces = rollout(policy, problem, starts, options, executor=executor)
     rho = np.array([t.robustness for t in traces])
     front = mine_front(problem.spec, [t.states for t in traces], problem.dt)
     failures = sum(t.failure is not None for t in traces)

@@ -20,9 +20,9 @@ import numpy as np
 
 from benchmarks.common import load_note, median_time, write_section
 from cegil_gym.case_studies import ROBOT_SETTINGS
-from cegil_gym.executors import DaskExecutor, Executor, connect
+from cegil_gym.executors import IN_PROCESS, DaskExecutor, Executor, JoblibExecutor, connect
 from cegil_gym.problems import Problem, make_problem
-from cegil_gym.rollout import Trajectory, rollout
+from cegil_gym.rollout import RolloutOptions, Trajectory, rollout
 from trainers.grid import get_init_samples
 
 LOCAL_WORKERS = 2
@@ -96,17 +96,16 @@ def measure(problem: Problem, starts: np.ndarray, repeats: int, no_ops: int) -> 
     no-op tasks)."""
     expert = problem.make_expert()
 
-    def on(n_jobs: int = 1, executor: Executor | None = None) -> Callable[[np.ndarray], object]:
-        return lambda s: rollout(
-            expert, problem, s, batched=False, n_jobs=n_jobs, executor=executor,
-            catch=problem.expert_failures,
-        )  # fmt: skip
+    options = RolloutOptions(batched=False, catch=problem.expert_failures)
+
+    def on(executor: Executor) -> Callable[[np.ndarray], object]:
+        return lambda s: rollout(expert, problem, s, options, executor=executor)
 
     with connect(f"local:{LOCAL_WORKERS}") as executor:
         simulators = {
-            "joblib 1": on(n_jobs=1),
-            "joblib 2": on(n_jobs=2),
-            "dask": on(executor=executor),
+            "joblib 1": on(IN_PROCESS),
+            "joblib 2": on(JoblibExecutor(2)),
+            "dask": on(executor),
         }
         figures = traces_per_minute(simulators, starts, repeats)
         for name, rate in figures.items():

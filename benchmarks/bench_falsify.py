@@ -65,7 +65,7 @@ from scipy.spatial import cKDTree
 import cegil_gym  # noqa: F401  (registers the problems)
 from benchmarks.common import QUICK_TRAINER_FLAGS, importable, run_trainer, write_section
 from cegil_gym.problems import Problem, make_problem
-from cegil_gym.rollout import Policy, rollout
+from cegil_gym.rollout import Policy, RolloutOptions, rollout
 from trainers import load_policy
 from trainers.cegil_dagger import config_from_flags
 from trainers.certificate import judge, uniform_starts
@@ -240,7 +240,9 @@ def psy_taliro(optimizer_name: str) -> Tool:
             state = x0.low.copy()
             state[free] = [inputs.static[name] for name in names]
             starts.append(state)
-            return rollout(policy, problem, state[None], robustness=True)[0].robustness
+            return rollout(policy, problem, state[None], RolloutOptions(robustness=True))[
+                0
+            ].robustness
 
         options = staliro.TestOptions(
             runs=1,

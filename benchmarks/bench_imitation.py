@@ -45,6 +45,7 @@ from torch import nn
 
 import cegil_gym
 from benchmarks.common import load_note, write_section
+from cegil_gym.executors import local
 from cegil_gym.experts import FlyingRobotMPC
 
 if TYPE_CHECKING:
@@ -230,7 +231,9 @@ def judge_export(
     from trainers.report import expert_reference, learner_front
 
     problem = make_problem(config.problem, **config.problem_kwargs)
-    expert = expert_reference(reference, problem, max_starts=config.judging, n_jobs=config.n_jobs)
+    expert = expert_reference(
+        reference, problem, max_starts=config.judging, executor=local(config.n_jobs)
+    )
     front = learner_front(policy, expert.starts, problem)
     return {
         **judge_policy(policy, samples),

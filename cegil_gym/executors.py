@@ -1,13 +1,16 @@
 """Where the expert's closed loops run: joblib's worker processes here, or a Dask cluster.
 
 An :class:`Executor` runs a function over tasks on worker processes and yields the results in
-task order; :func:`cegil_gym.rollout.rollout` hands it chunks of starts (``executor=``), DAgger's
-labelling hands it traces. Both kinds run again the tasks of a worker process that dies, and
-since each expert trace depends only on its start and previous action (its first solve is
-cold), a re-run task, or a task run on another machine, gives the same traces bit for bit::
+task order: :data:`IN_PROCESS` here, :class:`JoblibExecutor` on this machine's processes,
+:class:`DaskExecutor` on a cluster; :func:`connect` picks one from a command's ``--scheduler``
+and ``--n-jobs``. :func:`cegil_gym.rollout.rollout` hands it chunks of starts (``executor=``),
+DAgger's labelling hands it traces. The worker kinds run again the tasks of a worker process
+that dies, and since each expert trace depends only on its start and previous action (its
+first solve is cold), a re-run task, or a task run on another machine, gives the same traces
+bit for bit::
 
     with connect("tcp://host:8786") as executor:  # or "local:4": 4 processes on this machine
-        traces = rollout(expert, problem, starts, batched=False, executor=executor)
+        traces = rollout(expert, problem, starts, RolloutOptions(batched=False), executor=executor)
 
 A task carries the pickled expert; an NMPC expert pickles as its configuration and a process
 builds its solvers once (:meth:`cegil_gym.experts.nmpc.NMPC.__setstate__`), so a worker builds
@@ -72,6 +75,22 @@ class Executor(Protocol):
         ``tasks`` is drawn from as workers free up, a few tasks per worker ahead of the
         results read, so an iterable that ends early ends the map without running the rest.
         """
+
+
+@dataclass(frozen=True)
+class InProcess:
+    """Every task in this process, one after another: no worker to start, nothing pickled
+    (``--n-jobs 1``; a stateful policy keeps its state from task to task)."""
+
+    workers: ClassVar[int] = 1
+    task_size: ClassVar[int] = 1
+
+    def map(self, fn: Callable[..., T], tasks: Iterable[tuple[Any, ...]]) -> Iterator[T]:
+        return (fn(*task) for task in tasks)
+
+
+IN_PROCESS = InProcess()
+"""The executor that runs everything here, every function's default."""
 
 
 @dataclass(frozen=True)
@@ -256,6 +275,12 @@ def _one_at_a_time(fn: Callable[..., T], *args: Any) -> T:
         return fn(*args)
 
 
+def local(n_jobs: int) -> Executor:
+    """Where ``--n-jobs N`` runs work: in this process for 1, else N loky worker processes
+    (joblib's -1: one per core)."""
+    return IN_PROCESS if n_jobs == 1 else JoblibExecutor(n_jobs)
+
+
 def local_workers(scheduler: str) -> int | None:
     """N of ``local`` (the default, :data:`LOCAL_WORKERS`) or ``local:N``; None for an address.
 
@@ -275,18 +300,23 @@ def local_workers(scheduler: str) -> int | None:
 
 
 @contextmanager
-def connect(scheduler: str | None, timeout: float = CONNECT_TIMEOUT) -> Iterator[Executor | None]:
-    """A :class:`DaskExecutor` on the cluster at ``scheduler``, closed on exit; None for None.
+def connect(
+    scheduler: str | None, n_jobs: int = 1, timeout: float = CONNECT_TIMEOUT
+) -> Iterator[Executor]:
+    """Where a command's parallel work runs, from its ``--scheduler`` and ``--n-jobs``: a
+    :class:`DaskExecutor` on the cluster at ``scheduler``, closed on exit; without one,
+    :func:`local` ``(n_jobs)``.
 
     :param scheduler: an address (``tcp://host:8786``), or ``local`` / ``local:N`` for a
         LocalCluster of N single-threaded worker processes on this machine, started here and
-        closed on exit.
+        closed on exit; None: this machine's processes, ``n_jobs`` of them.
+    :param n_jobs: worker processes without a scheduler (1: this process).
     :param timeout: seconds to wait for the scheduler.
     :raises MissingExtraError: Dask is not installed (naming the extra that installs it).
     :raises ConnectionError: no scheduler answers at ``scheduler`` within ``timeout``.
     """
     if scheduler is None:
-        yield None
+        yield local(n_jobs)
         return
     workers = local_workers(scheduler)
     try:

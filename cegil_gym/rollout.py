@@ -2,13 +2,18 @@
 
 Two paths produce the same :class:`Trajectory` objects:
 
-* :func:`rollout` with ``batched=True``: one ``predict`` call per control step on the whole
-  batch (B, n + m), the plants stepped together by the vector env; for policies that take
-  batches cheaply (the network);
+* :func:`rollout` with ``RolloutOptions(batched=True)`` (the default): one ``predict`` call
+  per control step on the whole batch (B, n + m), the plants stepped together by the vector
+  env; for policies that take batches cheaply (the network);
 * ``batched=False``: one episode at a time through the single env, so that a stateful solver
-  keeps its warm start along the trajectory (the expert); ``n_jobs > 1`` spreads the episodes
-  over worker processes with joblib, ``executor`` over those of a Dask cluster
-  (:mod:`cegil_gym.executors`).
+  keeps its warm start along the trajectory (the expert); an ``executor`` other than
+  :data:`~cegil_gym.executors.IN_PROCESS` spreads the episodes over its worker processes
+  (joblib's, a Dask cluster's: :mod:`cegil_gym.executors`).
+
+What to simulate is one :class:`RolloutOptions`, where one :class:`~cegil_gym.executors.Executor`::
+
+    traces = rollout(expert, problem, starts, RolloutOptions(batched=False, robustness=True),
+                     executor=JoblibExecutor(2))
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from cegil_gym.executors import Executor, JoblibExecutor
+from cegil_gym.executors import IN_PROCESS, Executor, InProcess
 from cegil_gym.problems import Problem, check_points
 from cegil_gym.stl import robustness
 from cegil_gym.stl.mining import trace_signals
@@ -105,25 +110,51 @@ class Settle:
         return bool((np.ptp(window, axis=0) < self.width).all())
 
 
+@dataclass(frozen=True)
+class RolloutOptions:
+    """How :func:`rollout` simulates its episodes.
+
+    :param steps: control steps per episode (None: the env's ``max_episode_steps``).
+    :param batched: one ``predict`` on the whole batch per step (vector env), else one
+        episode at a time (single env, warm starts kept along each episode). An env
+        registered without a ``vector_entry_point`` is always run one episode at a time.
+    :param robustness: set each trajectory's ``robustness`` to rho(Phi(params)) at t = 0.
+    :param params: the valuation (None: the spec's p_bar).
+    :param progress: show a progress bar (unbatched path).
+    :param catch: exceptions of ``predict`` that end an episode early instead of the whole
+        rollout (unbatched path), e.g. the expert's ``ExpertFailure``; the trajectory keeps
+        the steps before and says why in ``failure``.
+    :param settle: end an episode of the unbatched path early once it has settled (see
+        :class:`Settle`); such a trajectory is shorter than ``steps`` without ``terminated``.
+    """
+
+    steps: int | None = None
+    batched: bool = True
+    robustness: bool = False
+    params: Mapping[str, float] | None = None
+    progress: bool = False
+    catch: tuple[type[Exception], ...] = ()
+    settle: Settle | None = None
+
+
 def _episode_single(
     policy: Policy,
     problem: Problem,
     env: gym.Env,
     state: np.ndarray,
     prev: np.ndarray,
-    steps: int,
-    catch: tuple[type[Exception], ...],
-    settle: Settle | None = None,
+    options: RolloutOptions,
 ) -> Trajectory:
     obs, info = env.reset(options={"initial_state": state, "previous_action": prev})
     observations, actions, substates = [], [], [info["substates"]]
     plant_states = []
     terminated, failure = False, None
     episode_start = np.array([True])
-    for _ in range(steps):
+    settle = options.settle
+    for _ in range(options.steps):
         try:
             action, _ = policy.predict(obs, episode_start=episode_start, deterministic=True)
-        except catch as e:
+        except options.catch as e:
             failure = f"{type(e).__name__}: {e}"
             break
         episode_start = np.array([False])
@@ -161,18 +192,16 @@ def _episodes_single(
     problem: Problem,
     states: np.ndarray,
     prevs: np.ndarray,
-    steps: int,
-    progress: bool,
-    catch: tuple[type[Exception], ...],
-    settle: Settle | None = None,
+    options: RolloutOptions,
 ) -> list[Trajectory]:
-    env = gym.make(problem.env_id, max_episode_steps=steps, **problem.env_kwargs)
+    """The unbatched path's episodes, one after another in one env (``options.steps`` set)."""
+    env = gym.make(problem.env_id, max_episode_steps=options.steps, **problem.env_kwargs)
     rows = zip(states, prevs, strict=True)
-    if progress:
+    if options.progress:
         from tqdm.auto import tqdm
 
         rows = tqdm(rows, total=len(states), desc="nominal traces", unit="trace")
-    return [_episode_single(policy, problem, env, s, p, steps, catch, settle) for s, p in rows]
+    return [_episode_single(policy, problem, env, s, p, options) for s, p in rows]
 
 
 def has_vector_env(problem: Problem) -> bool:
@@ -222,47 +251,29 @@ def rollout(
     policy: Policy,
     problem: Problem,
     initial_states: Sequence[np.ndarray] | np.ndarray,
+    options: RolloutOptions = RolloutOptions(),  # frozen: one default for every call is safe
     *,
     previous_actions: np.ndarray | None = None,
-    steps: int | None = None,
-    robustness: bool = False,
-    params: Mapping[str, float] | None = None,
-    batched: bool = True,
-    n_jobs: int = 1,
-    executor: Executor | None = None,
-    progress: bool = False,
-    catch: tuple[type[Exception], ...] = (),
-    settle: Settle | None = None,
+    executor: Executor = IN_PROCESS,
 ) -> list[Trajectory]:
     """Simulate ``policy`` in closed loop on ``problem``'s plant from each initial state.
 
     :param policy: any object with SB3's ``predict``.
     :param problem: the plant (env id and kwargs, trace sample period, state dimension).
     :param initial_states: (N, n) states inside the env's state box.
+    :param options: how to simulate (:class:`RolloutOptions`).
     :param previous_actions: (N, m) u_{-1} in the env's action units (default 0).
-    :param steps: control steps per episode (default: the env's ``max_episode_steps``).
-    :param robustness: set each trajectory's ``robustness`` to rho(Phi(params)) at t = 0.
-    :param params: the valuation (default: the spec's p_bar).
-    :param batched: one ``predict`` on the whole batch per step (vector env), else one
-        episode at a time (single env, warm starts kept along each episode). An env
-        registered without a ``vector_entry_point`` is always run one episode at a time.
-    :param n_jobs: worker processes for the unbatched path (joblib), without ``executor``.
-    :param executor: where the unbatched path's chunks run instead, e.g. a Dask cluster
-        (:func:`cegil_gym.executors.connect`).
-    :param progress: show a progress bar (unbatched path).
-    :param catch: exceptions of ``predict`` that end an episode early instead of the whole
-        rollout (unbatched path), e.g. the expert's ``ExpertFailure``; the trajectory keeps
-        the steps before and says why in ``failure``.
-    :param settle: end an episode of the unbatched path early once it has settled (see
-        :class:`Settle`); such a trajectory is shorter than ``steps`` without ``terminated``.
+    :param executor: where the unbatched path's episodes run, in chunks (the batched path
+        runs here: one vectorised call per step needs no workers).
     :raises ValueError: bad shapes, or ``settle`` with ``robustness`` or ``batched``: rho of a
         shortened trace is not the episode's.
     """
-    vectorised = batched and has_vector_env(problem)
-    if settle is not None and (robustness or vectorised):
+    vectorised = options.batched and has_vector_env(problem)
+    if options.settle is not None and (options.robustness or vectorised):
         raise ValueError("settle ends episodes early: it needs batched=False, robustness=False")
     states = check_points(np.atleast_2d(initial_states), problem.state_dim, "initial_states")
-    steps = problem.episode_steps if steps is None else steps
+    if options.steps is None:
+        options = dataclasses.replace(options, steps=problem.episode_steps)
     prevs = (
         np.zeros((len(states), problem.action_dim))
         if previous_actions is None
@@ -276,17 +287,14 @@ def rollout(
     if len(states) == 0:
         return []
     if vectorised:
-        trajectories = _episodes_batched(policy, problem, states, prevs, steps)
-    elif executor is None and n_jobs == 1:
-        trajectories = _episodes_single(
-            policy, problem, states, prevs, steps, progress, catch, settle
-        )
+        trajectories = _episodes_batched(policy, problem, states, prevs, options.steps)
+    elif isinstance(executor, InProcess):  # one bar tick per trace, no chunks to pickle
+        trajectories = _episodes_single(policy, problem, states, prevs, options)
     else:
-        executor = executor or JoblibExecutor(n_jobs)
-        trajectories = _parallel(
-            policy, problem, states, prevs, steps, executor, progress, catch, settle
-        )
-    return with_robustness(trajectories, problem, params) if robustness else trajectories
+        trajectories = _parallel(policy, problem, states, prevs, options, executor)
+    if options.robustness:
+        return with_robustness(trajectories, problem, options.params)
+    return trajectories
 
 
 def _parallel(
@@ -294,11 +302,8 @@ def _parallel(
     problem: Problem,
     states: np.ndarray,
     prevs: np.ndarray,
-    steps: int,
+    options: RolloutOptions,
     executor: Executor,
-    progress: bool,
-    catch: tuple[type[Exception], ...],
-    settle: Settle | None,
 ) -> list[Trajectory]:
     """The unbatched path on an executor's worker processes, chunk by chunk, in order.
 
@@ -307,11 +312,11 @@ def _parallel(
     """
     tasks = min(math.ceil(len(states) / executor.task_size), 4 * executor.workers)
     chunks = np.array_split(np.arange(len(states)), tasks)
+    quiet = dataclasses.replace(options, progress=False)  # the bar counts chunks, here
     results = executor.map(
-        _episodes_single,
-        [(policy, problem, states[c], prevs[c], steps, False, catch, settle) for c in chunks],
+        _episodes_single, [(policy, problem, states[c], prevs[c], quiet) for c in chunks]
     )
-    if progress:
+    if options.progress:
         from tqdm.auto import tqdm
 
         results = tqdm(results, total=len(chunks), desc="nominal traces", unit="chunk")
@@ -322,7 +327,11 @@ def label(
     policy: Policy, observations: np.ndarray, action_dim: int, catch: tuple[type[Exception], ...]
 ) -> tuple[np.ndarray, np.ndarray]:
     """The policy's action at each observation (0 where ``predict`` raised one of ``catch``),
-    and which got one: DAgger's expert labels, one task of a worker process.
+    and which got one: DAgger's expert labels, one task of an executor.
+
+    The first observation starts an episode (a stateful expert drops its warm start), so a
+    task's labels are the same in this process, in a worker that unpickled the expert, or
+    run again after a worker died.
 
     Here and not in ``trainers.dagger``, whose import loads torch and stable-baselines3: a
     worker that unpickles this function loads only the expert's modules (loky restarted
@@ -332,7 +341,7 @@ def label(
     solved = np.ones(len(observations), dtype=bool)
     for i, o in enumerate(observations):
         try:
-            actions[i] = policy.predict(o)[0]
+            actions[i] = policy.predict(o, episode_start=np.array([i == 0]))[0]
         except catch:
             solved[i] = False
     return actions, solved

@@ -30,7 +30,7 @@ import numpy as np
 import cegil_gym  # registers FlyingRobot-v0 and its problem
 from cegil_gym.experts import FlyingRobotMPC
 from cegil_gym.problems import make_problem
-from cegil_gym.rollout import rollout
+from cegil_gym.rollout import RolloutOptions, rollout
 from cegil_gym.wrappers import STLMonitor
 
 
@@ -63,8 +63,8 @@ def rollout_robustness(start: np.ndarray, steps: int) -> float:
     """rho of the expert's closed loop from ``start``, through ``rollout`` on the problem."""
     problem = make_problem("FlyingRobot-v0")
     # batched=False: one episode at a time, so that the solver keeps its warm start along it.
-    (trace,) = rollout(FlyingRobotMPC(), problem, [start], steps=steps, robustness=True,
-                       batched=False)  # fmt: skip
+    options = RolloutOptions(steps=steps, robustness=True, batched=False)
+    (trace,) = rollout(FlyingRobotMPC(), problem, [start], options)
     return trace.robustness
 
 

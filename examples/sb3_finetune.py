@@ -41,7 +41,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import cegil_gym  # registers FlyingRobot-v0 and its problem
 from cegil_gym.problems import Problem, make_problem
-from cegil_gym.rollout import Policy, rollout
+from cegil_gym.rollout import Policy, RolloutOptions, rollout
 from cegil_gym.wrappers import STLMonitor
 from trainers import cegil_dagger, load_policy
 
@@ -81,7 +81,9 @@ def ppo_from(policy: ActorCriticPolicy, n_envs: int, log_std: float, **ppo_kwarg
 
 def robustness(policy: Policy, problem: Problem, starts: np.ndarray) -> np.ndarray:
     """rho of Phi(p_bar) of ``policy``'s closed loop from each start (batched rollouts)."""
-    return np.array([t.robustness for t in rollout(policy, problem, starts, robustness=True)])
+    return np.array(
+        [t.robustness for t in rollout(policy, problem, starts, RolloutOptions(robustness=True))]
+    )
 
 
 def summary(rho: np.ndarray) -> str:

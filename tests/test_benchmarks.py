@@ -35,7 +35,7 @@ from benchmarks import (
 )
 from benchmarks.common import BENCHMARKS_MD, QUICK_TRAINER_FLAGS
 from cegil_gym.problems import make_problem
-from cegil_gym.rollout import Policy, rollout
+from cegil_gym.rollout import Policy, RolloutOptions, rollout
 from trainers.cegil_dagger import _parser as trainer_parser
 from trainers.cegil_dagger import config_from_flags
 from trainers.config import Config
@@ -163,7 +163,10 @@ def test_psy_taliro_adapter_drives_our_closed_loop() -> None:
     assert problem.x0.contains(starts).all()
     np.testing.assert_array_equal(search.starts, starts)
     fresh = problem.make_expert()
-    expected = [rollout(fresh, problem, s[None], robustness=True)[0].robustness for s in starts]
+    expected = [
+        rollout(fresh, problem, s[None], RolloutOptions(robustness=True))[0].robustness
+        for s in starts
+    ]
     np.testing.assert_allclose(costs, expected, rtol=0, atol=1e-9)
     assert (costs > 0).all()  # the expert satisfies Phi: the whole budget is spent
 
@@ -196,7 +199,7 @@ def test_corner_row_is_the_first_violating_corner() -> None:
     trainers.falsify's corner order, from rollouts of our own."""
     problem = make_problem("FlyingRobot-v0")
     starts = from_unit(problem.x0, corners(int((~problem.x0.fixed).sum())))
-    traces = rollout(HeadingPD(), problem, starts, robustness=True)
+    traces = rollout(HeadingPD(), problem, starts, RolloutOptions(robustness=True))
     violating = np.flatnonzero([t.robustness < 0 for t in traces])
     assert violating.size and violating[0] > 0  # not the first corner: the order counts
     trials = bench_falsify.corner_phase(HeadingPD(), problem)

@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 from scipy.stats import beta
 
-from cegil_gym.executors import JoblibExecutor
+from cegil_gym.executors import IN_PROCESS, JoblibExecutor
 from cegil_gym.experts import Attempt, ExpertFailure, FlyingRobotMPC
 from cegil_gym.problems import make_problem
-from cegil_gym.rollout import rollout
+from cegil_gym.rollout import RolloutOptions, rollout
 from cegil_gym.specs import PSTLParameter, PSTLSpec, state_norm_signals
 from cegil_gym.stl import parse
 from tests.conftest import assert_map_draws_lazily
@@ -135,7 +135,7 @@ def test_judging_on_workers_equals_judging_here() -> None:
     ]
 
 
-class _InProcess:
+class _ClaimsWorkers:
     """An executor that claims ``workers`` and runs its tasks here, in order."""
 
     task_size = 1
@@ -147,7 +147,9 @@ class _InProcess:
         return (fn(*task) for task in tasks)
 
 
-@pytest.mark.parametrize("executor", [None, JoblibExecutor(2), _InProcess(4), _InProcess(8)])
+@pytest.mark.parametrize(
+    "executor", [IN_PROCESS, JoblibExecutor(2), _ClaimsWorkers(4), _ClaimsWorkers(8)]
+)
 def test_judging_stops_at_the_round_that_holds_the_first_violation(executor) -> None:
     """Rounds of four batches, whatever the workers: batches 0-3 and 4-7 are judged, the
     violation in batch 5 stops it there, the same starts and counter-examples on one process,
@@ -312,9 +314,10 @@ def test_a_killed_worker_loses_no_trace(tmp_path: Path, capfd) -> None:
     robot = make_problem("FlyingRobot-v0")
     starts = uniform_starts(robot.x0, 6, np.random.default_rng(1))
     killer = _DiesOnce(tmp_path / "killed")
-    traces = rollout(killer, robot, starts, batched=False, n_jobs=2, steps=5)
+    options = RolloutOptions(batched=False, steps=5)
+    traces = rollout(killer, robot, starts, options, executor=JoblibExecutor(2))
     assert (tmp_path / "killed").exists() and "a worker process died" in capfd.readouterr().err
-    serial = rollout(FlyingRobotMPC(), robot, starts, batched=False, n_jobs=1, steps=5)
+    serial = rollout(FlyingRobotMPC(), robot, starts, options)
     assert len(traces) == len(serial)
     for got, want in zip(traces, serial, strict=True):
         np.testing.assert_array_equal(got.actions, want.actions)
@@ -337,7 +340,7 @@ class _FailsFrom:
 
 def test_an_expert_that_fails_from_a_start_names_it(tmp_path: Path, capsys) -> None:
     config = Config(n_jobs=1, progress=False, output_dir=str(tmp_path))
-    paper = Helpers(make_problem(config.problem), config, tmp_path)
+    paper = Helpers(make_problem(config.problem), config, tmp_path, IN_PROCESS)
     bad = np.array([3.8, 3.8, 2.0, 1.0, -1.0, 0.5])
     good = np.array([3.8, 3.8, -1.0, 0.0, 0.0, 0.0])
     paper.expert = _FailsFrom(bad)

@@ -13,8 +13,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from cegil_gym.executors import IN_PROCESS
 from cegil_gym.experts import Attempt, ExpertFailure, FlyingRobotMPC
-from cegil_gym.rollout import rollout
+from cegil_gym.rollout import RolloutOptions, rollout
 from trainers.cegil_dagger import _parser, _settings
 from trainers.config import configure
 from trainers.dagger import DAGGER, label_with_expert
@@ -107,7 +108,9 @@ def test_a_failed_label_is_left_out_and_the_rest_keep_their_times(
 ) -> None:
     run = failing_run.run
     starts = np.array([[3.8, 3.8, 2.0, 0.0, 0.0, 0.0], [3.8, 3.8, -1.0, 0.0, 0.0, 0.0]])
-    traces = rollout(run.state.policy, run.problem, starts, steps=3)  # the learner never fails
+    traces = rollout(
+        run.state.policy, run.problem, starts, RolloutOptions(steps=3)
+    )  # the learner never fails
     obs = np.concatenate([t.observations for t in traces])
     fails = obs[:, 2] > THETA_MAX
     assert fails.any() and not fails.all()
@@ -145,7 +148,9 @@ def test_cached_reference_keeps_what_was_left_out(failing_run: _DaggerRun) -> No
     from trainers.report import expert_reference
 
     run = failing_run.run
-    cached = expert_reference(run.dir, run.problem, max_starts=run.config.judging, n_jobs=1)
+    cached = expert_reference(
+        run.dir, run.problem, max_starts=run.config.judging, executor=IN_PROCESS
+    )
     assert len(failing_run.experts) == 2  # no new expert: the traces came from the cache
     np.testing.assert_array_equal(cached.starts, run.paper._reference.starts)
     assert cached.failures == run.paper._reference.failures

@@ -23,10 +23,10 @@ import pytest
 from cegil_gym import executors
 from cegil_gym.case_studies import flying_robot
 from cegil_gym.errors import ClusterError
-from cegil_gym.executors import DaskExecutor, connect, local_workers
+from cegil_gym.executors import DaskExecutor, Executor, connect, local, local_workers
 from cegil_gym.experts import FlyingRobotMPC
 from cegil_gym.problems import Problem, make_problem
-from cegil_gym.rollout import rollout
+from cegil_gym.rollout import RolloutOptions, rollout
 from tests.conftest import TINY_RUN, assert_map_draws_lazily
 from trainers.cegil import epsilon_net_data
 from trainers.cegil_dagger import EXIT_CLUSTER, EXIT_INTERRUPTED
@@ -106,7 +106,9 @@ def test_a_map_on_the_cluster_draws_its_tasks_as_workers_free_up(cluster: DaskEx
     assert_map_draws_lazily(cluster)
 
 
-def _helpers(config: Config, directory: Path, executor: DaskExecutor | None = None) -> Helpers:
+def _helpers(config: Config, directory: Path, executor: Executor | None = None) -> Helpers:
+    """The run's helpers on ``executor``, by default its ``n_jobs`` processes."""
+    executor = local(config.n_jobs) if executor is None else executor
     return Helpers(make_problem(config.problem), config, directory, executor)
 
 
@@ -115,7 +117,7 @@ def test_dagger_labels_on_the_cluster(cluster: DaskExecutor, tmp_path: Path) -> 
     serial, on_cluster = _helpers(config, tmp_path), _helpers(config, tmp_path, cluster)
     x0 = serial.problem.x0
     starts = np.random.default_rng(0).uniform(x0.low, x0.high, (3, 6))
-    traces = rollout(serial.expert, serial.problem, starts, batched=False, steps=6)
+    traces = rollout(serial.expert, serial.problem, starts, RolloutOptions(batched=False, steps=6))
     empty = LoopState.empty(serial.problem).dataset
     want = label_with_expert(serial, traces, empty, IterationWork(2))
     _same_dataset(label_with_expert(on_cluster, traces, empty, IterationWork(2)), want)

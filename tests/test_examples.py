@@ -19,7 +19,7 @@ import torch
 from stable_baselines3 import PPO
 
 from cegil_gym.problems import check_problem, list_problems, make_problem
-from cegil_gym.rollout import rollout
+from cegil_gym.rollout import RolloutOptions, rollout
 from examples import custom_problem, quick_start, sb3_finetune
 from trainers import cegil_dagger, load_policy
 from trainers.cegil_dagger import EXIT_CODES
@@ -68,8 +68,8 @@ def test_custom_problem_is_a_valid_problem():
     # and the vector env (the network's rollouts) simulate the same plant.
     corners = np.array([[-1.0, -1.0], [-1.0, 1.0], [1.0, -1.0], [1.0, 1.0]])
     expert = problem.make_expert()
-    single = rollout(expert, problem, corners, robustness=True, batched=False)
-    batched = rollout(expert, problem, corners, robustness=True)
+    single = rollout(expert, problem, corners, RolloutOptions(robustness=True, batched=False))
+    batched = rollout(expert, problem, corners, RolloutOptions(robustness=True))
     rho = np.array([t.robustness for t in single])
     assert (rho > 0).all()
     np.testing.assert_allclose([t.robustness for t in batched], rho, atol=1e-9)

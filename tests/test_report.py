@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cegil_gym.executors import IN_PROCESS
 from cegil_gym.problems import make_problem
 from cegil_gym.stl.mining import ParetoFront, similarity, similarity_from_fronts
 from trainers import load_policy
@@ -59,7 +60,7 @@ def test_per_iteration_fronts_from_the_cached_expert(run_dir: Path) -> None:
     config = Config(**run["config"])
     problem = make_problem(config.problem, **config.problem_kwargs)
     (run_dir / EXPERT_TRACES).unlink(missing_ok=True)  # an earlier test's report cached it
-    simulated = expert_reference(run_dir, problem, max_starts=8, n_jobs=1)  # fills it
+    simulated = expert_reference(run_dir, problem, max_starts=8, executor=IN_PROCESS)  # fills it
     assert (run_dir / EXPERT_TRACES).exists()
     no_expert = dataclasses.replace(problem, expert=_no_expert)
     reference = expert_reference(run_dir, no_expert, max_starts=8)  # from the cache
@@ -148,7 +149,7 @@ def test_report_rejects_a_bad_scheduler_and_lets_a_bug_through(
         main([str(tmp_path), "--scheduler", "local:0"])
     assert stop.value.code == 2 and "'local:N' needs N >= 1" in capsys.readouterr().err
 
-    def broken(scheduler: str | None) -> None:
+    def broken(scheduler: str | None, n_jobs: int) -> None:
         raise ValueError("boom")
 
     monkeypatch.setattr(report, "connect", broken)

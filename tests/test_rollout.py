@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from cegil_gym.envs import X0_HIGH, X0_LOW
+from cegil_gym.executors import IN_PROCESS, JoblibExecutor, connect, local
 from cegil_gym.experts import FlyingRobotMPC
 from cegil_gym.problems import make_problem
-from cegil_gym.rollout import Settle, rollout, trace_robustness
+from cegil_gym.rollout import RolloutOptions, Settle, label, rollout, trace_robustness
 
 ROBOT = make_problem("FlyingRobot-v0")
 
@@ -29,8 +30,8 @@ def starts() -> np.ndarray:
 
 
 def test_batched_equals_single(starts):
-    batched = rollout(Linear(), ROBOT, starts, robustness=True)
-    single = rollout(Linear(), ROBOT, starts, robustness=True, batched=False)
+    batched = rollout(Linear(), ROBOT, starts, RolloutOptions(robustness=True))
+    single = rollout(Linear(), ROBOT, starts, RolloutOptions(robustness=True, batched=False))
     for b, s in zip(batched, single, strict=True):
         assert b.states.shape == (1 + 8 * b.steps, 6)
         np.testing.assert_allclose(b.states, s.states, rtol=0, atol=1e-12)
@@ -46,7 +47,7 @@ def test_terminated_episodes_are_cut_where_they_leave_the_box():
     flee.gain = np.zeros((8, 2))
     flee.gain[3] = 10.0  # full thrust along theta = 0 once moving right
     for path in (True, False):
-        (t,) = rollout(flee, ROBOT, fast, batched=path)
+        (t,) = rollout(flee, ROBOT, fast, RolloutOptions(batched=path))
         assert t.terminated and t.steps < 38
         assert np.abs(t.states[-1]).max() > 20 and np.abs(t.states[:-8]).max() <= 20
 
@@ -60,10 +61,45 @@ def test_observations_and_actions_line_up(starts):
 
 def test_expert_parallel_equals_serial(starts):
     expert = FlyingRobotMPC()
-    serial = rollout(expert, ROBOT, starts[:4], batched=False)
-    parallel = rollout(expert, ROBOT, starts[:4], batched=False, n_jobs=2)
+    serial = rollout(expert, ROBOT, starts[:4], RolloutOptions(batched=False))
+    parallel = rollout(
+        expert, ROBOT, starts[:4], RolloutOptions(batched=False), executor=JoblibExecutor(2)
+    )
     for s, p in zip(serial, parallel, strict=True):
         np.testing.assert_allclose(p.states, s.states, rtol=0, atol=1e-9)
+
+
+def test_where_to_run_is_one_executor() -> None:
+    assert local(1) is IN_PROCESS and local(3) == JoblibExecutor(3)
+    with connect(None) as here, connect(None, 2) as there:
+        assert here is IN_PROCESS and there == JoblibExecutor(2)
+
+
+class Counting:
+    """A stateful expert: its action counts the calls since the episode's start."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        if episode_start is not None and np.asarray(episode_start).any():
+            self.calls = 0
+        self.calls += 1
+        return np.array([self.calls, 0.0], dtype=np.float32), state
+
+
+def test_expert_labels_are_the_same_here_and_in_workers(starts):
+    """A labelling task starts an episode wherever it runs: in this process the expert's
+    state from an earlier task does not carry over, as it does not into a worker's copy."""
+    expert = Counting()
+    expert.predict(starts[0])  # some state, pickled with it to the workers
+    observations = [np.zeros((3, 8)), np.zeros((2, 8))]
+    jobs = [(expert, obs, ROBOT.action_dim, ()) for obs in observations]
+    here = list(IN_PROCESS.map(label, jobs))
+    there = list(JoblibExecutor(2).map(label, jobs))
+    for (a, _), (b, _) in zip(here, there, strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(here[1][0][:, 0], [1, 2])
 
 
 def test_ragged_robustness_equals_one_by_one(starts):
@@ -87,9 +123,10 @@ def test_a_plant_that_holds_still_ends_its_episode_once_settled():
     fast = [3.8, 3.8, 0.0, 0.3, 0.0, 0.0]  # 0.24 over two steps
     starts = np.array([still, slow, fast])
     settle = Settle(np.full(6, 0.2), steps=2)
-    whole = rollout(coast, ROBOT, starts, batched=False)
-    for n_jobs in (1, 2):
-        settled = rollout(coast, ROBOT, starts, batched=False, settle=settle, n_jobs=n_jobs)
+    whole = rollout(coast, ROBOT, starts, RolloutOptions(batched=False))
+    for executor in (IN_PROCESS, JoblibExecutor(2)):
+        options = RolloutOptions(batched=False, settle=settle)
+        settled = rollout(coast, ROBOT, starts, options, executor=executor)
         assert [t.steps for t in settled] == [3, 3, 38]
         assert not any(t.terminated for t in settled)
         for s, w in zip(settled, whole, strict=True):
@@ -109,6 +146,11 @@ def test_settle_judges_the_last_steps_only():
 def test_settle_refuses_what_needs_whole_episodes(starts):
     settle = Settle(np.full(6, 0.2), steps=2)
     with pytest.raises(ValueError, match="settle ends episodes early"):
-        rollout(Linear(), ROBOT, starts[:1], batched=False, robustness=True, settle=settle)
+        rollout(
+            Linear(),
+            ROBOT,
+            starts[:1],
+            RolloutOptions(batched=False, robustness=True, settle=settle),
+        )
     with pytest.raises(ValueError, match="settle ends episodes early"):
-        rollout(Linear(), ROBOT, starts[:1], settle=settle)
+        rollout(Linear(), ROBOT, starts[:1], RolloutOptions(settle=settle))

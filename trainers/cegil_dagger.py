@@ -34,7 +34,7 @@ import signal
 import sys
 import time
 from collections.abc import Sequence
-from contextlib import ExitStack
+from contextlib import AbstractContextManager, ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +42,7 @@ import torch
 
 from cegil_gym import interrupts
 from cegil_gym.errors import ClusterError, InputError
-from cegil_gym.executors import connect
+from cegil_gym.executors import Executor, connect
 from cegil_gym.problems import check_problem
 from trainers.bc import BC
 from trainers.cegil import CEGIL
@@ -132,15 +132,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             settings = _settings(args)
             if args.resume is not None:
-                run = Run.resume(
-                    args.resume, settings, lambda c: cluster.enter_context(connect(c.scheduler))
-                )
+                connect_to = lambda c: cluster.enter_context(_executor(c))  # noqa: E731
+                run = Run.resume(args.resume, settings, connect_to)
             else:
                 config, problem = configure(settings)
                 check_problem(problem)
                 # a bad --policy or --hidden fails here, not later
                 make_policy(config.policy, *problem.spaces, **config.policy_kwargs())
-                executor = cluster.enter_context(connect(config.scheduler))  # before the run dir
+                executor = cluster.enter_context(_executor(config))  # before the run dir
                 name = f"{problem.id}__{config.algorithm}__{config.seed}__{int(time.time())}"
                 directory = Path(config.output_dir) / name
                 directory.mkdir(parents=True, exist_ok=False)
@@ -149,6 +148,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(str(e))
         with interrupts.stop_signals():
             return _train(run, resumed=args.resume is not None)
+
+
+def _executor(config: Config) -> AbstractContextManager[Executor]:
+    """Where the run's parallel work goes: its ``--scheduler``, else ``--n-jobs`` processes."""
+    return connect(config.scheduler, config.n_jobs)
 
 
 def _import_torch_dynamo() -> None:
@@ -187,7 +191,7 @@ def _train(run: Run, resumed: bool) -> int:
     elapsed = time.perf_counter() - started
     try:
         with interrupts.as_keyboard_interrupt():
-            report(run.dir, n_jobs=run.config.n_jobs, executor=run.paper.executor)
+            report(run.dir, executor=run.paper.executor)
             interrupts.check()
     except KeyboardInterrupt:
         return _interrupted_report(run)

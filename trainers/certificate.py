@@ -26,9 +26,9 @@ from typing import Any
 import numpy as np
 
 from cegil_gym.errors import ConfigurationError
-from cegil_gym.executors import Executor
+from cegil_gym.executors import IN_PROCESS, Executor
 from cegil_gym.problems import Box, Problem
-from cegil_gym.rollout import Policy, Trajectory, rollout
+from cegil_gym.rollout import Policy, RolloutOptions, Trajectory, rollout
 from cegil_gym.stl import violated, worst_first
 
 HELD_OUT_SEED = 12345
@@ -93,7 +93,7 @@ def judge(
     *,
     keep_counter_examples: bool = False,
     batch_size: int = BATCH_SIZE,
-    executor: Executor | None = None,
+    executor: Executor = IN_PROCESS,
     stop_at_violation: bool = False,
 ) -> Judgement:
     """Simulate ``policy`` from every start in batches; keep only rho (and violating traces).
@@ -110,7 +110,6 @@ def judge(
     """
     batches = [starts[b : b + batch_size] for b in range(0, len(starts), batch_size)]
     tasks = [(policy, problem, batch, keep_counter_examples) for batch in batches]
-    workers = 1 if executor is None else executor.workers
     judged = len(tasks)  # lowered to the end of the first round that holds a violation
 
     def until_judged() -> Iterator[tuple[Any, ...]]:
@@ -121,7 +120,7 @@ def judge(
             yield task
 
     results: list[tuple[np.ndarray, list[Trajectory]]] = []
-    if executor is None or workers < 2 or len(tasks) < 2:
+    if executor.workers < 2 or len(tasks) < 2:
         outcomes: Iterator[tuple[np.ndarray, list[Trajectory]]] = (
             _judge_batch(*task) for task in until_judged()
         )
@@ -142,7 +141,7 @@ def _judge_batch(
     policy: Policy, problem: Problem, starts: np.ndarray, keep_counter_examples: bool
 ) -> tuple[np.ndarray, list[Trajectory]]:
     """rho of each start of one batch, and its violating traces if kept."""
-    traces = rollout(policy, problem, starts, robustness=True)
+    traces = rollout(policy, problem, starts, RolloutOptions(robustness=True))
     rho = np.array([t.robustness for t in traces], dtype=np.float64)
     return rho, [t for t in traces if keep_counter_examples and violated(t.robustness)]
 
@@ -156,7 +155,7 @@ def validate(
     problem: Problem,
     samples: int,
     rng: np.random.Generator,
-    executor: Executor | None = None,
+    executor: Executor = IN_PROCESS,
     stop_at_violation: bool = True,
 ) -> Judgement:
     """The loop's check after an unsuccessful falsification: violating traces, worst first.
@@ -232,7 +231,7 @@ def certify(
     *,
     confidence: float = 0.95,
     seed: int = HELD_OUT_SEED,
-    executor: Executor | None = None,
+    executor: Executor = IN_PROCESS,
 ) -> tuple[Certificate, Judgement]:
     """The certificate of ``policy`` on ``samples`` held-out uniform starts, and their rho."""
     starts = uniform_starts(problem.x0, samples, np.random.default_rng(seed))

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.base_class import BasePolicy
 
-from cegil_gym.rollout import Policy, Trajectory, label, rollout
+from cegil_gym.rollout import Policy, RolloutOptions, Trajectory, label, rollout
 from trainers.cegil import epsilon_net_data
 from trainers.certificate import uniform_starts
 from trainers.dataset import Dataset
@@ -69,7 +69,7 @@ def label_with_expert(
     """
     m, catch = paper.problem.action_dim, paper.problem.expert_failures
     jobs = [(paper.expert, t.observations, m, catch) for t in traces]
-    labels = list(paper.workers.map(label, jobs))
+    labels = list(paper.executor.map(label, jobs))
     solved = np.concatenate([ok for _, ok in labels])
     work.expert_solves += int(solved.sum())
     work.expert_failures += int((~solved).sum())
@@ -113,7 +113,8 @@ def dagger_data(state: LoopState, paper: Helpers, work: IterationWork) -> Datase
     beta = ExponentialBeta(config.dagger_beta)(k)
     mixture = _Mixture(paper.expert, state.policy, beta, config.seed + k)
     catch = paper.problem.expert_failures
-    traces = rollout(mixture, paper.problem, starts, batched=False, catch=catch)
+    # In this process: the mixture draws from its own generator, step after step.
+    traces = rollout(mixture, paper.problem, starts, RolloutOptions(batched=False, catch=catch))
     work.expert(traces, solves=mixture.expert_solves)
     paper.visit(traces, work)
     return label_with_expert(paper, traces, state.dataset, work)

@@ -18,9 +18,9 @@ import numpy as np
 import torch
 from stable_baselines3.common.base_class import BasePolicy
 
-from cegil_gym.executors import Executor, JoblibExecutor
+from cegil_gym.executors import Executor
 from cegil_gym.problems import Problem
-from cegil_gym.rollout import Policy, Settle, Trajectory, rollout
+from cegil_gym.rollout import Policy, RolloutOptions, Settle, Trajectory, rollout
 from cegil_gym.stl.mining import similarity_from_fronts
 from trainers.certificate import validate
 from trainers.config import Config
@@ -43,23 +43,16 @@ class Helpers:
     """The paper's helpers for one run: its problem, settings, state grid, expert and workers.
 
     :param directory: the run's directory, where the expert's judging traces are cached.
-    :param executor: where the expert's simulations run (a Dask cluster); None: joblib with
-        ``config.n_jobs`` processes.
+    :param executor: where the expert's simulations and the validation's batches run
+        (:func:`cegil_gym.executors.connect` of the run's ``scheduler`` and ``n_jobs``).
     """
 
-    def __init__(
-        self, problem: Problem, config: Config, directory: Path, executor: Executor | None = None
-    ):
+    def __init__(self, problem: Problem, config: Config, directory: Path, executor: Executor):
         self.problem, self.config, self.dir, self.executor = problem, config, directory, executor
         self.grid = StateGrid(problem.state_box, config.state_eps)
         self.expert = problem.make_expert()
         self.progress = sys.stdout.isatty() if config.progress is None else config.progress
         self._reference: ExpertReference | None = None
-
-    @property
-    def workers(self) -> Executor:
-        """Where parallel work goes: the Dask cluster, else ``n_jobs`` processes."""
-        return self.executor or JoblibExecutor(self.config.n_jobs)
 
     def sim_nominal(
         self,
@@ -76,11 +69,13 @@ class Helpers:
         ``expert_failures``) keeps its steps before the failure; the failures are counted.
         """
         with work.timed("expert"):
-            traces = rollout(
-                self.expert, self.problem, states, previous_actions=previous_actions,
-                batched=False, n_jobs=self.config.n_jobs, executor=self.executor,
-                progress=self.progress, catch=self.problem.expert_failures,
+            options = RolloutOptions(
+                batched=False, progress=self.progress, catch=self.problem.expert_failures,
                 settle=self._settle(),
+            )  # fmt: skip
+            traces = rollout(
+                self.expert, self.problem, states, options,
+                previous_actions=previous_actions, executor=self.executor,
             )  # fmt: skip
         work.expert(traces)
         self.visit(traces, work)
@@ -156,7 +151,7 @@ class Helpers:
         certificate's starts."""
         rng = np.random.default_rng((self.config.seed, work.k, VALIDATION_STREAM))
         work.validated = validate(
-            controller, self.problem, self.config.validation, rng, executor=self.workers,
+            controller, self.problem, self.config.validation, rng, executor=self.executor,
             stop_at_violation=self.config.validation_stop,
         )  # fmt: skip
         return work.validated.counter_examples
@@ -216,7 +211,7 @@ class Helpers:
             if self._reference is None:
                 self._reference = expert_reference(
                     self.dir, self.problem, max_starts=self.config.judging,
-                    n_jobs=self.config.n_jobs, executor=self.executor,
+                    executor=self.executor,
                 )  # fmt: skip
                 work.expert_failures += self._reference.failures
             front = learner_front(numpy_form(policy), self._reference.starts, self.problem)

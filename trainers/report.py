@@ -41,9 +41,9 @@ import numpy as np
 import torch
 
 from cegil_gym.errors import CheckpointError, InputError, SpecificationError
-from cegil_gym.executors import Executor, connect
+from cegil_gym.executors import Executor, connect, local
 from cegil_gym.problems import Box, Problem, make_problem
-from cegil_gym.rollout import Policy, rollout
+from cegil_gym.rollout import Policy, RolloutOptions, rollout
 from cegil_gym.specs import PSTLSpec
 from cegil_gym.stl.mining import ParetoFront, check_monotone, mine_front, similarity_from_fronts
 from cegil_gym.stl.semantics import violated
@@ -66,6 +66,9 @@ PICTURES = {
     "rmse": "rmse.png",
     "robustness": "robustness.png",
 }
+REPORT_WORKERS = 2
+"""Worker processes of the expert's judging traces when a report is made without the run's
+executor (as the trainer's default ``--n-jobs``)."""
 JUDGING_SEED = 271828
 """Seed of sigma's judging starts: not the certificate's (``HELD_OUT_SEED``) nor a run's."""
 RASTER = 400  # pixels per axis of the False-domain raster of Fig. 2
@@ -117,7 +120,6 @@ def expert_reference(
     problem: Problem,
     *,
     max_starts: int = 32,
-    n_jobs: int = 2,
     executor: Executor | None = None,
 ) -> ExpertReference:
     """The expert's traces from the run's judging starts (cached in the run) and their front.
@@ -131,8 +133,7 @@ def expert_reference(
         the same starts and plant, else (re)written.
     :param problem: the run's problem (X0, spec, expert).
     :param max_starts: how many judging starts (:func:`judging_starts`).
-    :param n_jobs: worker processes for the expert.
-    :param executor: where the expert runs instead (a Dask cluster, ``--scheduler``).
+    :param executor: where the expert runs (None: :data:`REPORT_WORKERS` local processes).
     """
     starts = judging_starts(problem.x0, max_starts)
     path = Path(directory) / EXPERT_TRACES
@@ -140,8 +141,9 @@ def expert_reference(
     cached = _load_traces(path, starts, plant)
     if cached is None:
         expert, catch = problem.make_expert(), problem.expert_failures
+        options = RolloutOptions(batched=False, catch=catch)
         trajectories = rollout(
-            expert, problem, starts, batched=False, n_jobs=n_jobs, executor=executor, catch=catch
+            expert, problem, starts, options, executor=executor or local(REPORT_WORKERS)
         )
         cached = (
             [t.states for t in trajectories],
@@ -410,7 +412,6 @@ def report(
     *,
     max_starts: int | None = None,
     samples: int = 10_000,
-    n_jobs: int = 2,
     executor: Executor | None = None,
 ) -> dict[str, str]:
     """Judge the run in ``directory``, write its pictures and ``report.md``; the key numbers.
@@ -418,8 +419,7 @@ def report(
     :param directory: a finished run directory (``report.json``, ``policy.pt``).
     :param max_starts: how many judging starts (expert traces, cached); None: the run's.
     :param samples: held-out uniform starts of the certificate, when the run has none.
-    :param n_jobs: worker processes for the expert.
-    :param executor: where the expert runs instead (a Dask cluster, ``--scheduler``).
+    :param executor: where the expert runs (None: :data:`REPORT_WORKERS` local processes).
     """
     _, run = read_report(directory)
     config = Config(**run["config"])
@@ -429,7 +429,6 @@ def report(
         directory,
         problem,
         max_starts=config.judging if max_starts is None else max_starts,
-        n_jobs=n_jobs,
         executor=executor,
     )
     check_monotone(problem.spec, reference.traces, problem.dt)
@@ -519,7 +518,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--samples", type=int, default=10_000, help="certificate starts, if the run has none"
     )
-    parser.add_argument("--n-jobs", type=int, default=2, help="worker processes, expert")
+    parser.add_argument(
+        "--n-jobs", type=int, default=REPORT_WORKERS, help="worker processes, expert"
+    )
     parser.add_argument(
         "--scheduler",
         help="run the expert on the Dask cluster at this address, or 'local[:N]' (see "
@@ -536,14 +537,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(run["config"]["torch_threads"])
     with ExitStack() as stack:
         try:
-            executor = stack.enter_context(connect(args.scheduler))
+            executor = stack.enter_context(connect(args.scheduler, args.n_jobs))
         except (InputError, OSError) as e:  # a bad --scheduler; anything else is a bug
             parser.error(str(e))
         numbers = report(
             args.run_dir,
             max_starts=args.max_starts,
             samples=args.samples,
-            n_jobs=args.n_jobs,
             executor=executor,
         )
     for key, value in numbers.items():

@@ -21,7 +21,7 @@ from stable_baselines3.common.base_class import BasePolicy
 from stable_baselines3.common.logger import Logger, configure
 
 from cegil_gym.errors import ConfigurationError
-from cegil_gym.executors import Executor
+from cegil_gym.executors import Executor, local
 from cegil_gym.problems import Problem, make_problem
 from trainers.certificate import Certificate, certify
 from trainers.config import Config
@@ -83,6 +83,7 @@ class Run:
     ):
         self.config, self.dir = config, directory
         problem = problem or make_problem(config.problem, **config.problem_kwargs)
+        executor = local(config.n_jobs) if executor is None else executor
         self.paper = Helpers(problem, config, directory, executor)
         if state is None:
             state = LoopState.empty(problem)
@@ -97,7 +98,7 @@ class Run:
         cls,
         directory: Path,
         overrides: dict[str, Any],
-        connect: Callable[[Config], Executor | None] | None = None,
+        connect: Callable[[Config], Executor] | None = None,
     ) -> Run:
         """Reload a run from its last checkpoint (:meth:`LoopState.load`: a CheckpointError if
         there is none or it is broken).
@@ -106,7 +107,8 @@ class Run:
             :data:`RESUMABLE` may differ from them; the ones that do are recorded in the
             report's ``sessions`` with the iteration they apply from.
         :param connect: where the resumed run's parallel work goes, from its settings (the
-            command line connects to ``scheduler``); None: joblib with ``n_jobs``.
+            command line connects to ``scheduler``); None: this machine's ``n_jobs``
+            processes (:func:`cegil_gym.executors.local`).
         :raises ConfigurationError: a setting that may not change mid-run, named as its flag.
         """
         state, saved = LoopState.load(directory)
@@ -207,7 +209,7 @@ class Run:
         kept for the report."""
         certificate, judgement = certify(
             numpy_form(self.state.policy), self.problem, self.config.certificate,
-            confidence=self.config.confidence, executor=self.paper.workers,
+            confidence=self.config.confidence, executor=self.paper.executor,
         )  # fmt: skip
         with atomic_write(self.dir / CERTIFICATE_RHO) as fh:
             np.savez(fh, robustness=judgement.robustness)

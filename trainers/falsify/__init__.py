@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 
 from cegil_gym.errors import ConfigurationError, ProblemError
 from cegil_gym.problems import Box, Problem
-from cegil_gym.rollout import Policy, Trajectory, rollout
+from cegil_gym.rollout import Policy, RolloutOptions, Trajectory, rollout
 from cegil_gym.stl import violated, worst_first
 
 METHODS = ("cross-entropy", "global-nelder-mead", "cmaes", "random")
@@ -111,9 +111,8 @@ class _Objective:
         u = np.atleast_2d(u)[: self.budget - self.used]
         if len(u) == 0:
             raise _Budget
-        trajectories = rollout(
-            self.policy, self.problem, from_unit(self.x0, u), robustness=True, params=self.params
-        )
+        options = RolloutOptions(robustness=True, params=self.params)
+        trajectories = rollout(self.policy, self.problem, from_unit(self.x0, u), options)
         rho = np.array([t.robustness for t in trajectories])
         self.starts.extend(t.initial_state for t in trajectories)
         self.rho.extend(rho.tolist())
