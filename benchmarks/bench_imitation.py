@@ -228,7 +228,7 @@ def judge_export(
     from benchmarks.bench_learning import judge_policy
     from cegil_gym.problems import make_problem
     from cegil_gym.stl.mining import similarity_from_fronts
-    from trainers.report import expert_reference, learner_front
+    from trainers.judging import expert_reference, learner_front
 
     problem = make_problem(config.problem, **config.problem_kwargs)
     expert = expert_reference(

@@ -196,7 +196,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             "filter, with the same warm-started network, and stops at CEGIL's solves). "
             "Violations of Phi(p_bar) out of 100,000 held-out uniform starts of X0 (seed 12345, "
             "the trainer's certificate set); sigma against the expert on the held-out judging "
-            "starts (`trainers.report.judging_starts`, the same for every learner); wall: the "
+            "starts (`trainers.judging.judging_starts`, the same for every learner); wall: the "
             "sum of each run's iterations, for every learner. "
             f"{load_note(load_before)}. The imitation library's DAgger: the next section."
             "\n\n" + table(rows),

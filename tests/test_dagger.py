@@ -21,8 +21,8 @@ from trainers.config import configure
 from trainers.dagger import DAGGER, label_with_expert
 from trainers.helpers import Helpers
 from trainers.iteration import IterationWork
+from trainers.judging import judging_starts
 from trainers.quick import QUICK_TRAINER_FLAGS
-from trainers.report import judging_starts
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, Run
 from trainers.state import LoopState
 
@@ -145,7 +145,7 @@ def test_mixture_solves_are_counted(failing_run: _DaggerRun) -> None:
 
 def test_cached_reference_keeps_what_was_left_out(failing_run: _DaggerRun) -> None:
     """The cache holds every trace and which failed, so a reload leaves out the same ones."""
-    from trainers.report import expert_reference
+    from trainers.judging import expert_reference
 
     run = failing_run.run
     cached = expert_reference(

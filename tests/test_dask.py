@@ -36,7 +36,7 @@ from trainers.dagger import label_with_expert
 from trainers.dataset import Dataset
 from trainers.helpers import Helpers
 from trainers.iteration import IterationWork
-from trainers.report import EXPERT_TRACES
+from trainers.judging import EXPERT_TRACES
 from trainers.report import main as report_main
 from trainers.state import LoopState
 

@@ -17,16 +17,16 @@ from cegil_gym.stl.mining import ParetoFront, similarity, similarity_from_fronts
 from trainers import load_policy
 from trainers.certificate import HELD_OUT_SEED, uniform_starts
 from trainers.config import Config
-from trainers.iteration import IterationWork
-from trainers.policies import make_policy
-from trainers.report import (
+from trainers.iteration import IterationReport, IterationWork
+from trainers.judging import (
     EXPERT_TRACES,
-    PICTURES,
     expert_reference,
+    judge_run,
     judging_starts,
     learner_front,
-    main,
 )
+from trainers.policies import make_policy
+from trainers.report import PICTURES, main
 from trainers.run import Run
 from trainers.storage import CHECKPOINT
 
@@ -95,6 +95,19 @@ def _recommit(run_dir: Path, name: str) -> None:
 
 def _no_expert(**env_kwargs: object) -> None:
     raise AssertionError("the expert's traces should have come from the cache")
+
+
+def test_a_run_is_judged_once_for_the_page_with_its_typed_records(run_dir: Path) -> None:
+    """judge_run: the final network against the expert on the run's judging starts, the
+    run's own certificate, and its iterations as the trainer's typed records."""
+    judged = judge_run(run_dir, executor=IN_PROCESS)
+    report = json.loads((run_dir / "report.json").read_text())
+    assert [dataclasses.asdict(r) for r in judged.iterations] == report["iterations"]
+    assert all(isinstance(r, IterationReport) for r in judged.iterations)
+    assert len(judged.learner_traces) == len(judged.reference.starts) == judged.config.judging
+    assert judged.sigma == similarity_from_fronts(judged.reference.front, judged.front)
+    assert judged.certificate.to_dict() == report["certificate"]
+    assert len(judged.robustness) == judged.certificate.samples
 
 
 def test_judging_starts_are_fixed_uniform_starts_of_x0() -> None:

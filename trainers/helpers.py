@@ -28,8 +28,8 @@ from trainers.dataset import Dataset
 from trainers.falsify import FalsificationResult, falsify
 from trainers.grid import StateGrid
 from trainers.iteration import FALSIFICATION, FINAL_SEARCH, VALIDATION, IterationWork
+from trainers.judging import ExpertReference, expert_reference, learner_front
 from trainers.policies import fit_policy, make_policy, numpy_form
-from trainers.report import ExpertReference, expert_reference, learner_front
 
 VALIDATION_STREAM = 1
 """Third word of the validation starts' seed, (seed, k, VALIDATION_STREAM)."""

@@ -14,26 +14,17 @@ Writes into RUN_DIR, headless (matplotlib's Agg canvas, no pyplot):
   starts of X0 (``trainers.certificate``);
 * ``report.md``: one page linking them, with sigma and the other key numbers.
 
-The judging starts are ``max_starts`` i.i.d. uniform starts of X0 drawn with
-:data:`JUDGING_SEED`: one held-out set for every run, whatever its epsilon-net or seed, so that
-the sigmas of two learners compare. The expert is slow, so its traces are simulated once per
-run and cached in ``expert_traces.npz``. The trainer judges each iteration with the same
-pieces::
-
-    reference = expert_reference(run.dir, run.problem)  # once, cached
-    front = learner_front(run.policy, reference.starts, run.problem)
-    row["front"], row["sigma"] = front.to_dict(), similarity_from_fronts(reference.front, front)
+The numbers and pictures come from :func:`trainers.judging.judge_run` (the final network
+against the expert, on the judging starts every run shares) and the run's typed iteration
+records; this module only draws and writes.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import sys
 from collections.abc import Sequence
 from contextlib import ExitStack
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -41,165 +32,27 @@ import numpy as np
 import torch
 
 from cegil_gym.errors import CheckpointError, InputError, SpecificationError
-from cegil_gym.executors import Executor, connect, local
-from cegil_gym.problems import Box, Problem, make_problem
-from cegil_gym.rollout import Policy, RolloutOptions, rollout
+from cegil_gym.executors import Executor, connect
+from cegil_gym.problems import Problem
 from cegil_gym.specs import PSTLSpec
-from cegil_gym.stl.mining import ParetoFront, check_monotone, mine_front, similarity_from_fronts
+from cegil_gym.stl.mining import ParetoFront, similarity_from_fronts
 from cegil_gym.stl.semantics import violated
 from cegil_gym.stl.syntax import Formula, Predicate, Var
-from trainers.certificate import Certificate, certify, uniform_starts
-from trainers.config import Config
-from trainers.policies import load_policy, numpy_form
+from trainers.iteration import IterationReport
+from trainers.judging import JUDGING_SEED, JUDGING_WORKERS, RunJudgement, judge_run
 from trainers.state import read_report
-from trainers.storage import atomic_write
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-EXPERT_TRACES = "expert_traces.npz"
-CERTIFICATE_RHO = "certificate.npz"
-"""The final policy's rho from each held-out start, beside report.json's certificate."""
 PICTURES = {
     "fronts": "fronts.png",
     "trajectories": "trajectories.png",
     "rmse": "rmse.png",
     "robustness": "robustness.png",
 }
-REPORT_WORKERS = 2
-"""Worker processes of the expert's judging traces when a report is made without the run's
-executor (as the trainer's default ``--n-jobs``)."""
-JUDGING_SEED = 271828
-"""Seed of sigma's judging starts: not the certificate's (``HELD_OUT_SEED``) nor a run's."""
 RASTER = 400  # pixels per axis of the False-domain raster of Fig. 2
 SHOWN_TRAJECTORIES = 8
-
-
-# -- judging: the trainer calls these ------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class ExpertReference:
-    """What a learner is judged against: the expert's traces from the judging starts.
-
-    :param starts: the judging starts whose traces are kept, (N, n).
-    :param traces: the expert's closed-loop states from each, (T_i, n) every ``problem.dt``.
-    :param front: their Pareto front (:func:`cegil_gym.stl.mining.mine_front` defaults).
-    :param failures: judging traces that a failure of the expert cut short (left out of
-        ``starts`` and ``traces`` unless all were).
-    """
-
-    starts: np.ndarray
-    traces: list[np.ndarray]
-    front: ParetoFront
-    failures: int = 0
-
-
-def judging_starts(x0: Box, samples: int, seed: int = JUDGING_SEED) -> np.ndarray:
-    """``samples`` i.i.d. uniform starts of X0 from ``seed``: the same set for every learner.
-
-    A set of its own, not the run's epsilon-net: learners trained with different eps were
-    judged on different starts, so their sigmas did not compare. The first ``n`` starts of a
-    larger set are the ``n`` of a smaller one.
-
-    :param x0: the initial set.
-    :param samples: how many (each costs one expert trace, ~0.2 s).
-    :param seed: seed of ``numpy.random.default_rng`` that draws them.
-    """
-    return uniform_starts(x0, samples, np.random.default_rng(seed))
-
-
-def closed_loop_states(policy: Policy, problem: Problem, starts: np.ndarray) -> list[np.ndarray]:
-    """States (T_i, n) of a learner's closed loop from each start, batched (the expert's
-    reference traces go through :func:`expert_reference`, one episode at a time)."""
-    return [t.states for t in rollout(policy, problem, starts)]
-
-
-def expert_reference(
-    directory: Path,
-    problem: Problem,
-    *,
-    max_starts: int = 32,
-    executor: Executor | None = None,
-) -> ExpertReference:
-    """The expert's traces from the run's judging starts (cached in the run) and their front.
-
-    A trace that the expert's failure (one of the problem's ``expert_failures``) cut short
-    would bias the front (its robustness is that of a shorter trace), so such traces and their
-    starts are left out and counted in ``failures``, unless every trace failed: then all are
-    kept, a biased front rather than none.
-
-    :param directory: the run directory; ``expert_traces.npz`` there is reused when it holds
-        the same starts and plant, else (re)written.
-    :param problem: the run's problem (X0, spec, expert).
-    :param max_starts: how many judging starts (:func:`judging_starts`).
-    :param executor: where the expert runs (None: :data:`REPORT_WORKERS` local processes).
-    """
-    starts = judging_starts(problem.x0, max_starts)
-    path = Path(directory) / EXPERT_TRACES
-    plant = _plant(problem)
-    cached = _load_traces(path, starts, plant)
-    if cached is None:
-        expert, catch = problem.make_expert(), problem.expert_failures
-        options = RolloutOptions(batched=False, catch=catch)
-        trajectories = rollout(
-            expert, problem, starts, options, executor=executor or local(REPORT_WORKERS)
-        )
-        cached = (
-            [t.states for t in trajectories],
-            np.array([t.failure is not None for t in trajectories]),
-        )
-        _save_traces(path, starts, plant, *cached)
-    traces, failed = cached
-    if failed.any():
-        kept = ~failed if not failed.all() else np.ones_like(failed)
-        print(
-            f"the expert failed on {failed.sum()} of {len(starts)} judging starts; "
-            + ("those are left out of its front" if not failed.all() else "all are kept"),
-            file=sys.stderr,
-        )
-        starts, traces = starts[kept], [t for t, k in zip(traces, kept, strict=True) if k]
-    front = mine_front(problem.spec, traces, problem.dt)
-    return ExpertReference(starts, traces, front, failures=int(failed.sum()))
-
-
-def learner_front(policy: Policy, starts: np.ndarray, problem: Problem) -> ParetoFront:
-    """The Pareto front of ``policy``'s traces from ``starts`` (batched rollouts: cheap)."""
-    return mine_front(problem.spec, closed_loop_states(policy, problem, starts), problem.dt)
-
-
-def _plant(problem: Problem) -> str:
-    """What the cached expert traces depend on besides their starts: the problem and env."""
-    return json.dumps([problem.id, problem.env_id, dict(problem.env_kwargs)], sort_keys=True)
-
-
-def _save_traces(
-    path: Path, starts: np.ndarray, plant: str, traces: list[np.ndarray], failed: np.ndarray
-) -> None:
-    lengths = np.array([len(s) for s in traces])
-    padded = np.full((len(traces), lengths.max(), traces[0].shape[1]), np.nan)
-    for row, states in zip(padded, traces, strict=True):
-        row[: len(states)] = states
-    with atomic_write(path) as fh:
-        np.savez(
-            fh, starts=starts, plant=np.array(plant), states=padded, lengths=lengths, failed=failed
-        )
-
-
-def _load_traces(
-    path: Path, starts: np.ndarray, plant: str
-) -> tuple[list[np.ndarray], np.ndarray] | None:
-    """The cached traces and which the expert's failure cut short, if ``path`` holds them for
-    these starts and plant (a cache from before ``failed`` was kept is stale), else None."""
-    if not path.exists():
-        return None
-    with np.load(path, allow_pickle=False) as data:
-        if "plant" not in data or str(data["plant"]) != plant or "failed" not in data:
-            return None
-        if not np.array_equal(data["starts"], starts):
-            return None
-        traces = [row[:n] for row, n in zip(data["states"], data["lengths"], strict=True)]
-        return traces, data["failed"]
 
 
 # -- pictures -------------------------------------------------------------------------------
@@ -366,13 +219,13 @@ def plot_trajectories(
     fig.savefig(path, dpi=120)
 
 
-def plot_rmse(path: Path, iterations: Sequence[dict[str, Any]]) -> None:
+def plot_rmse(path: Path, iterations: Sequence[IterationReport]) -> None:
     """Training and validation RMSE per iteration (untrained iterations are gaps)."""
-    k = [r["iteration"] for r in iterations]
+    k = [r.iteration for r in iterations]
     fig = _figure()
     ax = fig.add_subplot()
     for key, label in (("train_rmse", "training"), ("val_rmse", "validation")):
-        values = [np.nan if r[key] is None else r[key] for r in iterations]
+        values = [np.nan if getattr(r, key) is None else getattr(r, key) for r in iterations]
         ax.plot(k, values, "o-", label=label)
     ax.set(xlabel="iteration k", ylabel="RMSE of the actions", title="imitation error")
     ax.set_xticks(k)
@@ -414,54 +267,60 @@ def report(
     samples: int = 10_000,
     executor: Executor | None = None,
 ) -> dict[str, str]:
-    """Judge the run in ``directory``, write its pictures and ``report.md``; the key numbers.
+    """Judge the run in ``directory`` (:func:`~trainers.judging.judge_run`), draw its pictures
+    and write ``report.md``; the key numbers.
 
     :param directory: a finished run directory (``report.json``, ``policy.pt``).
     :param max_starts: how many judging starts (expert traces, cached); None: the run's.
     :param samples: held-out uniform starts of the certificate, when the run has none.
-    :param executor: where the expert runs (None: :data:`REPORT_WORKERS` local processes).
+    :param executor: where the expert runs (None: ``JUDGING_WORKERS`` local processes).
     """
-    _, run = read_report(directory)
-    config = Config(**run["config"])
-    problem = make_problem(config.problem, **config.problem_kwargs)
-    policy = numpy_form(load_policy(directory / "policy.pt"))  # as the trainer judged it
-    reference = expert_reference(
-        directory,
-        problem,
-        max_starts=config.judging if max_starts is None else max_starts,
-        executor=executor,
-    )
-    check_monotone(problem.spec, reference.traces, problem.dt)
-    learner_traces = closed_loop_states(policy, problem, reference.starts)
-    front = mine_front(problem.spec, learner_traces, problem.dt)
-    sigma = similarity_from_fronts(reference.front, front)
-    history = [
-        (r["iteration"], ParetoFront.from_dict(r["front"]), r.get("sigma"))
-        for r in run["iterations"]
-        if r.get("front") is not None
-    ]
-    certificate, robustness = run_certificate(directory, run, policy, problem, config, samples)
+    judged = judge_run(directory, max_starts=max_starts, samples=samples, executor=executor)
+    sigma_slice = draw(directory, judged)
+    numbers = key_numbers(judged, sigma_slice)
+    write_page(directory / "report.md", f"Run {directory.name}", numbers)
+    return numbers
 
+
+def draw(directory: Path, judged: RunJudgement) -> float:
+    """The four pictures of :data:`PICTURES` into ``directory``; sigma on Fig. 2's slice."""
+    problem, reference = judged.problem, judged.reference
+    history = [
+        (r.iteration, ParetoFront.from_dict(r.front), r.sigma)
+        for r in judged.iterations
+        if r.front is not None
+    ]
     sigma_slice = plot_fronts(
-        directory / PICTURES["fronts"], problem.spec, reference.front, front, sigma, history
+        directory / PICTURES["fronts"],
+        problem.spec,
+        reference.front,
+        judged.front,
+        judged.sigma,
+        history,
     )
     plot_trajectories(
-        directory / PICTURES["trajectories"], problem, reference.traces, learner_traces
+        directory / PICTURES["trajectories"], problem, reference.traces, judged.learner_traces
     )
-    held, _ = front_axes(problem.spec)
-    plot_rmse(directory / PICTURES["rmse"], run["iterations"])
-    plot_robustness(directory / PICTURES["robustness"], robustness)
+    plot_rmse(directory / PICTURES["rmse"], judged.iterations)
+    plot_robustness(directory / PICTURES["robustness"], judged.robustness)
+    return sigma_slice
 
-    last = run["iterations"][-1]
-    trained = next(r for r in reversed(run["iterations"]) if r["train_rmse"] is not None)
+
+def key_numbers(judged: RunJudgement, sigma_slice: float) -> dict[str, str]:
+    """report.md's table: the status, sigma and what it means, the certificate, the data."""
+    config, reference, front = judged.config, judged.reference, judged.front
+    certificate = judged.certificate
+    last = judged.iterations[-1]
+    trained = next(r for r in reversed(judged.iterations) if r.train_rmse is not None)
+    held, _ = front_axes(judged.problem.spec)
     box = float(np.prod(reference.front.high - reference.front.low))
     ceiling = box / reference.front.false_volume
-    numbers = {
-        "status": f"{last['status']} (after {last['iteration']} iterations)",
+    return {
+        "status": f"{last.status} (after {last.iteration} iterations)",
         "learner": f"{config.policy} ({config.algorithm}; eps {config.eps}, k_max {config.k_max}, "
         f"falsification {config.method}, budget {config.budget}, validation "
         f"{config.validation:,} starts, final search {config.final_search:,})",
-        "sigma(C, N), whole box": f"{sigma:.4f}",
+        "sigma(C, N), whole box": f"{judged.sigma:.4f}",
         "what sigma means": "vol False(N) / vol False(C), the volume of the parameter "
         "valuations the learner N violates over the expert C's: 1 is the expert's, larger is "
         f"worse; {ceiling:.3f} is the ceiling for this spec (every valuation false), so a new "
@@ -479,30 +338,9 @@ def report(
         "a start drawn uniformly from X0 violates Phi(p_bar), not a guarantee for every start",
         "robustness min / 1% / median": f"{certificate.rho_min:+.4f} / "
         f"{certificate.rho_q01:+.4f} / {certificate.rho_median:+.4f}",
-        "dataset": f"{last['dataset_size']} samples",
-        "RMSE train / val (last training)": " / ".join(
-            f"{trained[k]:.4f}" for k in ("train_rmse", "val_rmse")
-        ),
+        "dataset": f"{last.dataset_size} samples",
+        "RMSE train / val (last training)": f"{trained.train_rmse:.4f} / {trained.val_rmse:.4f}",
     }
-    write_page(directory / "report.md", f"Run {directory.name}", numbers)
-    return numbers
-
-
-def run_certificate(
-    directory: Path,
-    run: dict[str, Any],
-    policy: Policy,
-    problem: Problem,
-    config: Config,
-    samples: int,
-) -> tuple[Certificate, np.ndarray]:
-    """The run's certificate and rho per held-out start; computed here if the run has none."""
-    path = Path(directory) / CERTIFICATE_RHO
-    if run.get("certificate") and path.exists():
-        with np.load(path) as saved:
-            return Certificate(**run["certificate"]), saved["robustness"]
-    certificate, judgement = certify(policy, problem, samples, confidence=config.confidence)
-    return certificate, judgement.robustness
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -519,7 +357,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--samples", type=int, default=10_000, help="certificate starts, if the run has none"
     )
     parser.add_argument(
-        "--n-jobs", type=int, default=REPORT_WORKERS, help="worker processes, expert"
+        "--n-jobs", type=int, default=JUDGING_WORKERS, help="worker processes, expert"
     )
     parser.add_argument(
         "--scheduler",

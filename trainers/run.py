@@ -30,8 +30,8 @@ from trainers.environment import environment
 from trainers.grid import coverage
 from trainers.helpers import Helpers
 from trainers.iteration import IterationReport, IterationWork
+from trainers.judging import CERTIFICATE_RHO
 from trainers.policies import numpy_form
-from trainers.report import CERTIFICATE_RHO
 from trainers.state import LoopState, saved_iteration
 from trainers.storage import atomic_write
 
