@@ -6,13 +6,16 @@ import, so ``make_problem("FlyingRobot-v0")`` works after ``import cegil_gym``.
 
 from __future__ import annotations
 
+from typing import Any
+
 from cegil_gym.envs import adaptive_cruise_dynamics as acc_dynamics
 from cegil_gym.envs import dynamics as robot_dynamics
 from cegil_gym.envs.adaptive_cruise import PLANT as ACC_PLANT
+from cegil_gym.envs.adaptive_cruise import PUBLISHED_X0_HIGH, PUBLISHED_X0_LOW
 from cegil_gym.envs.flying_robot import PLANT as ROBOT_PLANT
 from cegil_gym.envs.plant import Plant
 from cegil_gym.experts import AdaptiveCruiseMPC, ExpertFailure, FlyingRobotMPC
-from cegil_gym.problems import Box, Problem
+from cegil_gym.problems import Box, Problem, Reachability
 from cegil_gym.specs import adaptive_cruise_requirement, flying_robot_requirement
 
 ACC_SETTINGS = {
@@ -67,6 +70,22 @@ def flying_robot(dynamics: str = "differential") -> Problem:
     )
 
 
+def _acc_substep(state: Any, action: Any) -> Any:
+    """One RK4 substep of AdaptiveCruise-v0 as its env applies a held action in [-1, 1]:
+    a_ego = -0.5 + 2.5 action, then the simulator's arithmetic (JAX-traceable)."""
+    return _ACC_RK4(state, ACC_PLANT.control(action))
+
+
+_ACC_RK4 = acc_dynamics.jax_substep()
+
+ACC_REACHABILITY = Reachability(
+    substep=_acc_substep,
+    x0_sets={"published": Box(PUBLISHED_X0_LOW, PUBLISHED_X0_HIGH)},
+)
+"""The ACC's substep and ARCH-COMP's initial set for ``trainers.verify``; the spec's own
+signals (:func:`cegil_gym.specs.acc_signals`) take JAX arrays."""
+
+
 def adaptive_cruise() -> Problem:
     """AdaptiveCruise-v0: ARCH-COMP's ACC with Phi_ACC(d_default, t_gap), p_bar = (10, 1.4),
     trained on a wider X0 than the published one, and the soft safe-distance NMPC expert."""
@@ -83,4 +102,5 @@ def adaptive_cruise() -> Problem:
         expert_failures=(ExpertFailure,),
         phase_plane=("x_ego", "v_ego"),
         settings=ACC_SETTINGS,
+        reachability=ACC_REACHABILITY,
     )

@@ -98,6 +98,31 @@ def check_points(points: np.ndarray, dim: int, name: str) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class Reachability:
+    """What a sound reachability analysis of a problem's closed loop needs (``trainers.verify``).
+
+    Both functions must be traceable by JAX (``jax.numpy`` arrays in, written with
+    operations that work on them), so that interval and Jacobian inclusions can be taken
+    of them; nothing here imports JAX.
+
+    :param substep: ``(state (n,), action (m,)) -> state (n,)`` after ``dt``, the action
+        (normalised, inside the action box) held: the env's ``step`` applies it
+        ``control_period / dt`` times per period (zero-order hold) and samples the trace
+        after each, so its iterates are, to rounding, the env's ``info["substates"]``.
+    :param signals: a plant state (n,) -> the spec's signals at it, each a scalar; None:
+        the spec's own ``signals`` (which must then take JAX arrays).
+    :param x0_sets: further initial sets by name (e.g. a benchmark's published one), as
+        ``--x0 NAME`` selects them; ``"training"`` is always the problem's X0.
+    :param steps: control periods the tubes cover; None: the episode's.
+    """
+
+    substep: Callable[[Any, Any], Any]
+    signals: Callable[[Any], Mapping[str, Any]] | None = None
+    x0_sets: Mapping[str, Box] = field(default_factory=dict)
+    steps: int | None = None
+
+
+@dataclass(frozen=True)
 class Problem:
     """A plant, its PSTL requirement and its expert: everything the CEGIL loop needs.
 
@@ -118,6 +143,8 @@ class Problem:
     :param settings: the trainer's defaults for this plant (fields of
         :class:`trainers.config.Config`, e.g. its epsilon-nets' half sides in its state
         units, one per state); flags and ``--config`` override them.
+    :param reachability: the plant's substep and the spec's signals as JAX-traceable
+        functions, for ``trainers.verify``; None: the problem cannot be verified.
     """
 
     id: str
@@ -133,6 +160,7 @@ class Problem:
     expert_failures: tuple[type[Exception], ...] = ()
     phase_plane: tuple[str, str] | None = None
     settings: Mapping[str, Any] = field(default_factory=dict)
+    reachability: Reachability | None = None
 
     def __post_init__(self) -> None:
         n = len(self.state_names)
@@ -159,6 +187,14 @@ class Problem:
                 f"number of trace periods dt = {self.dt} ({substeps:.6g} of them): the trace "
                 "would be sampled on the wrong time axis"
             )
+        for name, box in (self.reachability.x0_sets if self.reachability else {}).items():
+            if box.dim != n or not (
+                (box.low >= self.state_box.low).all() and (box.high <= self.state_box.high).all()
+            ):
+                raise ProblemError(
+                    f"problem {self.id!r}: the initial set {name!r} needs {n} dimensions "
+                    "inside the state box"
+                )
         if self.phase_plane is not None and not set(self.phase_plane) <= set(self.state_names):
             raise ProblemError(
                 f"problem {self.id!r}: phase_plane {self.phase_plane} names no states of "

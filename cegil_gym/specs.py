@@ -66,10 +66,12 @@ def flying_robot_requirement() -> PSTLSpec:
 def acc_signals(states: ArrayLike) -> dict[str, np.ndarray]:
     """d_rel = x_lead - x_ego and v_ego of AdaptiveCruise-v0's states.
 
-    :param states: array (..., T, 6) of (x_lead, v_lead, g_lead, x_ego, v_ego, g_ego).
+    :param states: array (..., T, 6) of (x_lead, v_lead, g_lead, x_ego, v_ego, g_ego); a
+        JAX array stays one, so that ``trainers.verify`` can bound the signals over a set.
     :return: ``{"d_rel": array (..., T), "v_ego": array (..., T)}``.
     """
-    states = np.asarray(states, dtype=float)
+    if isinstance(states, np.ndarray) or not hasattr(states, "shape"):
+        states = np.asarray(states, dtype=float)
     if states.shape[-1] != 6:
         raise ValueError(f"states must have 6 components on the last axis, got {states.shape}")
     return {"d_rel": states[..., 0] - states[..., 3], "v_ego": states[..., 4]}

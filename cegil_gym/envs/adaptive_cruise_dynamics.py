@@ -71,6 +71,11 @@ def simulate_period(
     return rk4.simulate_period(rhs_components, state, a_ego, period, n_substeps)
 
 
+def jax_substep(period: float = TS, n_substeps: int = N_SUBSTEPS) -> Any:
+    """One RK4 substep of the simulator as a JAX-traceable ``(x (6,), a (1,)) -> x (6,)``."""
+    return rk4.jax_step(rhs_components, period / n_substeps)
+
+
 def casadi_period(period: float = TS, n_substeps: int = N_SUBSTEPS) -> Any:
     """The same RK4 period as a CasADi SX function ``(x (6,), a (1,)) -> substates (6, n)``."""
     return rk4.casadi_period(

@@ -78,6 +78,26 @@ def casadi_period(
     return ca.Function(name, [x0, u], [ca.horzcat(*subs)], ["x", "u"], ["substates"])
 
 
+def jax_step(rhs: Rhs, h: float) -> Callable[[Any, Any], Any]:
+    """One RK4 substep of size ``h`` as a JAX-traceable ``(x (n,), u (m,)) -> x (n,)``.
+
+    The simulator's arithmetic (:func:`rk4_step` on the same ``rhs``), for reachability
+    (:class:`cegil_gym.problems.Reachability`): interval and Jacobian inclusions are taken of
+    it. Components are joined with ``concatenate``, which immrax's inclusions know (not
+    ``stack``). JAX is imported when the function is first called.
+    """
+
+    def step(x: Any, u: Any) -> Any:
+        import jax.numpy as jnp
+
+        def f(xx: Any, uu: Any) -> Any:
+            return jnp.concatenate([jnp.reshape(c, (1,)) for c in rhs(list(xx), list(uu))])
+
+        return rk4_step(f, x, u, h)
+
+    return step
+
+
 class SinglePeriod:
     """Fast evaluation of a :func:`casadi_period` function for one state, through CasADi's
     buffer API.
