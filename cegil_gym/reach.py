@@ -44,7 +44,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from immrax.inclusion import Interval, interval, linbp_fn, natif
+from immrax.inclusion import Interval, interval, natif
 
 from cegil_gym.deploy import Network
 from cegil_gym.stl.syntax import Abs, BinOp, Const, Expr, Neg, Predicate, Var
@@ -81,18 +81,11 @@ class Tubes:
 
 def network_function(network: Network) -> Callable[[Any], Any]:
     """The :class:`Network`'s action as a JAX function of one observation, in float64 of
-    its float32 weights, written with the operations ``linbp`` relaxes (tanh as
-    ``2 sigmoid(2 z) - 1``, the clip as a max and a min)."""
-    f64 = _f64
-    mean, scale = f64(network.mean), 1.0 / f64(network.std)
-    layers = [(f64(w).T, f64(b)) for w, b in zip(network.weights, network.biases, strict=True)]
-    low, high = f64(network.low), f64(network.high)
-    center, half = (low + high) / 2, (high - low) / 2
-
-    def tanh(z: Any) -> Any:
-        return 2.0 * jax.nn.sigmoid(2.0 * z) - 1.0
-
-    activations = {"relu": lambda z: jnp.maximum(z, 0.0), "tanh": tanh}
+    its float32 weights (what :func:`network_bounds` bounds; tests compare the two)."""
+    mean, scale = _f64(network.mean), 1.0 / _f64(network.std)
+    layers = [(_f64(w).T, _f64(b)) for w, b in zip(network.weights, network.biases, strict=True)]
+    low, high = _f64(network.low), _f64(network.high)
+    activations = {"relu": lambda z: jnp.maximum(z, 0.0), "tanh": jnp.tanh}
 
     def forward(obs: Any) -> Any:
         h = (obs - mean) * scale
@@ -101,10 +94,133 @@ def network_function(network: Network) -> Callable[[Any], Any]:
         w, b = layers[-1]
         z = w @ h + b
         if network.squash:
-            return center + half * tanh(z)
-        return jnp.minimum(jnp.maximum(z, low), high)
+            return (low + high) / 2 + (high - low) / 2 * jnp.tanh(z)
+        return jnp.clip(z, low, high)
 
     return forward
+
+
+Relaxation = tuple[Any, Any, Any, Any]
+"""(alpha_l, beta_l, alpha_u, beta_u) per neuron: alpha_l z + beta_l <= f(z) <=
+alpha_u z + beta_u on the neuron's [l, u], both slopes >= 0 (f is non-decreasing)."""
+
+
+def _relu_relaxation(low: Any, high: Any) -> Relaxation:
+    """CROWN's: the chord above; below, slope 1 or 0, whichever leaves the smaller area."""
+    active, unstable = low >= 0, (low < 0) & (high > 0)
+    chord = jnp.where(unstable, high / jnp.where(unstable, high - low, 1.0), 0.0)
+    alpha_u = jnp.where(active, 1.0, chord)
+    beta_u = jnp.where(unstable, -chord * low, 0.0)
+    alpha_l = jnp.where(active | (unstable & (high >= -low)), 1.0, 0.0)
+    return alpha_l, jnp.zeros_like(low), alpha_u, beta_u
+
+
+def _chord_relaxation(
+    f: Callable[[Any], Any], candidates: Sequence[Any], low: Any, high: Any
+) -> Relaxation:
+    """Slope of the chord, intercepts the extremes of f(z) - alpha z over [l, u]. Those are
+    at l, u or a stationary point; ``candidates`` must hold every stationary point (clipped
+    into [l, u] here), so the intercepts are exact, not estimates."""
+    width = high - low
+    flat = width <= 0
+    alpha = jnp.where(flat, 0.0, (f(high) - f(low)) / jnp.where(flat, 1.0, width))
+    points = [low, high, *(jnp.clip(c, low, high) for c in candidates)]
+    gaps = jnp.stack([f(z) - alpha * z for z in points])
+    return alpha, gaps.min(0), alpha, gaps.max(0)
+
+
+def _tanh_relaxation(low: Any, high: Any) -> Relaxation:
+    """tanh(z) - alpha z is stationary where tanh(z)^2 = 1 - alpha."""
+    alpha = _chord_relaxation(jnp.tanh, [], low, high)[0]
+    s = jnp.arctanh(jnp.sqrt(jnp.clip(1.0 - alpha, 0.0, 1.0)))
+    return _chord_relaxation(jnp.tanh, [s, -s], low, high)
+
+
+BACKWARD_WIDTH = 64
+"""Widest hidden layer whose neurons' bounds come from CROWN's backward pass (an identity
+matrix back through every layer below); wider layers take the forward pass's (linbp's
+method, a w x P matrix per layer). Measured on the 6 x 256 learner: backward for every layer
+is about 50 GFLOP per box over the ACC's 50 periods."""
+
+
+def network_bounds(network: Network) -> Callable[[Any, Any], tuple[Any, Any, Any, Any]]:
+    """CROWN for an MLP on a zonotope: ``(c, G) -> (lA, lb, uA, ub)`` with
+    ``lA xi + lb <= N(c + G xi) <= uA xi + ub`` for every xi in [-1, 1]^P.
+
+    Neuron bounds layer by layer (backward substitution for layers up to
+    :data:`BACKWARD_WIDTH` wide, else forward), then the action's affine bounds by backward
+    substitution through every layer's relaxation and the output's (tanh squash or clip,
+    relaxed by :func:`_chord_relaxation`). Measured on ARCH-COMP's 5 x 20 ReLU network over
+    a quarter of the published X0: immrax's ``linbp`` (forward only) bounds the action 4x
+    wider than the true range, and the backward pass close to it.
+    """
+    scale = 1.0 / _f64(network.std)
+    weights = [_f64(w).T for w in network.weights]  # (out, in)
+    biases = [_f64(b) for b in network.biases]
+    weights[0] = weights[0] * scale[None, :]
+    biases[0] = biases[0] - weights[0] @ _f64(network.mean)
+    hidden = [_relu_relaxation if a == "relu" else _tanh_relaxation for a in network.activations]
+    low, high = _f64(network.low), _f64(network.high)
+    center, half = (low + high) / 2, (high - low) / 2
+
+    def output_relaxation(z_low: Any, z_high: Any) -> Relaxation:
+        if network.squash:
+            al, bl, au, bu = _tanh_relaxation(z_low, z_high)
+            return half * al, center + half * bl, half * au, center + half * bu
+        clip = lambda z: jnp.clip(z, low, high)  # noqa: E731
+        corners = [jnp.broadcast_to(low, z_low.shape), jnp.broadcast_to(high, z_low.shape)]
+        return _chord_relaxation(clip, corners, z_low, z_high)
+
+    def bounds(c: Any, g: Any) -> tuple[Any, Any, Any, Any]:
+        first = weights[0] @ g, weights[0] @ c + biases[0]  # z_1 = A xi + d, exact
+        relax: list[Relaxation] = []
+
+        def back(lam: Any, k: int, upper: bool) -> tuple[Any, Any]:
+            """Affine bound in xi of lam z_k (upper or lower), z_k the k-th pre-activation."""
+            const = jnp.zeros(lam.shape[0])
+            for j in range(k, 0, -1):
+                const = const + lam @ biases[j]
+                m = lam @ weights[j]
+                al, bl, au, bu = relax[j - 1]
+                mp, mn = jnp.maximum(m, 0.0), jnp.minimum(m, 0.0)
+                if upper:
+                    lam, const = mp * au + mn * al, const + mp @ bu + mn @ bl
+                else:
+                    lam, const = mp * al + mn * au, const + mp @ bl + mn @ bu
+            return lam @ first[0], const + lam @ first[1]
+
+        def concrete(k: int, lam: Any) -> tuple[Any, Any]:
+            up_a, up_c = back(lam, k, True)
+            lo_a, lo_c = back(lam, k, False)
+            return lo_c - jnp.abs(lo_a).sum(-1), up_c + jnp.abs(up_a).sum(-1)
+
+        # forward affine bounds (lower and upper) of the current pre-activation, in xi
+        fwd = (first[0], first[1], first[0], first[1])
+        z_low = first[1] - jnp.abs(first[0]).sum(-1)
+        z_high = first[1] + jnp.abs(first[0]).sum(-1)
+        for k, relaxation in enumerate(hidden, start=1):
+            relax.append(relaxation(z_low, z_high))
+            al, bl, au, bu = relax[-1]
+            w, b = weights[k], biases[k]
+            wp, wn = jnp.maximum(w, 0.0), jnp.minimum(w, 0.0)
+            h_lo = (al[:, None] * fwd[0], al * fwd[1] + bl)
+            h_up = (au[:, None] * fwd[2], au * fwd[3] + bu)
+            fwd = (
+                wp @ h_lo[0] + wn @ h_up[0], wp @ h_lo[1] + wn @ h_up[1] + b,
+                wp @ h_up[0] + wn @ h_lo[0], wp @ h_up[1] + wn @ h_lo[1] + b,
+            )  # fmt: skip
+            z_low = fwd[1] - jnp.abs(fwd[0]).sum(-1)
+            z_high = fwd[3] + jnp.abs(fwd[2]).sum(-1)
+            if w.shape[0] <= BACKWARD_WIDTH or k == len(hidden):
+                back_low, back_high = concrete(k, jnp.eye(w.shape[0]))
+                z_low, z_high = jnp.maximum(z_low, back_low), jnp.minimum(z_high, back_high)
+        al, bl, au, bu = output_relaxation(z_low, z_high)
+        k = len(hidden)
+        up_a, up_c = back(au[:, None] * jnp.eye(len(au)), k, True)
+        lo_a, lo_c = back(al[:, None] * jnp.eye(len(al)), k, False)
+        return lo_a, lo_c + bl, up_a, up_c + bu
+
+    return bounds
 
 
 def _f64(array: Any) -> jnp.ndarray:
@@ -201,9 +317,8 @@ def make_reach(
     d = n + m
     free_index = np.flatnonzero(free)
     d0 = free_index.size
-    net = network_function(network)
+    net = network_bounds(network)
     lows, highs = _f64(state_low), _f64(state_high)
-    unit = interval(-jnp.ones(d0 + d), jnp.ones(d0 + d))
 
     def joint_step(y: Any) -> Any:  # (x, a) -> (x', a): the action is held
         return jnp.concatenate([substep(y[:n], y[n:]), y[n:]])
@@ -237,10 +352,10 @@ def make_reach(
 
     def one_period(carry: tuple[Any, Any], _: Any) -> tuple[tuple[Any, Any], tuple[Any, ...]]:
         c, g = carry
-        bound = linbp_fn(lambda xi: net(c + g @ xi))(unit)
-        a_gen = (bound.lA + bound.uA) / 2
-        a_c = (bound.lb + bound.ub) / 2
-        a_w = (jnp.abs(bound.uA - bound.lA).sum(-1) + (bound.ub - bound.lb)) / 2 + ACTION_SLACK
+        l_a, l_b, u_a, u_b = net(c, g)
+        a_gen = (l_a + u_a) / 2
+        a_c = (l_b + u_b) / 2
+        a_w = (jnp.abs(u_a - l_a).sum(-1) + (u_b - l_b)) / 2 + ACTION_SLACK
         action_rows = jnp.concatenate([a_gen, jnp.diag(a_w)], axis=1)  # (m, P + m)
         c_y = jnp.concatenate([c[:n], a_c])
         g_y = jnp.concatenate([jnp.pad(g[:n], ((0, 0), (0, m))), action_rows])
