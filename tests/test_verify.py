@@ -1,0 +1,256 @@
+"""trainers.verify and cegil_gym.reach: the tubes hold every simulated trace, a violating
+controller is never proven, bad input exits 2 (issue 35)."""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("jax", reason="the [verify] extra (jax) is not installed")
+pytest.importorskip("immrax", reason="the [verify] extra (immrax) is not installed")
+
+import jax
+import jax.numpy as jnp
+
+from cegil_gym import reach
+from cegil_gym.deploy import ExportedPolicy, Network
+from cegil_gym.peers import acc_peer
+from cegil_gym.problems import Box, make_problem
+from cegil_gym.rollout import rollout
+from cegil_gym.stl import parse, robustness
+from trainers import verify as verify_module
+from trainers.state import read_report
+from trainers.storage import CHECKPOINT, commit, stage, write_json
+from trainers.verify import (
+    bound_formula,
+    rho_lower_bound,
+    verify,
+)
+from trainers.verify.__main__ import main, record
+
+ACC = "AdaptiveCruise-v0"
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return make_problem(ACC)
+
+
+def random_network(
+    rng: np.random.Generator, hidden: tuple[int, ...], activation: str, squash: bool
+):
+    sizes = [7, *hidden, 1]
+    weights = tuple(rng.normal(0, 1.5 / np.sqrt(a), (a, b)) for a, b in itertools.pairwise(sizes))
+    biases = tuple(rng.normal(0, 0.3, b) for b in sizes[1:])
+    return Network(
+        mean=rng.normal(0, 1, 7), std=rng.uniform(0.5, 2, 7), weights=weights, biases=biases,
+        activations=(activation,) * len(hidden), squash=squash, low=-np.ones(1), high=np.ones(1),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("hidden", "activation", "squash"),
+    [((20, 20), "relu", False), ((20, 20, 20), "tanh", False), ((80, 80), "relu", True)],
+)
+def test_network_bounds_hold_every_point_of_the_zonotope(hidden, activation, squash):
+    """CROWN's affine bounds hold at 20,000 points of a random zonotope, for backward (20
+    wide) and forward (80 wide) neuron bounds, clipped and squashed outputs."""
+    rng = np.random.default_rng(len(hidden))
+    network = random_network(rng, hidden, activation, squash)
+    c, g = rng.normal(0, 1, 7), rng.normal(0, 0.5, (7, 5))
+    la, lb, ua, ub = (np.asarray(a) for a in reach.network_bounds(network)(c, g))
+    xi = rng.uniform(-1, 1, (20_000, 5))
+    xi[:32] = np.sign(xi[:32])  # vertices too
+    actions = np.asarray(jax.vmap(reach.network_function(network))(jnp.asarray(c + xi @ g.T)))
+    assert (actions >= xi @ la.T + lb - 1e-9).all()
+    assert (actions <= xi @ ua.T + ub + 1e-9).all()
+    assert np.isfinite([la, ua]).all() and np.isfinite([lb, ub]).all()
+
+
+def test_float32_network_is_within_the_action_slack():
+    """The deployed float32 forward and the float64 function the bounds are of differ by far
+    less than ACTION_SLACK on the paper's 6 x 256 shape."""
+    rng = np.random.default_rng(3)
+    network = random_network(rng, (256,) * 6, "relu", True)
+    obs = rng.normal(0, 3, (2000, 7))
+    f64 = np.asarray(jax.vmap(reach.network_function(network))(jnp.asarray(obs)))
+    assert np.abs(network.forward(obs) - f64).max() < reach.ACTION_SLACK / 10
+
+
+def test_the_formula_bound_is_below_every_trace_inside_the_bounds():
+    """Leaves under negation (and left of ->) take their upper bound: the bound is below rho
+    of every signal inside the signals' bounds."""
+    formula = parse("always[0, 1](x >= 1) and not eventually(y > 2) or (x < 0 -> y >= -1)")
+    bounded, _, polarity = bound_formula(formula)
+    assert polarity == [1, -1, -1, 1]
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(0, 2, (2, 64, 50))
+    sx, sy = rng.uniform(0, 0.5, (2, 64, 50))
+    low = np.stack([x - sx - 1, y - sy - 2, -x - sx, y - sy + 1], axis=-1)
+    high = np.stack([x + sx - 1, y + sy - 2, -x + sx, y + sy + 1], axis=-1)
+    lower = rho_lower_bound(bounded, polarity, low, high, 0.1)
+    rhos = []
+    for _ in range(50):
+        xs = x + rng.uniform(-1, 1, x.shape) * sx
+        ys = y + rng.uniform(-1, 1, y.shape) * sy
+        rhos.append(robustness(formula, {"x": xs, "y": ys}, 0.1))
+    assert (lower <= np.min(rhos, axis=0) + 1e-12).all()
+    assert np.median(np.min(rhos, axis=0) - lower) < 1.0  # a bound, not -inf
+
+
+@pytest.fixture(scope="module")
+def tanh_peer():
+    network = acc_peer("tanh").network_form()
+    return network, ExportedPolicy.from_network(network)
+
+
+def test_simulated_traces_stay_inside_the_tubes_of_a_proven_box(problem, tanh_peer):
+    """ARCH-COMP's tanh network on the published X0 (a real reachability run): proven, and
+    10,000 closed-loop traces of the project's rollout lie in the tubes at every sample."""
+    network, policy = tanh_peer
+    x0 = problem.reachability.x0_sets["published"]
+    bounded, leaves, polarity = bound_formula(problem.spec.instantiate())
+    low, high = np.r_[x0.low, 0.0], np.r_[x0.high, 0.0]
+    run = reach.make_reach(
+        network, problem.reachability.substep, 10,
+        [reach.predicate_function(p, problem.spec.signals) for p in leaves],
+        problem.state_box.low, problem.state_box.high, low < high, problem.episode_steps,
+    )  # fmt: skip
+    tubes = run(low[None], high[None])
+    margin = rho_lower_bound(bounded, polarity, tubes.predicate_low, tubes.predicate_high, 0.01)
+    assert tubes.inside[0] and margin[0] > 0
+    rng = np.random.default_rng(35)
+    for _ in range(5):
+        starts = rng.uniform(x0.low, x0.high, (2000, 6))
+        starts[:64] = np.where(rng.random((64, 6)) < 0.5, x0.low, x0.high)  # corners
+        traces = rollout(policy, problem, starts, robustness=True)
+        states = np.stack([t.states for t in traces])
+        tol = 1e-9 * (1 + np.abs(states))
+        assert (states >= tubes.low[0] - tol).all() and (states <= tubes.high[0] + tol).all()
+        assert min(t.robustness for t in traces) >= margin[0]
+
+
+def accelerate_into_the_lead(gain: float = 0.5, gap: float = 90.0) -> Network:
+    """A planted controller: full throttle when x_lead - x_ego < ``gap``, braking above it."""
+    w1 = np.zeros((7, 2))
+    w1[0], w1[3] = [-gain, gain], [gain, -gain]
+    return Network(
+        mean=np.zeros(7), std=np.ones(7), weights=(w1, np.array([[1.0], [-1.0]])),
+        biases=(np.array([gain * gap, -gain * gap]), np.zeros(1)), activations=("relu",),
+        squash=False, low=-np.ones(1), high=np.ones(1),
+    )  # fmt: skip
+
+
+def test_a_violating_controller_is_never_proven_where_a_start_violates(problem):
+    network = accelerate_into_the_lead()
+    policy = ExportedPolicy.from_network(network)
+    result = verify(network, policy, problem, problem.x0, partition=3)
+    assert {b.verdict for b in result.boxes} >= {"proven", "falsified"}
+    assert len(result.boxes) == 3**4
+    assert result.proven_share + result.share("falsified") + result.share("unknown") == (
+        pytest.approx(1.0)
+    )
+    rng = np.random.default_rng(0)
+    for box in result.boxes:
+        if box.verdict == "proven":
+            starts = rng.uniform(box.low, box.high, (300, 6))
+            rho = np.array(
+                [t.robustness for t in rollout(policy, problem, starts, robustness=True)]
+            )
+            assert rho.min() >= box.margin
+        elif box.verdict == "falsified":
+            assert Box(box.low, box.high).contains(box.counter_example)
+            (trace,) = rollout(policy, problem, box.counter_example[None], robustness=True)
+            assert trace.robustness == pytest.approx(box.robustness) and trace.robustness < 0
+
+
+def test_a_box_the_simulator_shows_violating_is_falsified(problem):
+    network = accelerate_into_the_lead()
+    policy = ExportedPolicy.from_network(network)
+    x0 = Box([90.0, 30.0, 0.0, 10.0, 31.0, 0.0], [91.0, 30.2, 0.0, 10.5, 31.5, 0.0])
+    (trace,) = rollout(policy, problem, ((x0.low + x0.high) / 2)[None], robustness=True)
+    assert trace.robustness < 0
+    result = verify(network, policy, problem, x0, partition=1)
+    (box,) = result.boxes
+    assert box.verdict == "falsified" and x0.contains(box.counter_example)
+    assert result.proven_share == 0.0
+
+
+@pytest.fixture
+def tanh_file(tmp_path: Path, tanh_peer) -> Path:
+    path = tmp_path / "tanh.npz"
+    path.write_bytes(tanh_peer[0].to_npz())
+    return path
+
+
+def test_the_command_proves_the_tanh_peer_on_the_published_set(tanh_file, capsys):
+    code = main([str(tanh_file), "--problem", ACC, "--x0", "published", "--partition", "1",
+                 "--json"])  # fmt: skip
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0 and out["proven_share"] == 1.0 and out["wall_time"] > 0
+    assert [b["verdict"] for b in out["boxes"]] == ["proven"]
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--partition", "0"], "--partition must be >= 1"),
+        (["--time-limit", "-1"], "--time-limit must be > 0"),
+        (["--x0", "nowhere"], "expected one of"),
+        (["--x0", "90:110,32,0,10:11,30,0,1"], "comma-separated"),
+        (["--x0", "90:110,32,0,10:11,70,0"], "leaves the state box"),
+        (["--x0", "110:90,32,0,10:11,30,0"], "LOW <= HIGH"),
+        (["--problem", "NoSuch-v0"], "unknown problem"),
+    ],
+)
+def test_bad_input_exits_2_with_the_reason(tanh_file, flags, message, capsys):
+    argv = [str(tanh_file), *flags] + ([] if "--problem" in flags else ["--problem", ACC])
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_bad_targets_exit_2(tmp_path: Path, capsys):
+    onnx = tmp_path / "policy.onnx"
+    onnx.write_bytes(b"")
+    for target, message in [(tmp_path / "none.pt", "no such"), (onnx, ".pt or .npz")]:
+        with pytest.raises(SystemExit) as exit_:
+            main([str(target), "--problem", ACC])
+        assert exit_.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_problem_without_a_reachability_model_exits_2(tanh_file, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main([str(tanh_file), "--problem", "FlyingRobot-v0"])
+    assert exit_.value.code == 2 and "no reachability model" in capsys.readouterr().err
+
+
+def test_without_the_extra_the_command_names_it_and_exits_2(tanh_file, monkeypatch, capsys):
+    real = verify_module.importlib.import_module
+
+    def missing(name: str, *args):
+        if name in ("jax", "immrax"):
+            raise ImportError(f"No module named {name!r}")
+        return real(name, *args)
+
+    monkeypatch.setattr(verify_module.importlib, "import_module", missing)
+    with pytest.raises(SystemExit) as exit_:
+        main([str(tanh_file), "--problem", ACC])
+    assert exit_.value.code == 2 and 'pip install "cegil-gym[verify]"' in capsys.readouterr().err
+
+
+def test_record_adds_verification_and_keeps_the_checkpoint_whole(tmp_path: Path, problem):
+    report = {"config": {"problem": ACC}, "iterations": []}
+    digest = stage(tmp_path, "report.json", lambda path: write_json(path, report))
+    commit(tmp_path, {"report.json": digest}, {"iteration": 1, "status": "done"})
+    box = verify_module.BoxVerdict(problem.x0.low, problem.x0.high, "unknown", None)
+    result = verify_module.Verification(ACC, problem.x0, (box,), 1.0, 0.5, 50)
+    record(tmp_path, result)
+    checkpoint, saved = read_report(tmp_path)  # checks every file's SHA-256
+    assert saved["verification"]["proven_share"] == 0.0
+    assert saved["verification"]["boxes"][0]["verdict"] == "unknown"
+    assert checkpoint["iteration"] == 1 and json.loads((tmp_path / CHECKPOINT).read_text())
