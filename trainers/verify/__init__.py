@@ -219,6 +219,54 @@ def bisect(low: np.ndarray, high: np.ndarray, scale: np.ndarray) -> list[tuple[A
     return [(low, left_high), (right_low, high)]
 
 
+def _speculate(
+    roots: list[tuple[Any, Any]], scale: np.ndarray, refine: bool
+) -> tuple[list[tuple[Any, Any]], dict[int, tuple[int, int]]]:
+    """The roots, then (when refining) their halves, quarters, ... breadth first while the
+    call has room (:data:`CHUNK`): the call costs the same padded with copies, and a root
+    that is not proven then needs no call of its own for its halves. Measured on a 32 x 32
+    ACC learner on the published X0: 15 calls and 8 falsification rounds became 7 and 3.
+
+    :return: the boxes and, per box that was split, the indices of its two halves.
+    """
+    nodes = list(roots)
+    children: dict[int, tuple[int, int]] = {}
+    frontier = list(range(len(nodes))) if refine else []
+    while frontier:
+        grown = []
+        for i in frontier:
+            if len(nodes) + 2 > CHUNK:
+                return nodes, children
+            children[i] = (len(nodes), len(nodes) + 1)
+            nodes.extend(bisect(*nodes[i], scale))
+            grown.extend(children[i])
+        frontier = grown
+    return nodes, children
+
+
+def _resolve(
+    roots: int,
+    nodes: list[tuple[Any, Any]],
+    children: dict[int, tuple[int, int]],
+    margins: list[float | None],
+) -> tuple[list[tuple[Any, Any, float]], list[tuple[Any, Any, float | None]]]:
+    """Split the first ``roots`` boxes of a call into proven boxes and open ones: a box that
+    is not proven stands for its two halves where they were in the call too."""
+    proven, open_boxes = [], []
+    stack = list(range(roots))
+    while stack:
+        i = stack.pop()
+        lo, hi = nodes[i]
+        margin = margins[i]
+        if margin is not None and margin > 0:
+            proven.append((lo, hi, margin))
+        elif i in children:
+            stack.extend(children[i])
+        else:
+            open_boxes.append((lo, hi, margin))
+    return proven, open_boxes
+
+
 def simulation_starts(low: np.ndarray, high: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """The starts the falsification tries in a box: its centre, its corners (over at most
     six free sides) and :data:`SIMULATED` seeded uniform starts."""
@@ -312,21 +360,18 @@ def verify(
     while pending:
         if time_limit is not None and time.perf_counter() - started > time_limit:
             break
-        batch, pending = pending[:CHUNK], pending[CHUNK:]
-        padded = batch + [batch[-1]] * (CHUNK - len(batch))
+        roots, pending = pending[:CHUNK], pending[CHUNK:]
+        nodes, children = _speculate(roots, scale, refine=partition is None)
+        padded = nodes + [nodes[-1]] * (CHUNK - len(nodes))
         call = time.perf_counter()
         tubes = run(np.array([b[0] for b in padded]), np.array([b[1] for b in padded]))
         first_call = first_call or time.perf_counter() - call
         lower = rho_lower_bound(
             bounded, polarity, tubes.predicate_low, tubes.predicate_high, problem.dt
-        )[: len(batch)]
-        open_boxes = []
-        for (lo, hi), margin, inside in zip(batch, lower, tubes.inside, strict=False):
-            m = float(margin) if inside else None
-            if m is not None and m > 0:
-                done.append(BoxVerdict(lo[:n], hi[:n], "proven", m))
-            else:
-                open_boxes.append((lo, hi, m))
+        )
+        margins = [float(m) if ok else None for m, ok in zip(lower, tubes.inside, strict=False)]
+        proven, open_boxes = _resolve(len(roots), nodes, children, margins)
+        done.extend(BoxVerdict(lo[:n], hi[:n], "proven", m) for lo, hi, m in proven)
         if not open_boxes:
             continue
         worst = falsify_boxes(
