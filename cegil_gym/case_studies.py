@@ -47,6 +47,16 @@ def _boxes(plant: Plant) -> dict[str, Box]:
     }
 
 
+def _robot_reachability(dynamics: str) -> Reachability:
+    """The flying robot's substep for ``trainers.verify``: thrusts u = 3 action, held."""
+    rk4_substep = robot_dynamics.jax_substep(dynamics)
+
+    def substep(state: Any, action: Any) -> Any:
+        return rk4_substep(state, ROBOT_PLANT.control(action))
+
+    return Reachability(substep=substep)
+
+
 def flying_robot(dynamics: str = "differential") -> Problem:
     """FlyingRobot-v0 with the paper's Phi(s_ov, tau_tr, s_st), X0 and the NMPC expert.
 
@@ -67,6 +77,7 @@ def flying_robot(dynamics: str = "differential") -> Problem:
         expert_failures=(ExpertFailure,),
         phase_plane=("x1", "x2"),
         settings=ROBOT_SETTINGS,
+        reachability=_robot_reachability(dynamics),
     )
 
 

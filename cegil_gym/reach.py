@@ -51,10 +51,12 @@ from cegil_gym.stl.syntax import Abs, BinOp, Const, Expr, Neg, Predicate, Var
 
 jax.config.update("jax_enable_x64", True)  # the tubes in float64: rounding far below margins
 
-ACTION_SLACK = 1e-4
-"""Added to each half width of the network's action bounds, in normalised action units: the
-deployed network computes in float32 and the bounds are those of its float64 arithmetic.
-Measured: float32 and float64 actions of the 6 x 256 learner differ by < 1e-6 (tests)."""
+ACTION_SLACK = 1e-3
+"""Added to each half width of the network's action bounds, in normalised action units
+(2.5e-3 m/s^2 for the ACC): the deployed network computes in float32 on float32-rounded
+observations, the bounds are of its float64 arithmetic. Measured (tests): at most 6.4e-5
+apart for a random 6 x 256 network with a learner's scaling over the ACC's whole observation
+space, 1e-4 would have been only 1.6 times that."""
 ROUNDING = 1e-12
 """Relative widening of every sample's enclosure per period, for float64 rounding (the
 simulator's and this module's RK4 agree to 1e-16 relative)."""

@@ -33,6 +33,10 @@ def state_norm_signals(states: ArrayLike) -> dict[str, np.ndarray]:
     :param states: array (..., T, 6).
     :return: ``{"y": array (..., T)}``.
     """
+    if not isinstance(states, np.ndarray) and hasattr(states, "shape"):  # a JAX array
+        import jax.numpy as jnp  # (trainers.verify bounds the signal over a set)
+
+        return {"y": jnp.sqrt(jnp.sum(states * states, axis=-1))}
     states = np.asarray(states, dtype=float)
     if states.shape[-1] != 6:
         raise ValueError(f"states must have 6 components on the last axis, got {states.shape}")

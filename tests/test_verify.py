@@ -3,10 +3,12 @@ controller is never proven, bad input exits 2 (issue 35)."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 from pathlib import Path
 
+import gymnasium
 import numpy as np
 import pytest
 
@@ -31,6 +33,7 @@ from trainers.verify import (
     verify,
 )
 from trainers.verify.__main__ import main, record
+from trainers.verify.picture import add_section
 
 ACC = "AdaptiveCruise-v0"
 
@@ -71,14 +74,22 @@ def test_network_bounds_hold_every_point_of_the_zonotope(hidden, activation, squ
     assert np.isfinite([la, ua]).all() and np.isfinite([lb, ub]).all()
 
 
-def test_float32_network_is_within_the_action_slack():
-    """The deployed float32 forward and the float64 function the bounds are of differ by far
-    less than ACTION_SLACK on the paper's 6 x 256 shape."""
+def test_float32_network_is_within_the_action_slack(problem):
+    """The deployed float32 forward (observations rounded to float32 too) and the float64
+    function the bounds are of differ by far less than ACTION_SLACK: the paper's 6 x 256
+    shape with a learner's scaling layer, and ARCH-COMP's ReLU network, over the ACC's whole
+    observation space (positions to 1,000 m, where float32 rounds by 6e-5 m)."""
     rng = np.random.default_rng(3)
-    network = random_network(rng, (256,) * 6, "relu", True)
-    obs = rng.normal(0, 3, (2000, 7))
-    f64 = np.asarray(jax.vmap(reach.network_function(network))(jnp.asarray(obs)))
-    assert np.abs(network.forward(obs) - f64).max() < reach.ACTION_SLACK / 10
+    paper = dataclasses.replace(
+        random_network(rng, (256,) * 6, "relu", True),
+        mean=np.array([156.0, 23.5, -1.8, 73.6, 28.2, 0.1, 0.2]),
+        std=np.array([34.8, 3.9, 0.49, 40.2, 2.0, 1.4, 0.68]),
+    )
+    space = problem.spaces[0]
+    obs = rng.uniform(np.maximum(space.low, 0.0), space.high, (4000, 7))
+    for network in (paper, acc_peer("relu").network_form()):
+        f64 = np.asarray(jax.vmap(reach.network_function(network))(jnp.asarray(obs)))
+        assert np.abs(network.forward(obs) - f64).max() < reach.ACTION_SLACK / 10
 
 
 def test_the_formula_bound_is_below_every_trace_inside_the_bounds():
@@ -223,10 +234,33 @@ def test_bad_targets_exit_2(tmp_path: Path, capsys):
         assert exit_.value.code == 2 and message in capsys.readouterr().err
 
 
+def acc_without_reachability():
+    """A problem factory for the test below: the ACC with no reachability model."""
+    return dataclasses.replace(make_problem(ACC), reachability=None)
+
+
 def test_a_problem_without_a_reachability_model_exits_2(tanh_file, capsys):
     with pytest.raises(SystemExit) as exit_:
-        main([str(tanh_file), "--problem", "FlyingRobot-v0"])
+        main([str(tanh_file), "--problem", "tests.test_verify:acc_without_reachability"])
     assert exit_.value.code == 2 and "no reachability model" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("problem_id", [ACC, "FlyingRobot-v0"])
+def test_the_jax_substeps_are_the_simulators(problem_id):
+    """Reachability.substep iterated over a period gives the env's substates (to 1e-12)."""
+    problem = make_problem(problem_id)
+    rng = np.random.default_rng(1)
+    state = rng.uniform(problem.x0.low, problem.x0.high)
+    action = rng.uniform(-1, 1, problem.action_dim)
+    env = gymnasium.make(problem.env_id, **problem.env_kwargs)
+    env.reset(options={"initial_state": state, "previous_action": np.zeros(problem.action_dim)})
+    expected = env.step(action.astype(np.float32))[-1]["substates"]
+    substep = jax.jit(problem.reachability.substep)
+    x, got = jnp.asarray(state), []
+    for _ in range(len(expected)):
+        x = substep(x, jnp.asarray(action.astype(np.float32), dtype=jnp.float64))
+        got.append(np.asarray(x))
+    np.testing.assert_allclose(np.array(got), expected, rtol=1e-12, atol=1e-12)
 
 
 def test_without_the_extra_the_command_names_it_and_exits_2(tanh_file, monkeypatch, capsys):
@@ -254,3 +288,24 @@ def test_record_adds_verification_and_keeps_the_checkpoint_whole(tmp_path: Path,
     assert saved["verification"]["proven_share"] == 0.0
     assert saved["verification"]["boxes"][0]["verdict"] == "unknown"
     assert checkpoint["iteration"] == 1 and json.loads((tmp_path / CHECKPOINT).read_text())
+
+
+def test_the_section_and_picture_are_replaced_not_repeated(tmp_path: Path, problem):
+    (tmp_path / "report.md").write_text("# Run\n\n| | |\n|---|---|\n")
+    low, high = problem.x0.low, problem.x0.high
+    mid = low.copy()
+    mid[0] = (low[0] + high[0]) / 2
+    left_high = high.copy()
+    left_high[0] = mid[0]
+    boxes = (
+        verify_module.BoxVerdict(low, left_high, "proven", 3.0),
+        verify_module.BoxVerdict(mid, high, "falsified", None, mid, -1.0),
+    )
+    result = verify_module.Verification(ACC, problem.x0, boxes, 1.0, 0.5, 50)
+    assert result.proven_share == pytest.approx(0.5)
+    for _ in range(2):
+        add_section(tmp_path, result, problem.state_names)
+    page = (tmp_path / "report.md").read_text()
+    assert page.startswith("# Run") and page.count("## Verification") == 1
+    assert "50.00% of X0's volume proven" in page
+    assert (tmp_path / "verification.png").read_bytes().startswith(b"\x89PNG")

@@ -89,6 +89,25 @@ def casadi_period(
     return rk4.casadi_period("flying_robot_period", rhs, STATE_DIM, ACTION_DIM, period, n_substeps)
 
 
+def _jax_cos(x: Any) -> Any:
+    import jax.numpy as jnp
+
+    return jnp.cos(x)
+
+
+def _jax_sin(x: Any) -> Any:
+    import jax.numpy as jnp
+
+    return jnp.sin(x)
+
+
+def jax_substep(
+    dynamics: Dynamics = "differential", period: float = TS, n_substeps: int = N_SUBSTEPS
+) -> Callable[[Any, Any], Any]:
+    """One RK4 substep of the simulator as a JAX-traceable ``(x (6,), u (2,)) -> x (6,)``."""
+    return rk4.jax_step(_rhs(dynamics, _jax_cos, _jax_sin), period / n_substeps)
+
+
 class SinglePeriod(rk4.SinglePeriod):
     """:func:`casadi_period` for one state at a time, through CasADi's buffer API."""
 

@@ -7,8 +7,10 @@ horizon (:mod:`cegil_gym.reach`, the ``[verify]`` extra) and one of three verdic
   bound is the project's own STL semantics evaluated on the predicates' bounds, each
   predicate taken at its lower bound where it occurs under an even number of negations
   (rho grows with it) and at its upper bound elsewhere (:func:`bound_formula`);
-* **falsified**: a simulated trace from the box (its centre, corners and a few seeded
-  uniform starts, through :func:`cegil_gym.rollout.rollout`) violates: a counter-example;
+* **falsified**: a simulated trace from the box (through :func:`cegil_gym.rollout.rollout`:
+  the centre, corners and 8 seeded uniform starts of each box of a fixed partition; while
+  refining, the centre and 2 uniform starts of each open box and round) violates: a
+  counter-example;
 * **unknown**: neither.
 
 With a time limit, unknown boxes are bisected along their widest side (relative to X0's)
@@ -40,8 +42,13 @@ CHUNK = 32
 """Boxes per compiled reachability call: one shape, so JAX compiles once (measured: 4 to 7 s
 on this project's host); a call on fewer boxes pads with copies."""
 SIMULATED = 8
-"""Seeded uniform starts per box that the falsification simulates besides its centre and
-corners."""
+"""Seeded uniform starts per box of a fixed partition that the falsification simulates
+besides its centre and corners."""
+SIMULATED_REFINING = 2
+"""The same while refining: the centre and two uniform starts per open box and round (a
+box's halves get their own), and at the time limit the centre of each box left. Measured:
+25 starts per open box and round took half of a 60 s limit on the training X0 (32 x 32
+learner), and the boxes left over another 78 s."""
 SIMULATION_BATCH = 4096
 """Starts per batched rollout of the falsification (a batch's traces held at once)."""
 
@@ -267,17 +274,19 @@ def _resolve(
     return proven, open_boxes
 
 
-def simulation_starts(low: np.ndarray, high: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def simulation_starts(
+    low: np.ndarray, high: np.ndarray, rng: np.random.Generator, uniform: int, corners: bool
+) -> np.ndarray:
     """The starts the falsification tries in a box: its centre, its corners (over at most
-    six free sides) and :data:`SIMULATED` seeded uniform starts."""
+    six free sides) if ``corners``, and ``uniform`` seeded uniform starts."""
     free = np.flatnonzero(low < high)
     starts = [(low + high) / 2]
-    if free.size <= 6:
+    if corners and free.size <= 6:
         for corner in itertools.product((0, 1), repeat=free.size):
             point = low.copy()
             point[free] = np.where(np.array(corner, dtype=bool), high[free], low[free])
             starts.append(point)
-    starts.extend(rng.uniform(low, high, size=(SIMULATED, low.size)))
+    starts.extend(rng.uniform(low, high, size=(uniform, low.size)))
     return np.array(starts)
 
 
@@ -287,9 +296,11 @@ def falsify_boxes(
     boxes: Sequence[tuple[np.ndarray, np.ndarray]],
     previous_action: np.ndarray,
     rng: np.random.Generator,
+    uniform: int = SIMULATED,
+    corners: bool = True,
 ) -> list[tuple[np.ndarray, float]]:
     """The worst simulated start of each box and its rho (the project's own rollout)."""
-    starts = [simulation_starts(lo, hi, rng) for lo, hi in boxes]
+    starts = [simulation_starts(lo, hi, rng, uniform, corners) for lo, hi in boxes]
     owner = np.repeat(np.arange(len(boxes)), [len(s) for s in starts])
     flat = np.concatenate(starts)
     rho = np.empty(len(flat))
@@ -374,9 +385,11 @@ def verify(
         done.extend(BoxVerdict(lo[:n], hi[:n], "proven", m) for lo, hi, m in proven)
         if not open_boxes:
             continue
+        refining = partition is None
         worst = falsify_boxes(
-            policy, problem, [(lo[:n], hi[:n]) for lo, hi, _ in open_boxes], previous_action, rng
-        )
+            policy, problem, [(lo[:n], hi[:n]) for lo, hi, _ in open_boxes], previous_action, rng,
+            SIMULATED_REFINING if refining else SIMULATED, corners=not refining,
+        )  # fmt: skip
         for (lo, hi, m), (start, rho) in zip(open_boxes, worst, strict=True):
             if violated(rho):
                 done.append(BoxVerdict(lo[:n], hi[:n], "falsified", m, start, rho))
@@ -384,10 +397,11 @@ def verify(
                 pending.extend(bisect(lo, hi, scale))
             else:
                 done.append(BoxVerdict(lo[:n], hi[:n], "unknown", m))
-    if pending:  # the time is up: what is left is simulated once more, then unknown
+    if pending:  # the time is up: the centre of each box left is simulated, then unknown
         worst = falsify_boxes(
-            policy, problem, [(lo[:n], hi[:n]) for lo, hi in pending], previous_action, rng
-        )
+            policy, problem, [(lo[:n], hi[:n]) for lo, hi in pending], previous_action, rng,
+            uniform=0, corners=False,
+        )  # fmt: skip
         for (lo, hi), (start, rho) in zip(pending, worst, strict=True):
             bad = violated(rho)
             done.append(

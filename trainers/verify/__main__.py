@@ -5,7 +5,8 @@ a partition of X0 and says per box: proven (a lower bound of rho(Phi(p_bar)) ove
 is > 0), falsified (a simulated trace from the box violates; its start is printed) or
 unknown; then the proven share of X0's volume and the wall time. The target is a run
 directory of ``trainers.cegil_dagger`` (its ``policy.pt`` and problem; the result is added to
-its ``report.json`` as ``"verification"``) or a ``.pt`` / ``.npz`` policy file with
+its ``report.json`` as ``"verification"``, the partition's picture to ``verification.png``
+and report.md) or a ``.pt`` / ``.npz`` policy file with
 ``--problem`` (default ``FlyingRobot-v0``). ``--x0`` is ``training`` (the problem's X0, the
 default), a named set of the problem (``published`` for the ACC: ARCH-COMP's), or
 ``LOW:HIGH,...`` per state (``V`` for a fixed one). ``--partition N`` splits each free side
@@ -33,6 +34,7 @@ from trainers.config import Config
 from trainers.state import read_report
 from trainers.storage import CHECKPOINT, stage, write_json
 from trainers.verify import Verification, require_extra, verify
+from trainers.verify.picture import add_section
 
 DEFAULT_TIME_LIMIT = 60.0
 SHOWN = 10
@@ -219,6 +221,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )  # fmt: skip
     if args.target.is_dir():
         record(args.target, result)
+        add_section(args.target, result, problem.state_names)
     payload: Any = result.to_dict()
     print(json.dumps(payload) if args.json else _text(result))
     return 0 if result.count("proven") == len(result.boxes) else 1
