@@ -22,6 +22,7 @@ BENCHMARKS = (
     "bench_falsify",
     "bench_controller",
     "bench_acc",
+    "bench_verify",
     "bench_learning",
     "bench_main_job",
     "bench_seeds",
