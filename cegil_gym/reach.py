@@ -14,7 +14,7 @@ them: the wrapping effect). Each control period:
    sigmoid relaxations) of ``xi -> N(c + G xi)`` over ``[-1, 1]^P`` gives
    ``lA xi + lb <= N <= uA xi + ub``; the action is ``a = (lA + uA)/2 xi + (lb + ub)/2 + w e``
    with one new generator e per action component, ``w`` the largest half gap of the bounds
-   over the box (plus :data:`ACTION_SLACK` for the deployed network's float32 rounding).
+   over the box, plus a bound on the deployed network's float32 rounding there.
    The action is one value, held for the whole period: it enters the plant as a variable of
    the discrete map, never re-evaluated inside the period (continuous-feedback models such as
    immrax's ``NNCEmbeddingSystem`` would be unsound for a zero-order hold).
@@ -51,12 +51,10 @@ from cegil_gym.stl.syntax import Abs, BinOp, Const, Expr, Neg, Predicate, Var
 
 jax.config.update("jax_enable_x64", True)  # the tubes in float64: rounding far below margins
 
-ACTION_SLACK = 1e-3
-"""Added to each half width of the network's action bounds, in normalised action units
-(2.5e-3 m/s^2 for the ACC): the deployed network computes in float32 on float32-rounded
-observations, the bounds are of its float64 arithmetic. Measured (tests): at most 6.4e-5
-apart for a random 6 x 256 network with a learner's scaling over the ACC's whole observation
-space, 1e-4 would have been only 1.6 times that."""
+UNIT = 2.0**-24
+"""float32's unit roundoff: the deployed network computes in float32 on float32-rounded
+observations, the bounds are of its exact arithmetic (:func:`network_bounds` adds the
+difference's bound to the action's width)."""
 ROUNDING = 1e-12
 """Relative widening of every sample's enclosure per period, for float64 rounding (the
 simulator's and this module's RK4 agree to 1e-16 relative)."""
@@ -145,9 +143,10 @@ method, a w x P matrix per layer). Measured on the 6 x 256 learner: backward for
 is about 50 GFLOP per box over the ACC's 50 periods."""
 
 
-def network_bounds(network: Network) -> Callable[[Any, Any], tuple[Any, Any, Any, Any]]:
-    """CROWN for an MLP on a zonotope: ``(c, G) -> (lA, lb, uA, ub)`` with
-    ``lA xi + lb <= N(c + G xi) <= uA xi + ub`` for every xi in [-1, 1]^P.
+def network_bounds(network: Network) -> Callable[[Any, Any], tuple[Any, ...]]:
+    """CROWN for an MLP on a zonotope: ``(c, G) -> (lA, lb, uA, ub, e)`` with
+    ``lA xi + lb <= N(c + G xi) <= uA xi + ub`` for every xi in [-1, 1]^P, N the network's
+    exact arithmetic, and e a bound on how far its float32 forward can be from N there.
 
     Neuron bounds layer by layer (backward substitution for layers up to
     :data:`BACKWARD_WIDTH` wide, else forward), then the action's affine bounds by backward
@@ -156,9 +155,11 @@ def network_bounds(network: Network) -> Callable[[Any, Any], tuple[Any, Any, Any
     a quarter of the published X0: immrax's ``linbp`` (forward only) bounds the action 4x
     wider than the true range, and the backward pass close to it.
     """
-    scale = 1.0 / _f64(network.std)
-    weights = [_f64(w).T for w in network.weights]  # (out, in)
-    biases = [_f64(b) for b in network.biases]
+    mean, std = _f64(network.mean), _f64(network.std)
+    scale = 1.0 / std
+    raw_weights = [_f64(w).T for w in network.weights]  # (out, in), as float32 multiplies
+    raw_biases = [_f64(b) for b in network.biases]
+    weights, biases = list(raw_weights), list(raw_biases)
     weights[0] = weights[0] * scale[None, :]
     biases[0] = biases[0] - weights[0] @ _f64(network.mean)
     hidden = [_relu_relaxation if a == "relu" else _tanh_relaxation for a in network.activations]
@@ -200,7 +201,9 @@ def network_bounds(network: Network) -> Callable[[Any, Any], tuple[Any, Any, Any
         fwd = (first[0], first[1], first[0], first[1])
         z_low = first[1] - jnp.abs(first[0]).sum(-1)
         z_high = first[1] + jnp.abs(first[0]).sum(-1)
+        pre = []
         for k, relaxation in enumerate(hidden, start=1):
+            pre.append((z_low, z_high))
             relax.append(relaxation(z_low, z_high))
             al, bl, au, bu = relax[-1]
             w, b = weights[k], biases[k]
@@ -216,11 +219,38 @@ def network_bounds(network: Network) -> Callable[[Any, Any], tuple[Any, Any, Any
             if w.shape[0] <= BACKWARD_WIDTH or k == len(hidden):
                 back_low, back_high = concrete(k, jnp.eye(w.shape[0]))
                 z_low, z_high = jnp.maximum(z_low, back_low), jnp.minimum(z_high, back_high)
+        pre.append((z_low, z_high))
         al, bl, au, bu = output_relaxation(z_low, z_high)
         k = len(hidden)
         up_a, up_c = back(au[:, None] * jnp.eye(len(au)), k, True)
         lo_a, lo_c = back(al[:, None] * jnp.eye(len(al)), k, False)
-        return lo_a, lo_c + bl, up_a, up_c + bu
+        return lo_a, lo_c + bl, up_a, up_c + bu, float32_error(c, g, pre)
+
+    def float32_error(c: Any, g: Any, pre: list[tuple[Any, Any]]) -> Any:
+        """A bound on |Network.forward - N| per action over the set (Higham's: a float32 sum
+        of n products errs by at most gamma_{n+1} (|W| |h| + |b|), u = 2^-24; an error e
+        of the input grows to at most |W| e; ReLU is exact and 1-Lipschitz (and passes no
+        error where z + e <= 0), tanh 1-Lipschitz and within 8u (NumPy's float32 tanh: 4
+        ulp); the observation is rounded to float32 first). A worst case: on the paper's
+        6 x 256 shape it exceeds the action range, on 2 x 32 it is about 1e-4 (tests)."""
+        radius = jnp.abs(g).sum(-1)
+        centred = (jnp.abs(c - mean) + radius) / std  # |(obs - mean) / std|
+        e = UNIT * ((jnp.abs(c) + radius) + (jnp.abs(c - mean) + radius)) / std + UNIT * centred
+        h = centred
+        for k, (w, b) in enumerate(zip(raw_weights, raw_biases, strict=True)):
+            n = w.shape[1] + 1
+            gamma = n * UNIT / (1 - n * UNIT)
+            e = jnp.abs(w) @ e + gamma * (jnp.abs(w) @ (h + e) + jnp.abs(b))
+            z_low, z_high = pre[k]
+            if k < len(hidden):
+                if network.activations[k] == "relu":
+                    h = jnp.maximum(z_high, 0.0)
+                    e = jnp.where(z_high + e > 0, e, 0.0)
+                else:
+                    h, e = jnp.maximum(jnp.tanh(-z_low), jnp.tanh(z_high)), e + 8 * UNIT
+        if network.squash:
+            return half * (e + 8 * UNIT) + 2 * UNIT * (jnp.abs(center) + half)
+        return e
 
     return bounds
 
@@ -301,6 +331,7 @@ def make_reach(
     state_high: np.ndarray,
     free: np.ndarray,
     steps: int,
+    kept: int = 0,
 ) -> Callable[[np.ndarray, np.ndarray], Tubes]:
     """A compiled function ``(low (B, n + m), high (B, n + m)) -> Tubes`` for boxes of
     observations (plant state, previous action) that differ only in the ``free`` sides.
@@ -313,6 +344,7 @@ def make_reach(
     :param state_high: its upper corner, (n,).
     :param free: (n + m,) mask of the sides the boxes may have non-zero width in.
     :param steps: control periods.
+    :param kept: generators beyond X0's that each period keeps (the largest), the rest boxed.
     """
     n = state_low.size
     m = network.act_dim
@@ -354,10 +386,10 @@ def make_reach(
 
     def one_period(carry: tuple[Any, Any], _: Any) -> tuple[tuple[Any, Any], tuple[Any, ...]]:
         c, g = carry
-        l_a, l_b, u_a, u_b = net(c, g)
+        l_a, l_b, u_a, u_b, rounding = net(c, g)
         a_gen = (l_a + u_a) / 2
         a_c = (l_b + u_b) / 2
-        a_w = (jnp.abs(u_a - l_a).sum(-1) + (u_b - l_b)) / 2 + ACTION_SLACK
+        a_w = (jnp.abs(u_a - l_a).sum(-1) + (u_b - l_b)) / 2 + rounding
         action_rows = jnp.concatenate([a_gen, jnp.diag(a_w)], axis=1)  # (m, P + m)
         c_y = jnp.concatenate([c[:n], a_c])
         g_y = jnp.concatenate([jnp.pad(g[:n], ((0, 0), (0, m))), action_rows])
@@ -365,14 +397,18 @@ def make_reach(
             one_substep, (c_y, g_y, jnp.zeros(d)), None, length=substeps
         )
         inside = jnp.all((low[-1] >= lows) & (high[-1] <= highs))
-        boxed = jnp.abs(g_y[:, d0:]).sum(-1) + e_y  # the held action is the next u_prev
-        next_g = jnp.concatenate([g_y[:, :d0], jnp.diag(boxed)], axis=1)
+        # the held action is the next u_prev; keep the `kept` largest other generators
+        rest = g_y[:, d0:]
+        order = jnp.argsort(-jnp.abs(rest).sum(0))[:kept]
+        chosen = rest[:, order]
+        boxed = jnp.abs(rest).sum(-1) - jnp.abs(chosen).sum(-1) + e_y
+        next_g = jnp.concatenate([g_y[:, :d0], chosen, jnp.diag(jnp.maximum(boxed, 0.0))], 1)
         return (c_y, next_g), (low, high, p_low, p_high, inside)
 
     def reach_one(low: Any, high: Any) -> tuple[Any, ...]:
         c = (low + high) / 2
         radius = ((high - low) / 2)[free_index]
-        g = jnp.zeros((d, d0 + d)).at[free_index, jnp.arange(d0)].set(radius)
+        g = jnp.zeros((d, d0 + kept + d)).at[free_index, jnp.arange(d0)].set(radius)
         p0_low, p0_high = bounds_at(c[:n], g[:n], jnp.zeros(n))
         _, (sub_low, sub_high, p_low, p_high, inside) = jax.lax.scan(
             one_period, (c, g), None, length=steps

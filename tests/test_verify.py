@@ -65,7 +65,7 @@ def test_network_bounds_hold_every_point_of_the_zonotope(hidden, activation, squ
     rng = np.random.default_rng(len(hidden))
     network = random_network(rng, hidden, activation, squash)
     c, g = rng.normal(0, 1, 7), rng.normal(0, 0.5, (7, 5))
-    la, lb, ua, ub = (np.asarray(a) for a in reach.network_bounds(network)(c, g))
+    la, lb, ua, ub, _ = (np.asarray(a) for a in reach.network_bounds(network)(c, g))
     xi = rng.uniform(-1, 1, (20_000, 5))
     xi[:32] = np.sign(xi[:32])  # vertices too
     actions = np.asarray(jax.vmap(reach.network_function(network))(jnp.asarray(c + xi @ g.T)))
@@ -74,22 +74,31 @@ def test_network_bounds_hold_every_point_of_the_zonotope(hidden, activation, squ
     assert np.isfinite([la, ua]).all() and np.isfinite([lb, ub]).all()
 
 
-def test_float32_network_is_within_the_action_slack(problem):
-    """The deployed float32 forward (observations rounded to float32 too) and the float64
-    function the bounds are of differ by far less than ACTION_SLACK: the paper's 6 x 256
-    shape with a learner's scaling layer, and ARCH-COMP's ReLU network, over the ACC's whole
-    observation space (positions to 1,000 m, where float32 rounds by 6e-5 m)."""
+@pytest.mark.parametrize("shape", ["paper", "arch-relu", "tanh-squash"])
+def test_the_float32_error_bound_holds(shape, problem):
+    """The deployed float32 forward (observations rounded to float32 too) is within the
+    bound network_bounds gives of the exact arithmetic, over a box of the ACC's observation
+    space with positions near 1,000 m (where float32 rounds by 6e-5 m)."""
     rng = np.random.default_rng(3)
-    paper = dataclasses.replace(
-        random_network(rng, (256,) * 6, "relu", True),
-        mean=np.array([156.0, 23.5, -1.8, 73.6, 28.2, 0.1, 0.2]),
-        std=np.array([34.8, 3.9, 0.49, 40.2, 2.0, 1.4, 0.68]),
-    )
-    space = problem.spaces[0]
-    obs = rng.uniform(np.maximum(space.low, 0.0), space.high, (4000, 7))
-    for network in (paper, acc_peer("relu").network_form()):
-        f64 = np.asarray(jax.vmap(reach.network_function(network))(jnp.asarray(obs)))
-        assert np.abs(network.forward(obs) - f64).max() < reach.ACTION_SLACK / 10
+    if shape == "arch-relu":
+        network = acc_peer("relu").network_form()
+    else:
+        random = random_network(rng, (256,) * 6 if shape == "paper" else (20, 20), "relu"
+                                if shape == "paper" else "tanh", True)  # fmt: skip
+        network = dataclasses.replace(
+            random,
+            mean=np.array([156.0, 23.5, -1.8, 73.6, 28.2, 0.1, 0.2]),
+            std=np.array([34.8, 3.9, 0.49, 40.2, 2.0, 1.4, 0.68]),
+        )
+    c = np.array([950.0, 30.0, 0.0, 900.0, 28.0, 0.0, 0.0])
+    g = np.diag([5.0, 1.0, 0.5, 5.0, 1.0, 0.5, 1.0])
+    *_, error = reach.network_bounds(network)(c, g)
+    obs = c + rng.uniform(-1, 1, (4000, 7)) @ g.T
+    exact = np.asarray(jax.vmap(reach.network_function(network))(jnp.asarray(obs)))
+    deviation = np.abs(network.forward(obs) - exact).max(0)
+    assert (deviation <= np.asarray(error)).all()
+    if shape != "paper":  # there the worst case exceeds the action range (docs/design.md)
+        assert (np.asarray(error) < 0.5).all()  # at 950 m; about 2.5e-3 at the ACC's X0
 
 
 def test_the_formula_bound_is_below_every_trace_inside_the_bounds():
