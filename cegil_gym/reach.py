@@ -331,7 +331,6 @@ def make_reach(
     state_high: np.ndarray,
     free: np.ndarray,
     steps: int,
-    kept: int = 0,
 ) -> Callable[[np.ndarray, np.ndarray], Tubes]:
     """A compiled function ``(low (B, n + m), high (B, n + m)) -> Tubes`` for boxes of
     observations (plant state, previous action) that differ only in the ``free`` sides.
@@ -344,7 +343,6 @@ def make_reach(
     :param state_high: its upper corner, (n,).
     :param free: (n + m,) mask of the sides the boxes may have non-zero width in.
     :param steps: control periods.
-    :param kept: generators beyond X0's that each period keeps (the largest), the rest boxed.
     """
     n = state_low.size
     m = network.act_dim
@@ -397,18 +395,14 @@ def make_reach(
             one_substep, (c_y, g_y, jnp.zeros(d)), None, length=substeps
         )
         inside = jnp.all((low[-1] >= lows) & (high[-1] <= highs))
-        # the held action is the next u_prev; keep the `kept` largest other generators
-        rest = g_y[:, d0:]
-        order = jnp.argsort(-jnp.abs(rest).sum(0))[:kept]
-        chosen = rest[:, order]
-        boxed = jnp.abs(rest).sum(-1) - jnp.abs(chosen).sum(-1) + e_y
-        next_g = jnp.concatenate([g_y[:, :d0], chosen, jnp.diag(jnp.maximum(boxed, 0.0))], 1)
+        boxed = jnp.abs(g_y[:, d0:]).sum(-1) + e_y  # the held action is the next u_prev
+        next_g = jnp.concatenate([g_y[:, :d0], jnp.diag(boxed)], axis=1)
         return (c_y, next_g), (low, high, p_low, p_high, inside)
 
     def reach_one(low: Any, high: Any) -> tuple[Any, ...]:
         c = (low + high) / 2
         radius = ((high - low) / 2)[free_index]
-        g = jnp.zeros((d, d0 + kept + d)).at[free_index, jnp.arange(d0)].set(radius)
+        g = jnp.zeros((d, d0 + d)).at[free_index, jnp.arange(d0)].set(radius)
         p0_low, p0_high = bounds_at(c[:n], g[:n], jnp.zeros(n))
         _, (sub_low, sub_high, p_low, p_high, inside) = jax.lax.scan(
             one_period, (c, g), None, length=steps
