@@ -6,6 +6,7 @@ import, so ``make_problem("FlyingRobot-v0")`` works after ``import cegil_gym``.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 from cegil_gym.envs import adaptive_cruise_dynamics as acc_dynamics
@@ -47,14 +48,15 @@ def _boxes(plant: Plant) -> dict[str, Box]:
     }
 
 
-def _robot_reachability(dynamics: str) -> Reachability:
-    """The flying robot's substep for ``trainers.verify``: thrusts u = 3 action, held."""
-    rk4_substep = robot_dynamics.jax_substep(dynamics)
+@dataclass(frozen=True)
+class _RobotSubstep:
+    """The flying robot's substep for ``trainers.verify``: thrusts u = 3 action, held. A
+    class, not a closure, so that the problem still pickles (worker processes get it)."""
 
-    def substep(state: Any, action: Any) -> Any:
-        return rk4_substep(state, ROBOT_PLANT.control(action))
+    dynamics: str
 
-    return Reachability(substep=substep)
+    def __call__(self, state: Any, action: Any) -> Any:
+        return robot_dynamics.jax_substep(self.dynamics)(state, ROBOT_PLANT.control(action))
 
 
 def flying_robot(dynamics: str = "differential") -> Problem:
@@ -77,7 +79,7 @@ def flying_robot(dynamics: str = "differential") -> Problem:
         expert_failures=(ExpertFailure,),
         phase_plane=("x1", "x2"),
         settings=ROBOT_SETTINGS,
-        reachability=_robot_reachability(dynamics),
+        reachability=Reachability(substep=_RobotSubstep(dynamics)),
     )
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import pickle
 from pathlib import Path
 
 import gymnasium
@@ -256,8 +257,9 @@ def test_a_problem_without_a_reachability_model_exits_2(tanh_file, capsys):
 
 @pytest.mark.parametrize("problem_id", [ACC, "FlyingRobot-v0"])
 def test_the_jax_substeps_are_the_simulators(problem_id):
-    """Reachability.substep iterated over a period gives the env's substates (to 1e-12)."""
-    problem = make_problem(problem_id)
+    """Reachability.substep iterated over a period gives the env's substates (to 1e-12),
+    and the problem with it still pickles."""
+    problem = pickle.loads(pickle.dumps(make_problem(problem_id)))  # workers get it pickled
     rng = np.random.default_rng(1)
     state = rng.uniform(problem.x0.low, problem.x0.high)
     action = rng.uniform(-1, 1, problem.action_dim)
