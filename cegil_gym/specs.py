@@ -27,14 +27,19 @@ __all__ = [
 ]
 
 
+def _is_jax(states: object) -> bool:
+    """A JAX array or tracer (which the signals keep as one, for ``trainers.verify``)."""
+    return type(states).__module__.split(".")[0] in ("jax", "jaxlib")
+
+
 def state_norm_signals(states: ArrayLike) -> dict[str, np.ndarray]:
     """y = Euclidean norm of all six state components.
 
     :param states: array (..., T, 6).
     :return: ``{"y": array (..., T)}``.
     """
-    if not isinstance(states, np.ndarray) and hasattr(states, "shape"):  # a JAX array
-        import jax.numpy as jnp  # (trainers.verify bounds the signal over a set)
+    if _is_jax(states):  # trainers.verify bounds the signal over a set
+        import jax.numpy as jnp
 
         return {"y": jnp.sqrt(jnp.sum(states * states, axis=-1))}
     states = np.asarray(states, dtype=float)
@@ -74,7 +79,7 @@ def acc_signals(states: ArrayLike) -> dict[str, np.ndarray]:
         JAX array stays one, so that ``trainers.verify`` can bound the signals over a set.
     :return: ``{"d_rel": array (..., T), "v_ego": array (..., T)}``.
     """
-    if isinstance(states, np.ndarray) or not hasattr(states, "shape"):
+    if not _is_jax(states):
         states = np.asarray(states, dtype=float)
     if states.shape[-1] != 6:
         raise ValueError(f"states must have 6 components on the last axis, got {states.shape}")
