@@ -12,6 +12,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("jax", reason="the [verify] extra (jax) is not installed")
 pytest.importorskip("immrax", reason="the [verify] extra (immrax) is not installed")
@@ -26,6 +27,7 @@ from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import rollout
 from cegil_gym.stl import parse, robustness
 from trainers import verify as verify_module
+from trainers.policies import make_policy, save_policy
 from trainers.state import read_report
 from trainers.storage import CHECKPOINT, commit, stage, write_json
 from trainers.verify import (
@@ -226,6 +228,7 @@ def test_the_command_proves_the_tanh_peer_on_the_published_set(tanh_file, capsys
         (["--x0", "90:110,32,0,10:11,70,0"], "leaves the state box"),
         (["--x0", "110:90,32,0,10:11,30,0"], "LOW <= HIGH"),
         (["--problem", "NoSuch-v0"], "unknown problem"),
+        (["--problem", "FlyingRobot-v0", "--problem-kwargs", '{"dynamics": "x"}'], "unknown dyn"),
     ],
 )
 def test_bad_input_exits_2_with_the_reason(tanh_file, flags, message, capsys):
@@ -320,3 +323,27 @@ def test_the_section_and_picture_are_replaced_not_repeated(tmp_path: Path, probl
     assert page.startswith("# Run") and page.count("## Verification") == 1
     assert "50.00% of X0's volume proven" in page
     assert (tmp_path / "verification.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_a_run_directory_gets_its_verification(tmp_path: Path, problem, capsys):
+    """The user's path on a run: policy.pt verified, report.json's "verification" added with
+    the checkpoint still whole, the picture and report.md's section written; --problem is
+    refused for a run directory."""
+    env = gymnasium.make(ACC)
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        policy = make_policy("imitation", env.observation_space, env.action_space, net_arch=[8])
+    digests = {"policy.pt": stage(tmp_path, "policy.pt", lambda p: save_policy(policy, p))}
+    report = {"config": {"problem": ACC, "problem_kwargs": {}}, "iterations": []}
+    digests["report.json"] = stage(tmp_path, "report.json", lambda p: write_json(p, report))
+    commit(tmp_path, digests, {"iteration": 1, "status": "done"})
+    code = main([str(tmp_path), "--x0", "published", "--partition", "1", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == (0 if out["proven_share"] == 1.0 else 1)
+    _, saved = read_report(tmp_path)
+    assert saved["verification"]["boxes"] == out["boxes"]
+    assert "## Verification" in (tmp_path / "report.md").read_text()
+    assert (tmp_path / "verification.png").exists()
+    with pytest.raises(SystemExit) as exit_:
+        main([str(tmp_path), "--problem", ACC])
+    assert exit_.value.code == 2 and "for a policy file" in capsys.readouterr().err
