@@ -139,8 +139,10 @@ def _tanh_relaxation(low: Any, high: Any) -> Relaxation:
 BACKWARD_WIDTH = 64
 """Widest hidden layer whose neurons' bounds come from CROWN's backward pass (an identity
 matrix back through every layer below); wider layers take the forward pass's (linbp's
-method, a w x P matrix per layer). Measured on the 6 x 256 learner: backward for every layer
-is about 50 GFLOP per box over the ACC's 50 periods."""
+method, a w x P matrix per layer). Measured on the 6 x 256 ACC learner: backward for every
+layer (about 2 w^3 per layer and period, by count) made the first 32-box call 55 s with
+compilation, against 8 s; its action bounds over a 2.5 m box shrank from [-1.07, 1.27] to
+[-0.11, 0.14] (true range [-0.08, 0.12])."""
 
 
 def network_bounds(network: Network) -> Callable[[Any, Any], tuple[Any, ...]]:
