@@ -1,38 +1,40 @@
 """Sound reach tubes of a network's closed loop with the action held over each control period.
 
 The ``[verify]`` extra (JAX and immrax) runs this module; ``trainers.verify`` partitions X0,
-calls :func:`reach` on each box and judges the tubes against Phi(p_bar). It knows no plant:
-a :class:`~cegil_gym.problems.Problem` hands it the period map and the signals
-(:class:`~cegil_gym.problems.Reachability`).
+calls :func:`make_reach`'s compiled function on batches of boxes and judges the tubes
+against Phi(p_bar). It knows no plant: a problem's
+:class:`~cegil_gym.problems.Reachability` hands it the substep and the signals.
 
 The closed loop's state is s = (x, u_prev) (the observation), kept as a zonotope
 ``c + G xi``, ``xi in [-1, 1]^P``. Its first d0 generators are X0's box (the free sides); they
 are propagated exactly, so correlations such as x_lead - x_ego survive every step (boxes lose
 them: the wrapping effect). Each control period:
 
-1. **Network.** immrax's ``linbp`` (forward linear bound propagation, CROWN-style ReLU and
-   sigmoid relaxations) of ``xi -> N(c + G xi)`` over ``[-1, 1]^P`` gives
+1. **Network.** CROWN (:func:`network_bounds`: backward substitution through each layer's
+   linear relaxation) of ``xi -> N(c + G xi)`` over ``[-1, 1]^P`` gives
    ``lA xi + lb <= N <= uA xi + ub``; the action is ``a = (lA + uA)/2 xi + (lb + ub)/2 + w e``
    with one new generator e per action component, ``w`` the largest half gap of the bounds
-   over the box, plus a bound on the deployed network's float32 rounding there.
+   over the box plus a worst-case bound of the deployed network's float32 rounding there.
    The action is one value, held for the whole period: it enters the plant as a variable of
    the discrete map, never re-evaluated inside the period (continuous-feedback models such as
    immrax's ``NNCEmbeddingSystem`` would be unsound for a zero-order hold).
-2. **Plant.** The period map F(x, a) -> substates is the simulator's own RK4 (every sample of
-   the trace). Mean value form over the box hull Y of the zonotope of y = (x, a): for y in Y,
-   ``F(y) = F(c_y) + J(eta)(y - c_y)`` with eta in Y (Y is convex and holds c_y), and
-   ``J(eta)`` lies in immrax's natural interval inclusion ``[J_m - J_r, J_m + J_r]`` of the
-   Jacobian over Y. So ``F(y) in F(c_y) + J_m G_y xi + [-J_r r_Y, J_r r_Y]``: the affine part
-   stays a zonotope, the remainder (zero where F is linear) becomes new generators.
-3. **Reduction.** The generators beyond the first d0 are replaced by the box that holds them
-   (a zonotope lies inside its generators' box sum), so P stays d0 + n + m.
+2. **Plant.** Each substep F(x, a) is the simulator's own RK4 step. Mean value form over the
+   box hull Y of the zonotope of y = (x, a): for y in Y, ``F(y) = F(c_y) + J(eta)(y - c_y)``
+   componentwise with eta in Y (Y is convex and holds c_y), and ``J(eta)`` lies in immrax's
+   natural interval inclusion ``[J_m - J_r, J_m + J_r]`` of the Jacobian over Y. So
+   ``F(y) in F(c_y) + J_m G_y xi + [-e', e']``, ``e' = |J_m| e + J_r r_Y``: the affine part
+   stays a zonotope, the remainder (zero where F is linear) and the earlier error e an
+   interval.
+3. **Reduction.** At the period's end the generators beyond the first d0 and the interval
+   error are replaced by the box that holds them (a zonotope lies inside its generators' box
+   sum), so P stays d0 + n + m.
 
 Every step only encloses (bounds of the network valid over a superset, the mean value
 theorem, boxes around generators), so every trace of the closed loop from the box, as the env
-runs it, lies in the tubes, up to floating-point rounding, which :data:`ROUNDING` covers
-with margin. The predicates of Phi are bounded on each sample's zonotope the same way (mean
-value form, intersected with the natural inclusion), and ``trainers.verify`` evaluates the
-formula on those bounds with the project's own semantics.
+runs it, lies in the tubes, up to float64 rounding, which :data:`ROUNDING` covers with
+margin. The predicates of Phi are bounded on each sample's zonotope the same way (mean value
+form, intersected with the natural inclusion), and ``trainers.verify`` evaluates the formula
+on those bounds with the project's own semantics.
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ UNIT = 2.0**-24
 observations, the bounds are of its exact arithmetic (:func:`network_bounds` adds the
 difference's bound to the action's width)."""
 ROUNDING = 1e-12
-"""Relative widening of every sample's enclosure per period, for float64 rounding (the
+"""Relative widening of every sample's enclosure per substep, for float64 rounding (the
 simulator's and this module's RK4 agree to 1e-16 relative)."""
 
 
