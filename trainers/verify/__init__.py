@@ -40,15 +40,16 @@ from cegil_gym.stl.syntax import Const, Formula, Implies, Not, Predicate, Var
 VERDICTS = ("proven", "falsified", "unknown")
 CHUNK = 32
 """Boxes per compiled reachability call: one shape, so JAX compiles once (measured: 4 to 7 s
-on this project's host); a call on fewer boxes pads with copies."""
+on this project's host); a call on fewer pending boxes fills up with their halves, quarters,
+... while refining (:func:`_speculate`), else with copies."""
 SIMULATED = 8
 """Seeded uniform starts per box of a fixed partition that the falsification simulates
 besides its centre and corners."""
 SIMULATED_REFINING = 2
 """The same while refining: the centre and two uniform starts per open box and round (a
-box's halves get their own), and at the time limit the centre of each box left. Measured:
-25 starts per open box and round took half of a 60 s limit on the training X0 (32 x 32
-learner), and the boxes left over another 78 s."""
+box's halves get their own), and at the time limit the centre of each box left. Measured
+with 25 starts per box also there: the 3,328 boxes a 60 s limit left on the training X0 (32
+x 32 learner) took another 78 s."""
 SIMULATION_BATCH = 4096
 """Starts per batched rollout of the falsification (a batch's traces held at once)."""
 
