@@ -102,7 +102,8 @@ class BoxVerdict:
         }
         if self.counter_example is not None:
             out["counter_example"] = self.counter_example.tolist()
-            out["robustness"] = self.robustness
+            finite = self.robustness is not None and np.isfinite(self.robustness)
+            out["robustness"] = self.robustness if finite else None  # NaN trace: JSON null
         return out
 
 
