@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import itertools
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -130,8 +131,10 @@ class Verification:
         """The share of X0's volume (over its free sides) with ``verdict``."""
         free = ~self.x0.fixed
         total = float(np.prod((self.x0.high - self.x0.low)[free]))
-        part = sum(b.volume(free) for b in self.boxes if b.verdict == verdict)
-        return part / total if total > 0 else float(all(b.verdict == verdict for b in self.boxes))
+        part = math.fsum(b.volume(free) for b in self.boxes if b.verdict == verdict)
+        if total == 0:
+            return float(all(b.verdict == verdict for b in self.boxes))
+        return min(part / total, 1.0)  # the boxes' volumes carry their products' rounding
 
     @property
     def proven_share(self) -> float:
