@@ -6,13 +6,17 @@ import, so ``make_problem("FlyingRobot-v0")`` works after ``import cegil_gym``.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 from cegil_gym.envs import adaptive_cruise_dynamics as acc_dynamics
 from cegil_gym.envs import dynamics as robot_dynamics
 from cegil_gym.envs.adaptive_cruise import PLANT as ACC_PLANT
+from cegil_gym.envs.adaptive_cruise import PUBLISHED_X0_HIGH, PUBLISHED_X0_LOW
 from cegil_gym.envs.flying_robot import PLANT as ROBOT_PLANT
 from cegil_gym.envs.plant import Plant
 from cegil_gym.experts import AdaptiveCruiseMPC, ExpertFailure, FlyingRobotMPC
-from cegil_gym.problems import Box, Problem
+from cegil_gym.problems import Box, Problem, Reachability
 from cegil_gym.specs import adaptive_cruise_requirement, flying_robot_requirement
 
 ACC_SETTINGS = {
@@ -44,6 +48,17 @@ def _boxes(plant: Plant) -> dict[str, Box]:
     }
 
 
+@dataclass(frozen=True)
+class _RobotSubstep:
+    """The flying robot's substep for ``trainers.verify``: thrusts u = 3 action, held. A
+    class, not a closure, so that the problem still pickles (worker processes get it)."""
+
+    dynamics: str
+
+    def __call__(self, state: Any, action: Any) -> Any:
+        return robot_dynamics.jax_substep(self.dynamics)(state, ROBOT_PLANT.control(action))
+
+
 def flying_robot(dynamics: str = "differential") -> Problem:
     """FlyingRobot-v0 with the paper's Phi(s_ov, tau_tr, s_st), X0 and the NMPC expert.
 
@@ -64,7 +79,24 @@ def flying_robot(dynamics: str = "differential") -> Problem:
         expert_failures=(ExpertFailure,),
         phase_plane=("x1", "x2"),
         settings=ROBOT_SETTINGS,
+        reachability=Reachability(substep=_RobotSubstep(dynamics)),
     )
+
+
+def _acc_substep(state: Any, action: Any) -> Any:
+    """One RK4 substep of AdaptiveCruise-v0 as its env applies a held action in [-1, 1]:
+    a_ego = -0.5 + 2.5 action, then the simulator's arithmetic (JAX-traceable)."""
+    return _ACC_RK4(state, ACC_PLANT.control(action))
+
+
+_ACC_RK4 = acc_dynamics.jax_substep()
+
+ACC_REACHABILITY = Reachability(
+    substep=_acc_substep,
+    x0_sets={"published": Box(PUBLISHED_X0_LOW, PUBLISHED_X0_HIGH)},
+)
+"""The ACC's substep and ARCH-COMP's initial set for ``trainers.verify``; the spec's own
+signals (:func:`cegil_gym.specs.acc_signals`) take JAX arrays."""
 
 
 def adaptive_cruise() -> Problem:
@@ -83,4 +115,5 @@ def adaptive_cruise() -> Problem:
         expert_failures=(ExpertFailure,),
         phase_plane=("x_ego", "v_ego"),
         settings=ACC_SETTINGS,
+        reachability=ACC_REACHABILITY,
     )

@@ -27,12 +27,21 @@ __all__ = [
 ]
 
 
+def _is_jax(states: object) -> bool:
+    """A JAX array or tracer (which the signals keep as one, for ``trainers.verify``)."""
+    return type(states).__module__.split(".")[0] in ("jax", "jaxlib")
+
+
 def state_norm_signals(states: ArrayLike) -> dict[str, np.ndarray]:
     """y = Euclidean norm of all six state components.
 
     :param states: array (..., T, 6).
     :return: ``{"y": array (..., T)}``.
     """
+    if _is_jax(states):  # trainers.verify bounds the signal over a set
+        import jax.numpy as jnp
+
+        return {"y": jnp.sqrt(jnp.sum(states * states, axis=-1))}
     states = np.asarray(states, dtype=float)
     if states.shape[-1] != 6:
         raise ValueError(f"states must have 6 components on the last axis, got {states.shape}")
@@ -66,10 +75,12 @@ def flying_robot_requirement() -> PSTLSpec:
 def acc_signals(states: ArrayLike) -> dict[str, np.ndarray]:
     """d_rel = x_lead - x_ego and v_ego of AdaptiveCruise-v0's states.
 
-    :param states: array (..., T, 6) of (x_lead, v_lead, g_lead, x_ego, v_ego, g_ego).
+    :param states: array (..., T, 6) of (x_lead, v_lead, g_lead, x_ego, v_ego, g_ego); a
+        JAX array stays one, so that ``trainers.verify`` can bound the signals over a set.
     :return: ``{"d_rel": array (..., T), "v_ego": array (..., T)}``.
     """
-    states = np.asarray(states, dtype=float)
+    if not _is_jax(states):
+        states = np.asarray(states, dtype=float)
     if states.shape[-1] != 6:
         raise ValueError(f"states must have 6 components on the last axis, got {states.shape}")
     return {"d_rel": states[..., 0] - states[..., 3], "v_ego": states[..., 4]}
