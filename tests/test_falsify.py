@@ -263,12 +263,13 @@ def test_command_line_bad_input_exits_2_before_simulating(
 
 def test_command_line_lets_a_bug_through(tmp_path, monkeypatch):
     """A TypeError that is no InputError is a bug: its traceback, not exit 2."""
+    from trainers import targets
     from trainers.falsify import __main__ as cli
 
     def broken(*args, **kwargs):
         raise TypeError("boom")
 
-    monkeypatch.setattr(cli, "configure", broken)
+    monkeypatch.setattr(targets, "configure", broken)
     policy = tmp_path / "policy.pt"
     policy.write_bytes(b"")
     with pytest.raises(TypeError, match="boom"):

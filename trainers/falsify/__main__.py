@@ -24,30 +24,20 @@ from typing import Any
 import numpy as np
 import torch
 
-from cegil_gym.errors import CheckpointError, ConfigurationError, InputError, MissingExtraError
-from cegil_gym.problems import Problem, make_problem
+from cegil_gym.errors import CheckpointError, InputError, MissingExtraError
+from cegil_gym.problems import Problem
 from cegil_gym.rollout import Policy
 from cegil_gym.stl import violated
-from trainers.config import Config, configure, json_object
+from trainers.config import Config
 from trainers.evaluate import load_controller
 from trainers.falsify import DEFAULT_METHOD, METHODS, FalsificationResult, falsify
 from trainers.grid import StateGrid
-from trainers.state import read_report
+from trainers.targets import add_target_arguments, resolve_target
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m trainers.falsify", description=__doc__)
-    parser.add_argument(
-        "target", type=Path, help="a run directory, or a .pt, .onnx or .npz policy file"
-    )
-    parser.add_argument(
-        "--problem", help="the problem of a policy file (default FlyingRobot-v0); a run "
-        "directory says its own"
-    )  # fmt: skip
-    parser.add_argument(
-        "--problem-kwargs", type=json_object, default=None,
-        help="keyword arguments of the problem's factory, JSON (with --problem)",
-    )  # fmt: skip
+    add_target_arguments(parser, ".pt, .onnx or .npz")
     parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD)
     parser.add_argument(
         "--budget", type=int, help=f"most simulations (default: the run's, else {Config.budget})"
@@ -65,24 +55,7 @@ def _target(args: argparse.Namespace) -> tuple[Policy, Config, Problem]:
 
     :raises InputError: naming what is missing or malformed.
     """
-    if args.target.is_dir():
-        if args.problem or args.problem_kwargs is not None:
-            raise ConfigurationError(
-                "--problem and --problem-kwargs are for a policy file; a run directory says "
-                f"its own problem ({args.target}/report.json)"
-            )
-        try:
-            config = Config(**read_report(args.target)[1]["config"])
-        except TypeError as e:
-            raise CheckpointError(f"{args.target}/report.json is not a run's report: {e}") from e
-        problem = make_problem(config.problem, **config.problem_kwargs)
-        path = args.target / "policy.pt"
-    elif args.target.is_file():
-        settings = {"problem": args.problem or Config.problem}
-        config, problem = configure({**settings, "problem_kwargs": args.problem_kwargs or {}})
-        path = args.target
-    else:
-        raise CheckpointError(f"no such run directory or policy file: {args.target}")
+    config, problem, path = resolve_target(args)
     try:
         policy = load_controller(path)
     except MissingExtraError:

@@ -28,11 +28,11 @@ import numpy as np
 
 from cegil_gym.deploy import ExportedPolicy, Network
 from cegil_gym.errors import CheckpointError, ConfigurationError, InputError
-from cegil_gym.problems import Box, Problem, make_problem
+from cegil_gym.problems import Box, Problem
 from cegil_gym.rollout import Policy
-from trainers.config import Config, json_object
 from trainers.state import read_report
 from trainers.storage import CHECKPOINT, stage, write_json
+from trainers.targets import add_target_arguments, resolve_target
 from trainers.verify import Verification, require_extra, verify
 from trainers.verify.picture import add_section
 
@@ -43,15 +43,7 @@ SHOWN = 10
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m trainers.verify", description=__doc__)
-    parser.add_argument("target", type=Path, help="a run directory, or a .pt or .npz policy")
-    parser.add_argument(
-        "--problem", help="the problem of a policy file (default FlyingRobot-v0); a run "
-        "directory says its own"
-    )  # fmt: skip
-    parser.add_argument(
-        "--problem-kwargs", type=json_object, default=None,
-        help="keyword arguments of the problem's factory, JSON (with --problem)",
-    )  # fmt: skip
+    add_target_arguments(parser, ".pt or .npz")
     parser.add_argument(
         "--x0", default="training", help="training, a named set of the problem (e.g. "
         "published), or LOW:HIGH,... per state"
@@ -134,20 +126,7 @@ def _target(args: argparse.Namespace) -> tuple[Network, Policy, Problem, Box]:
 
     :raises InputError: naming what is wrong.
     """
-    if args.target.is_dir():
-        if args.problem or args.problem_kwargs is not None:
-            raise ConfigurationError(
-                "--problem and --problem-kwargs are for a policy file; a run directory says "
-                f"its own ({args.target}/report.json)"
-            )
-        config = read_report(args.target)[1]["config"]
-        problem = make_problem(config["problem"], **config.get("problem_kwargs", {}))
-        path = args.target / "policy.pt"
-    elif args.target.is_file():
-        problem = make_problem(args.problem or Config.problem, **(args.problem_kwargs or {}))
-        path = args.target
-    else:
-        raise CheckpointError(f"no such run directory or policy file: {args.target}")
+    _, problem, path = resolve_target(args)
     if problem.reachability is None:
         raise ConfigurationError(
             f"problem {problem.id!r} gives no reachability model (Problem.reachability), "
