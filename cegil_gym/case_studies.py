@@ -23,11 +23,16 @@ ACC_SETTINGS = {
     "eps": [2.5, 1.275, 1.0, 0.5, 1.25, 1.0],
     "state_eps": [2.5, 0.5, 0.25, 2.5, 0.5, 0.25],
     "fine_eps": [1.0, 0.5, 1.0, 0.25, 0.5, 1.0],
+    "hidden": [32, 32],
 }
 """The ACC's grids in its own units (m, m/s, m/s^2; states in the env's order). The
 epsilon-net has 4 x 4 x 1 x 4 = 64 starts over X0's free sides (20 m, 10.2 m/s, 1 m,
 10 m/s); the state grid's cells are 5 m by 1 m/s by 0.5 m/s^2, a car's scale rather than the
-flying robot's 0.2 (docs/design.md, "The adaptive cruise control")."""
+flying robot's 0.2 (docs/design.md, "The adaptive cruise control").
+
+The learner is 2 x 32 ReLU, not the paper's 6 x 256 (``--hidden paper``): the smallest size
+that ended "No counter-example found." with a clean certificate on seeds 0-4, 4x cheaper at
+batch 1 and provable by ``python -m trainers.verify`` (docs/design.md, "The learner's size")."""
 
 ROBOT_SETTINGS = {"settle": 2, "neigh_budget": 256}
 """The flying robot's expert traces end once the robot holds still (0.8 s within one 0.2 cell,

@@ -125,3 +125,12 @@ def test_problem_settings_are_defaults_that_flags_override() -> None:
     config, _ = configure({"problem": "CoarseRobot-v0", "eps": [0.5, 0.5, 1.0, 0.4, 0.4, 0.2]})
     assert config.eps == [0.5, 0.5, 1.0, 0.4, 0.4, 0.2]
     assert isinstance(problem, Problem)
+
+
+def test_the_acc_learner_is_its_own_size_and_the_paper_s_a_flag_away() -> None:
+    """AdaptiveCruise-v0 trains a 2 x 32 network unless told otherwise; the flying robot keeps
+    the paper's (the policy's own); ``--hidden paper`` gives the paper's on either."""
+    assert configure({"problem": "AdaptiveCruise-v0"})[0].net_arch == [32, 32]
+    assert configure({"problem": "FlyingRobot-v0"})[0].net_arch is None
+    paper = configure({"problem": "AdaptiveCruise-v0", "hidden": "paper"})[0]
+    assert paper.net_arch == [256] * 6

@@ -138,7 +138,8 @@ class Config:
     hidden: Hidden | None = field(
         default=None,
         metadata={"help": "the learner's hidden layer sizes, e.g. 64,64, or a preset: paper "
-                  "(6 x 256); default: the policy's own (imitation: paper)"},
+                  "(6 x 256); default: the problem's (AdaptiveCruise-v0: 32,32), else the "
+                  "policy's own (imitation: paper)"},
     )  # fmt: skip
     epochs: int = field(
         default=150,

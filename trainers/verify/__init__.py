@@ -236,7 +236,7 @@ def _speculate(
 ) -> tuple[list[tuple[Any, Any]], dict[int, tuple[int, int]]]:
     """The roots, then (when refining) their halves, quarters, ... breadth first while the
     call has room (:data:`CHUNK`): the call costs the same padded with copies, and a root
-    that is not proven then needs no call of its own for its halves. Measured on a 32 x 32
+    that is not proven then needs no call of its own for its halves. Measured on a 2 x 32
     ACC learner on the published X0: 15 calls and 8 falsification rounds became 7 and 3.
 
     :return: the boxes and, per box that was split, the indices of its two halves.
