@@ -4,19 +4,22 @@ Run: ``python -m benchmarks.bench_network_size [--problems ID ...] [--sizes SIZE
 [--seeds 0 1 2 3 4] [--output-dir DIR] [--fresh N] [--quick]``; writes the "Network size"
 section of BENCHMARKS.md (not with ``--quick``). Each (problem, size, seed) runs
 ``python -m trainers.cegil_dagger --problem ID --hidden SIZE --seed S`` as a user runs it
-(defaults otherwise; SIZE ``default`` passes no ``--hidden``: the policy's own, the paper's
-6 x 256), into ``DIR/ID/SIZE``; a run there that went to the end is judged, not run again
+(defaults otherwise; SIZE ``paper`` is the paper's 6 x 256), into ``DIR/ID/SIZE``; a run
+there that went to the end is judged, not run again
 (:func:`benchmarks.bench_seeds.finished_run`). Each final network is judged on the same
 ``--fresh`` uniform starts of X0 (:data:`benchmarks.bench_seeds.FRESH_SEED`), beside the run's
 own certificate, and its ONNX export timed at batch 1 (one ONNX Runtime thread, as
 ``bench_controller``). A size *holds* on a problem when every seed ended "No counter-example
 found." with a clean certificate and no violating fresh start; the smallest size that holds
-is the one to make the problem's default.
+is the one to make the problem's default. A size's seeds stop at the first that does not hold
+(the size cannot hold then, and a failing run costs ``--k-max`` iterations); ``--all-seeds``
+runs every seed.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -32,6 +35,8 @@ from benchmarks.bench_controller import learner_step
 from benchmarks.bench_seeds import finished_run, judge_run, run_problem
 from benchmarks.common import (
     QUICK_TRAINER_FLAGS,
+    layers_label,
+    learner_layers,
     load_note,
     matmul_gflops,
     run_trainer,
@@ -40,13 +45,13 @@ from benchmarks.common import (
 from cegil_gym.problems import Problem
 from trainers import load_policy
 from trainers.cegil_dagger import EXIT_CODES
-from trainers.config import HIDDEN_PRESETS, parse_hidden
+from trainers.config import HIDDEN_PRESETS, configure, parse_hidden
 from trainers.export import export_bytes
 from trainers.run import NO_COUNTER_EXAMPLE
 
 PROBLEMS = ("FlyingRobot-v0", "AdaptiveCruise-v0")
-SIZES = ("default", "128,128,128,128", "64,64,64", "32,32")
-"""From the paper's network (the policy's default, 6 x 256) down to 2 x 32."""
+SIZES = ("paper", "128,128,128,128", "64,64,64", "32,32")
+"""From the paper's network (6 x 256) down to 2 x 32."""
 FRESH = 10_000
 """Fresh uniform starts per final network: a tenth of the certificate, enough to tell a size
 that fails often from one that holds; ``bench_seeds`` judges the defaults on 1,000,000."""
@@ -54,22 +59,21 @@ LATENCY_STARTS = 8
 """Closed loops whose observations time the ONNX export at batch 1."""
 
 
-def size_flags(size: str) -> list[str]:
-    """The trainer flags of ``size``: none for ``default``."""
-    return [] if size == "default" else ["--hidden", size]
-
-
 def layers(size: str) -> list[int]:
-    """The hidden layer sizes of ``size``: ``default`` is the policy's own, the paper's."""
-    parsed = parse_hidden("paper" if size == "default" else size)
+    """The hidden layer sizes of ``size`` (``--hidden``'s form: ``32,32`` or a preset)."""
+    parsed = parse_hidden(size)
     return HIDDEN_PRESETS[parsed] if isinstance(parsed, str) else parsed
 
 
-def size_label(size: str) -> str:
-    """``128,128`` as ``2 x 128``, ``default`` as ``6 x 256 (default)``."""
+def default_layers(problem_id: str) -> list[int]:
+    """The learner's size when no ``--hidden`` is given: the problem's, else the paper's."""
+    return learner_layers(dataclasses.asdict(configure({"problem": problem_id})[0]))
+
+
+def size_label(size: str, default: Sequence[int]) -> str:
+    """``128,128`` as ``2 x 128``; `` (default)`` when it is ``default``'s layers."""
     widths = layers(size)
-    name = f"{len(widths)} x {widths[0]}" if len(set(widths)) == 1 else " - ".join(map(str, widths))
-    return name + (" (default)" if size == "default" else "")
+    return layers_label(widths) + (" (default)" if widths == list(default) else "")
 
 
 def onnx_batch1_ms(run_dir: Path, problem: Problem) -> float:
@@ -155,7 +159,7 @@ def sizes_table(rows: Sequence[Mapping[str, Any]], sizes: Sequence[str]) -> str:
         mine = [r for r in rows if r["size_flag"] == size]
         sigmas = [r["sigma"] for r in mine if r["sigma"] is not None]
         lines.append(
-            f"| {size_label(size)} | {sum(map(holds, mine))} of {len(mine)} | "
+            f"| {mine[0]['size']} | {sum(map(holds, mine))} of {len(mine)} | "
             f"{statistics.median(r['iterations'] for r in mine):g} | "
             f"{statistics.median(r['solves'] for r in mine):,.0f} | "
             f"{statistics.median(r['wall'] for r in mine) / 60:.1f} min | "
@@ -175,7 +179,9 @@ def problem_body(problem_id: str, rows: Sequence[Mapping[str, Any]], sizes: Sequ
     """The problem's part of the section: the summary, the per-size and per-seed tables."""
     best = smallest_that_holds(rows, sizes)
     verdict = (
-        f"the smallest size whose every seed holds: **{size_label(best)}**"
+        "the smallest size whose every seed holds: **"
+        + next(r["size"] for r in rows if r["size_flag"] == best)
+        + "**"
         if best
         else "no size holds on every seed"
     )
@@ -189,6 +195,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--output-dir", type=Path, default=Path("network-size-runs"))
     parser.add_argument("--fresh", type=int, default=FRESH, help="fresh starts per network")
+    parser.add_argument(
+        "--all-seeds", action="store_true", help="go on with a size after a seed that fails"
+    )
     parser.add_argument("--quick", action="store_true", help="tiny runs, no BENCHMARKS.md")
     args = parser.parse_args(argv)
     defaults = QUICK_TRAINER_FLAGS if args.quick else []
@@ -199,22 +208,28 @@ def main(argv: Sequence[str] | None = None) -> None:
         rows = []
         for size in args.sizes:
             output = args.output_dir / problem_id / size.replace(",", "x")
-            flags = [*defaults, "--problem", problem_id, *size_flags(size)]
+            flags = [*defaults, "--problem", problem_id, "--hidden", size]
             for seed in args.seeds:
                 run_dir, code = finished_run(output, seed, flags), None
                 if run_dir is None:
                     print(f"{problem_id}, {size}, seed {seed}", flush=True)
                     run_dir, code, _ = run_trainer([*flags, "--seed", str(seed)], output)
                 row = run_row(run_dir, code, samples)
-                rows.append({**row, "size_flag": size, "size": size_label(size)})
+                label = size_label(size, default_layers(problem_id))
+                rows.append({**row, "size_flag": size, "size": label})
                 print(seeds_table(rows[-1:]).splitlines()[2], flush=True)
+                if not (holds(row) or args.all_seeds):
+                    break
         bodies.append(problem_body(problem_id, rows, args.sizes))
     body = (
         f"Float32 4096 x 256 x 256 products at {gflops:.0f} GFLOP/s at the start. Each size "
-        "is the trainer's default main job with `--hidden SIZE` (the paper's 6 x 256 is the "
-        'policy\'s default); a size holds when its run ends "No counter-example found." with '
+        "is the trainer's default main job with `--hidden SIZE` (`paper`: the paper's "
+        "6 x 256; (default): the problem's size when no `--hidden` is given); a size holds "
+        'when its run ends "No counter-example found." with '
         f"a clean certificate (its held-out starts) and none of {samples:,} fresh uniform "
-        "starts violates. Wall: the sum of the run's iterations; the phases' columns sum each "
+        "starts violates"
+        + ("" if args.all_seeds else "; a size's seeds stop at the first that does not hold")
+        + ". Wall: the sum of the run's iterations; the phases' columns sum each "
         "phase over them. sigma: the final network's, as the run judged it. ONNX: the final "
         f"network's export, batch 1, one thread. {load_note(load_before)}.\n\n"
         + "\n\n".join(bodies)
@@ -226,6 +241,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             f"--sizes {' '.join(args.sizes)} --seeds {' '.join(map(str, args.seeds))} "
             f"--output-dir {args.output_dir}"
             + (f" --fresh {args.fresh}" if args.fresh != FRESH else "")
+            + (" --all-seeds" if args.all_seeds else "")
         )
         write_section("Network size", body, command)
 

@@ -41,6 +41,7 @@ from benchmarks import work
 from benchmarks.common import (
     QUICK_TRAINER_FLAGS,
     iterations_wall,
+    learner_layers,
     load_note,
     run_trainer,
     write_section,
@@ -84,9 +85,12 @@ def finished_run(output: Path, seed: int, flags: Sequence[str] = ()) -> Path | N
 
 def _results_settings(config: Mapping[str, Any]) -> dict[str, Any]:
     """A run's settings (``report.json``'s ``config``) as JSON gives them back, without those
-    that leave its results and costs as they are (where it is written, its progress bars)."""
+    that leave its results and costs as they are (where it is written, its progress bars),
+    and with ``hidden`` as the layers the learner got (``paper`` and, for ``imitation``, no
+    ``hidden`` are the paper's network)."""
     ignored = ("output_dir", "progress")
-    return json.loads(json.dumps({k: v for k, v in config.items() if k not in ignored}))
+    settings = {k: v for k, v in config.items() if k not in ignored}
+    return json.loads(json.dumps({**settings, "hidden": learner_layers(config)}))
 
 
 def judge_run(run_dir: Path, samples: int, code: int | None = None) -> dict[str, Any]:

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from trainers.config import DEFAULT_NET_ARCH, HIDDEN_PRESETS
 from trainers.environment import cpu_name
 from trainers.quick import QUICK_TRAINER_FLAGS as QUICK_TRAINER_FLAGS  # the quick modes' run
 
@@ -72,6 +73,24 @@ def load_note(before: float) -> str:
     """ "Load average (1 min): ... at the start, ... at the end", ``before`` from
     ``os.getloadavg()[0]`` at the start: wall times on a shared machine grow with the load."""
     return f"Load average (1 min): {before:.1f} at the start, {os.getloadavg()[0]:.1f} at the end"
+
+
+def learner_layers(config: Mapping[str, Any]) -> list[int] | None:
+    """The hidden layers a run's learner got, from its ``report.json`` ``config``: a preset's,
+    and the paper's for ``imitation`` without ``hidden``; None for another policy's own."""
+    hidden = config.get("hidden")
+    if hidden is None and config.get("policy", "imitation") == "imitation":
+        return list(DEFAULT_NET_ARCH)
+    return HIDDEN_PRESETS.get(hidden, hidden) if isinstance(hidden, str) else hidden
+
+
+def layers_label(widths: Sequence[int] | None) -> str:
+    """``[32, 32]`` as ``2 x 32``, ``[64, 32]`` as ``64 - 32``; None as the policy's own."""
+    if widths is None:
+        return "the policy's own size"
+    if len(set(widths)) == 1:
+        return f"{len(widths)} x {widths[0]}"
+    return " - ".join(map(str, widths))
 
 
 def write_section(title: str, body: str, command: str) -> None:

@@ -31,9 +31,10 @@ from benchmarks import (
     bench_network_size,
     bench_seeds,
     bench_stl,
+    bench_verify,
     work,
 )
-from benchmarks.common import BENCHMARKS_MD, QUICK_TRAINER_FLAGS
+from benchmarks.common import BENCHMARKS_MD, QUICK_TRAINER_FLAGS, layers_label, learner_layers
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import Policy, RolloutOptions, rollout
 from trainers.cegil_dagger import _parser as trainer_parser
@@ -609,21 +610,41 @@ def test_network_size_rows_say_which_sizes_hold(tiny_run) -> None:
     time; a size holds only when every seed ended clean, and the smallest such size wins."""
     row = bench_network_size.run_row(tiny_run[0], tiny_run[1], samples=64)
     assert set(row["phases"]) >= {"expert", "training"} and row["onnx_ms"] > 0
-    assert bench_network_size.size_label("default") == "6 x 256 (default)"
-    assert bench_network_size.size_label("64,32") == "64 - 32"
+    paper = bench_network_size.default_layers("FlyingRobot-v0")
+    assert bench_network_size.size_label("paper", paper) == "6 x 256 (default)"
+    assert bench_network_size.size_label("64,32", paper) == "64 - 32"
+    acc = bench_network_size.default_layers("AdaptiveCruise-v0")
+    assert bench_network_size.size_label("32,32", acc) == "2 x 32 (default)"
     clean = {**row, "code": 0, "certificate": {"violations": 0, "samples": 10}}
     clean["fresh"] = dataclasses.replace(row["fresh"], violations=0)
     dirty = {**clean, "fresh": dataclasses.replace(row["fresh"], violations=1)}
     rows = [
-        {**clean, "size_flag": "default", "size": "6 x 256"},
+        {**clean, "size_flag": "paper", "size": "6 x 256"},
         {**clean, "size_flag": "32,32", "size": "2 x 32"},
         {**dirty, "size_flag": "32,32", "size": "2 x 32"},
         {**clean, "size_flag": "64,64", "size": "2 x 64"},
     ]
-    sizes = ["default", "64,64", "32,32"]
+    sizes = ["paper", "64,64", "32,32"]
     assert bench_network_size.smallest_that_holds(rows, sizes) == "64,64"
     assert bench_network_size.smallest_that_holds(rows[2:3], ["32,32"]) is None
     table = bench_network_size.sizes_table(rows, sizes).splitlines()
     assert table[4].startswith("| 2 x 32 | 1 of 2 |")  # in the order of `sizes`
     body = bench_network_size.problem_body("FlyingRobot-v0", rows, sizes)
     assert "**2 x 64**" in body
+
+
+def test_a_run_s_learner_is_named_by_the_layers_it_got(tiny_run) -> None:
+    """``hidden`` absent or ``paper`` on the paper's policy is the paper's network; another
+    policy without ``hidden`` keeps its own; bench_verify's lines name a run by its size."""
+    assert learner_layers({"hidden": None}) == learner_layers({"hidden": "paper"}) == [256] * 6
+    assert learner_layers({"hidden": None, "policy": "ppo"}) is None
+    assert layers_label([32, 32]) == "2 x 32" and layers_label([64, 32]) == "64 - 32"
+    line = bench_verify.learner_line("CEGIL", tiny_run[0], (tiny_run[1], 90.0))
+    assert "(6 x 256)" in line and "1.5 min wall" in line
+    result = {"proven_share": 0.5, "falsified_share": 0.25, "min_proven_margin": 1.25,
+              "counts": {"proven": 2, "falsified": 1, "unknown": 1}, "wall_time": 3.0,
+              "first_call": 2.0, "process": 4.0}  # fmt: skip
+    lines = bench_verify.table("**X0**", {"a": result}).splitlines()
+    assert lines[-1] == (
+        "| a | 0.5000 | 0.2500 | 2 / 1 / 1 | +1.25 | 3.0 s (2.0 s first call) | 4.0 s |"
+    )
