@@ -36,6 +36,7 @@ from cegil_gym.problems import Box, Problem, make_problem
 from cegil_gym.rollout import Policy, RolloutOptions, rollout
 from cegil_gym.stl.mining import ParetoFront, mine_front, similarity_from_fronts
 from trainers.certificate import HELD_OUT_SEED, uniform_starts
+from trainers.config import flat_settings
 from trainers.policies import load_policy
 
 PROBLEM_ID = "AdaptiveCruise-v0"
@@ -77,7 +78,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         else:
             run_dir, code, wall = args.cegil_run, None, None
         report = json.loads((run_dir / "report.json").read_text())
-        torch.set_num_threads(report["config"]["torch_threads"])
+        torch.set_num_threads(flat_settings(report["config"])["torch_threads"])
         learner = load_policy(run_dir / "policy.pt")
         training = make_problem(PROBLEM_ID)
         sets = {

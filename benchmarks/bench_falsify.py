@@ -69,7 +69,7 @@ from cegil_gym.rollout import Policy, RolloutOptions, rollout
 from trainers import load_policy
 from trainers.cegil_dagger import config_from_flags
 from trainers.certificate import judge, uniform_starts
-from trainers.config import Config
+from trainers.config import Config, Falsify
 from trainers.falsify import DEFAULT_METHOD, falsify, to_unit
 from trainers.grid import StateGrid
 from trainers.policies import numpy_form
@@ -92,7 +92,7 @@ QUICK_LOOPS = {"quick_run": [*QUICK_TRAINER_FLAGS, "--seed", "0"]}
 """``--quick``'s only closed loop: the quick two-iteration run's network, built in seconds."""
 FINISHED = (0, 3, 4)
 """The trainer's exit codes of a run that ended: no counter-example, no new data, k_max."""
-BUDGET = Config.budget
+BUDGET = Falsify.budget
 """The trainer's falsification budget: every trial's cap."""
 TRIALS, BASELINE_TRIALS, CELL_TRIALS, PEER_TRIALS = 100, 20, 5, 3
 """Trials per tool to the first counter-example: the default falsifier's and uniform

@@ -232,7 +232,7 @@ def judge_export(
 
     problem = make_problem(config.problem, **config.problem_kwargs)
     expert = expert_reference(
-        reference, problem, max_starts=config.judging, executor=local(config.n_jobs)
+        reference, problem, max_starts=config.judging, executor=local(config.workers.n_jobs)
     )
     front = learner_front(policy, expert.starts, problem)
     return {
@@ -263,7 +263,7 @@ def run(
         reference, config = output, Config()
     else:
         reference = cegil_run
-        config = Config(**json.loads((cegil_run / "report.json").read_text())["config"])
+        config = Config.from_settings(json.loads((cegil_run / "report.json").read_text())["config"])
         rows.append(("CEGIL", bench_learning.row(cegil_run, samples, "defaults")))
     policy, info = load(folder)
     row = judge_export(policy, info, samples, reference, config)

@@ -121,7 +121,7 @@ def run(
     cegil_dir = train(flags, output) if cegil_run is None else cegil_run
     budget = expert_solves(cegil_dir)
     report = json.loads((cegil_dir / "report.json").read_text())
-    config = Config(**report["config"])
+    config = Config.from_settings(report["config"])
     x0 = make_problem(config.problem, **config.problem_kwargs).x0
     first = report["iterations"][0]["expert_solves"]
     per_trace = first / len(get_init_samples(x0, config.eps))

@@ -19,7 +19,6 @@ runs every seed.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import statistics
@@ -67,7 +66,7 @@ def layers(size: str) -> list[int]:
 
 def default_layers(problem_id: str) -> list[int]:
     """The learner's size when no ``--hidden`` is given: the problem's, else the paper's."""
-    return learner_layers(dataclasses.asdict(configure({"problem": problem_id})[0]))
+    return learner_layers(configure({"problem": problem_id})[0].flat())
 
 
 def size_label(size: str, default: Sequence[int]) -> str:

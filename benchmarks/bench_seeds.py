@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import json
 import os
 import shlex
@@ -49,7 +48,7 @@ from benchmarks.common import (
 from cegil_gym.problems import Problem, make_problem
 from trainers.cegil_dagger import EXIT_CODES, config_from_flags
 from trainers.certificate import Certificate, certify
-from trainers.config import Config
+from trainers.config import Config, flat_settings
 from trainers.evaluate import load_controller
 from trainers.run import NO_COUNTER_EXAMPLE
 from trainers.storage import write_json
@@ -71,14 +70,14 @@ def finished_run(output: Path, seed: int, flags: Sequence[str] = ()) -> Path | N
     A setting added since a run was made is read at its :data:`BEFORE` value if it has one,
     else at its default: what the code did before the setting existed."""
     config = config_from_flags([*flags, "--seed", str(seed)])
-    wanted = _results_settings(dataclasses.asdict(config))
-    defaults = dataclasses.asdict(Config())
+    wanted = _results_settings(config.flat())
+    defaults = Config().flat()
     for run_dir in sorted(output.glob(f"*__cegil__{seed}__*")):
         path = run_dir / "report.json"
         report = json.loads(path.read_text()) if path.exists() else {}
         if not report.get("certificate"):
             continue
-        if _results_settings({**defaults, **BEFORE, **report["config"]}) == wanted:
+        if _results_settings({**defaults, **BEFORE, **flat_settings(report["config"])}) == wanted:
             return run_dir
     return None
 
@@ -103,7 +102,7 @@ def judge_run(run_dir: Path, samples: int, code: int | None = None) -> dict[str,
         status maps to.
     """
     report = json.loads((run_dir / "report.json").read_text())
-    rows, config = report["iterations"], report["config"]
+    rows, config = report["iterations"], flat_settings(report["config"])
     torch.set_num_threads(config["torch_threads"])
     fresh = fresh_verdict(run_dir, run_problem(config), samples)
     return {

@@ -389,10 +389,22 @@ def _finished_run(tmp_path: Path, config: dict[str, object]) -> Path:
 
 
 def _config_without(name: str) -> dict[str, object]:
-    """The default config of seed 0, as a run made before setting ``name`` existed wrote it."""
-    config = dataclasses.asdict(config_from_flags(["--seed", "0"]))
+    """The default config of seed 0, as a run made before setting ``name`` existed wrote it
+    (flat: runs before the config's sections)."""
+    config = config_from_flags(["--seed", "0"]).flat()
     del config[name]
     return config
+
+
+def test_a_run_is_found_by_its_sections_and_by_its_old_flat_config(tmp_path: Path) -> None:
+    config = config_from_flags(["--seed", "0"])
+    run = _finished_run(tmp_path, dataclasses.asdict(config))
+    assert bench_seeds.finished_run(tmp_path, 0) == run
+    assert bench_seeds.finished_run(tmp_path, 0, ["--warm-lr", "1e-4"]) is None
+    (run / "report.json").write_text(
+        json.dumps({"config": config.flat(), "certificate": {"samples": 1000}})
+    )
+    assert bench_seeds.finished_run(tmp_path, 0) == run
 
 
 def test_a_run_of_other_or_older_settings_is_not_taken_for_a_seed(tmp_path: Path) -> None:
@@ -527,7 +539,9 @@ def test_imitation_export_is_loaded_and_judged(tmp_path: Path) -> None:
     assert (actions[:, 0] == 1.0).all() and (np.abs(actions[:, 1]) < 1.0).all()
     assert info["net_arch"] == {"pi": [16], "vf": []} and info["rounds"] == 2
 
-    row = bench_imitation.judge_export(loaded, info, 20, tmp_path, Config(eps=1.2, n_jobs=1))
+    row = bench_imitation.judge_export(
+        loaded, info, 20, tmp_path, Config.from_settings(dict(eps=1.2, n_jobs=1))
+    )
     # full thrust on one side spins the robot away from the origin from every start
     assert row["starts"] == 20 and row["violations"] == 20
     assert np.isfinite(row["min_rho"]) and np.isfinite(row["sigma"])

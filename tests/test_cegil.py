@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import os
@@ -18,11 +19,19 @@ import numpy as np
 import psutil
 import pytest
 
+from cegil_gym.errors import ConfigurationError
 from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import Trajectory
 from trainers import load_policy
 from trainers.cegil import _departure_order, epsilon_net_data, fix_and_merge, get_new_data
-from trainers.cegil_dagger import EXIT_CODES, EXIT_INTERRUPTED, EXIT_TERMINATED, main
+from trainers.cegil_dagger import (
+    EXIT_CODES,
+    EXIT_INTERRUPTED,
+    EXIT_TERMINATED,
+    _parser,
+    config_from_flags,
+    main,
+)
 from trainers.certificate import HELD_OUT_SEED
 from trainers.config import Config, configure
 from trainers.dataset import Dataset
@@ -103,7 +112,7 @@ def test_a_learner_of_another_size_trains_end_to_end(tmp_path):
 
 
 def test_counter_examples_in_covered_cells_add_no_data(tmp_path):
-    config = Config(eps=1.2, n_jobs=1, progress=False, output_dir=str(tmp_path))
+    config = Config.from_settings(dict(eps=1.2, n_jobs=1, progress=False, output_dir=str(tmp_path)))
     run, work = Run(config, tmp_path), IterationWork(1)
     data, status = get_new_data(run.state, run.paper, work)
     assert status == NEW_DATA and len(data) > 0
@@ -118,7 +127,9 @@ def test_sim_nominal_ends_a_trace_once_the_plant_has_settled(tmp_path):
     start = np.array([[3.8, 3.8, 1.0, 0.5, -0.5, 0.2]])
     traces = {}
     for settle in (0, 2):
-        config = Config(settle=settle, n_jobs=1, progress=False, output_dir=str(tmp_path))
+        config = Config.from_settings(
+            dict(settle=settle, n_jobs=1, progress=False, output_dir=str(tmp_path))
+        )
         paper, work = Run(config, tmp_path).paper, IterationWork(1)
         (traces[settle],) = paper.sim_nominal(start, work)
         assert work.expert_solves == traces[settle].steps
@@ -133,7 +144,9 @@ def test_sim_nominal_ends_a_trace_once_the_plant_has_settled(tmp_path):
 
 
 def test_fix_and_merge_adds_cells_next_to_the_data(tmp_path):
-    config = Config(eps=1.2, n_jobs=1, progress=False, neigh_budget=3, output_dir=str(tmp_path))
+    config = Config.from_settings(
+        dict(eps=1.2, n_jobs=1, progress=False, neigh_budget=3, output_dir=str(tmp_path))
+    )
     paper, work = Run(config, tmp_path).paper, IterationWork(1)
     data = epsilon_net_data(paper, work)
     start = data.obs[5].copy()
@@ -150,7 +163,10 @@ def test_warm_fits_take_their_own_epochs_lr_and_schedule(tmp_path):
     previous network runs ``warm_epochs`` at ``warm_lr`` along ``warm_schedule``."""
     settings = dict(epochs=3, lr=2e-3, lr_schedule="constant", patience=100, warm_epochs=4,
                     warm_lr=5e-4, warm_schedule="cosine", warm_patience=100)  # fmt: skip
-    run = Run(Config(n_jobs=1, progress=False, output_dir=str(tmp_path), **settings), tmp_path)
+    run = Run(
+        Config.from_settings(dict(n_jobs=1, progress=False, output_dir=str(tmp_path), **settings)),
+        tmp_path,
+    )
     rng = np.random.default_rng(0)
     n = 400
     data = Dataset(rng.normal(size=(n, 8)), rng.uniform(-1, 1, (n, 2)), np.arange(n), np.zeros(n))
@@ -245,6 +261,8 @@ def test_a_bug_while_setting_up_is_no_bad_argument(tmp_path, monkeypatch, target
         ('eps = [0.5, "a"]\n', "eps = [0.5, 'a'] must be int or float or list"),
         ("eps = = 1\n", "not valid TOML"),
         ("hidden = [64, 6.5]\n", "hidden = [64, 6.5] must be str or list"),
+        ("[fit]\nepoch = 3\n", "unknown setting 'fit.epoch'"),
+        ("[workers]\nn-jobs = 1.5\n", "n_jobs = 1.5 must be int, got float"),
     ],
 )
 def test_toml_values_are_checked_before_any_work(tmp_path, capsys, toml, message):
@@ -266,6 +284,43 @@ def test_toml_takes_the_flag_spelling(tmp_path):
     assert load_toml(good) == {
         "k_max": 3, "state_eps": 0.2, "eps": [0.5, 0.5, 1, 0.4, 0.4, 0.2], "hidden": [64, 64]
     }  # fmt: skip
+
+
+def test_toml_sections_are_the_config_s_and_a_flag_wins_over_them(tmp_path):
+    """``[warm_fit] lr`` is ``--warm-lr``: a section's table and the flat names read the same,
+    and a flag overrides either."""
+    good = tmp_path / "good.toml"
+    good.write_text("k-max = 3\n[warm_fit]\nlr = 1e-4\nepochs = 20\n[workers]\nn-jobs = 1\n")
+    from trainers.config import load_toml
+
+    assert load_toml(good) == {"k_max": 3, "warm_lr": 1e-4, "warm_epochs": 20, "n_jobs": 1}
+    config = config_from_flags(["--config", str(good), "--warm-lr", "5e-4"])
+    assert (config.warm_fit.lr, config.warm_fit.epochs, config.fit.lr) == (5e-4, 20, 1e-3)
+    assert (config.workers.n_jobs, config.k_max) == (1, 3)
+
+
+def test_a_config_reads_back_from_its_sections_and_from_old_flat_reports():
+    """report.json holds the sections (``dataclasses.asdict``); runs made before them hold
+    flat names: both give the same Config, and its flat view has one name per flag."""
+    config = Config.from_settings({"warm_lr": 1e-4, "validation": 5, "certificate": 0})
+    assert Config.from_settings(dataclasses.asdict(config)) == config
+    assert Config.from_settings(config.flat()) == config
+    assert (config.warm_fit.lr, config.validation.starts, config.certificate.samples) == (
+        1e-4, 5, 0
+    )  # fmt: skip
+    flags = {a.dest for a in _parser()._actions} - {"help", "config", "resume"}
+    assert set(config.flat()) == flags
+    with pytest.raises(ConfigurationError, match="warm_lr must be > 0"):
+        Config.from_settings({"warm_fit": {"lr": 0}})
+
+
+def test_help_groups_the_flags_by_section(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    assert "warm_fit (TOML [warm_fit])" in out and "workers (TOML [workers])" in out
+    group = out[out.index("warm_fit (TOML") : out.index("falsify (TOML")]
+    assert "--warm-lr WARM_LR" in group and "--epochs EPOCHS" not in group
 
 
 def test_summary_lines_and_evaluation(tiny_run, capsys):

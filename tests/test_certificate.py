@@ -84,7 +84,7 @@ def _trained_run(tmp_path: Path, threshold: float, **settings: object) -> Run:
     """A run after iteration 1 (the epsilon-net traces, one network), judged by ``_norm_spec``."""
     tiny = dict(eps=1.2, n_jobs=1, progress=False, epochs=5, budget=1, method="random",
                 neigh_budget=4, validation=512, final_search=256, certificate=256)  # fmt: skip
-    config = Config(**{**tiny, **settings, "output_dir": str(tmp_path)})
+    config = Config.from_settings({**tiny, **settings, "output_dir": str(tmp_path)})
     problem = dataclasses.replace(make_problem(config.problem), spec=_norm_spec(threshold))
     run = Run(config, tmp_path, problem)
     work = IterationWork(1)
@@ -275,7 +275,7 @@ def test_certificate_in_the_report_and_evaluate_prints_the_same(tiny_run, capsys
         "samples", "violations", "confidence", "upper_bound", "seed",
         "rho_min", "rho_q01", "rho_median",
     }  # fmt: skip
-    assert (cert["samples"], cert["seed"]) == (config["certificate"], HELD_OUT_SEED)
+    assert (cert["samples"], cert["seed"]) == (config["certificate"]["samples"], HELD_OUT_SEED)
     assert cert["upper_bound"] == upper_bound(cert["violations"], cert["samples"], 0.95)
     with np.load(directory / "certificate.npz") as saved:
         assert int((saved["robustness"] < 0).sum()) == cert["violations"]
@@ -339,7 +339,7 @@ class _FailsFrom:
 
 
 def test_an_expert_that_fails_from_a_start_names_it(tmp_path: Path, capsys) -> None:
-    config = Config(n_jobs=1, progress=False, output_dir=str(tmp_path))
+    config = Config.from_settings(dict(n_jobs=1, progress=False, output_dir=str(tmp_path)))
     paper = Helpers(make_problem(config.problem), config, tmp_path, IN_PROCESS)
     bad = np.array([3.8, 3.8, 2.0, 1.0, -1.0, 0.5])
     good = np.array([3.8, 3.8, -1.0, 0.0, 0.0, 0.0])

@@ -70,8 +70,10 @@ def test_scheduler_settings() -> None:
     assert local_workers("localhost:8786") is None  # an address, not local:N
     for bad in ("local:0", "local:two", "local:"):
         with pytest.raises(ValueError, match="needs N >= 1 worker processes"):
-            Config(scheduler=bad)
-    assert Config(scheduler="none").scheduler is None  # --resume without the saved cluster
+            Config.from_settings(dict(scheduler=bad))
+    assert (
+        Config.from_settings({"scheduler": "none"}).workers.scheduler is None
+    )  # --resume without the saved cluster
 
 
 def test_a_cluster_run_gives_the_serial_dataset(tiny_run, tmp_path: Path) -> None:
@@ -108,12 +110,12 @@ def test_a_map_on_the_cluster_draws_its_tasks_as_workers_free_up(cluster: DaskEx
 
 def _helpers(config: Config, directory: Path, executor: Executor | None = None) -> Helpers:
     """The run's helpers on ``executor``, by default its ``n_jobs`` processes."""
-    executor = local(config.n_jobs) if executor is None else executor
+    executor = local(config.workers.n_jobs) if executor is None else executor
     return Helpers(make_problem(config.problem), config, directory, executor)
 
 
 def test_dagger_labels_on_the_cluster(cluster: DaskExecutor, tmp_path: Path) -> None:
-    config = Config(n_jobs=1, progress=False, output_dir=str(tmp_path))
+    config = Config.from_settings(dict(n_jobs=1, progress=False, output_dir=str(tmp_path)))
     serial, on_cluster = _helpers(config, tmp_path), _helpers(config, tmp_path, cluster)
     x0 = serial.problem.x0
     starts = np.random.default_rng(0).uniform(x0.low, x0.high, (3, 6))
@@ -167,7 +169,7 @@ def _first_iteration(paper: Helpers) -> tuple[Dataset, IterationWork]:
 
 def test_a_killed_worker_loses_nothing(cluster: DaskExecutor, tmp_path: Path) -> None:
     eps = [1.0, 1.0, 1.2, 1.2, 1.6, 1.0]  # 3 x 2 x 1 x 1 = 6 starts over X0's free sides
-    config = Config(eps=eps, n_jobs=1, progress=False, output_dir=str(tmp_path))
+    config = Config.from_settings(dict(eps=eps, n_jobs=1, progress=False, output_dir=str(tmp_path)))
     want, serial = _first_iteration(_helpers(config, tmp_path))
     paper = _helpers(config, tmp_path, cluster)
     paper.expert = _DiesOnce(tmp_path / "killed")

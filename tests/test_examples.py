@@ -82,7 +82,7 @@ def test_custom_problem_trains(tmp_path):
     report = check_run(directory, code, custom_problem.ID)
     config = report["config"]
     assert config["problem"] == custom_problem.ID
-    assert (config["state_eps"], config["fine_eps"], config["n_jobs"]) == (0.05, 0.05, 1)
+    assert (config["state_eps"], config["fine_eps"], config["workers"]["n_jobs"]) == (0.05, 0.05, 1)
     assert report["iterations"][0]["expert_solves"] == 4 * custom_problem.STEPS  # 2x2 net
     action, _ = load_policy(directory / "policy.pt").predict(np.zeros(3, np.float32))
     assert action.shape == (1,)

@@ -57,7 +57,7 @@ def test_per_iteration_fronts_from_the_cached_expert(run_dir: Path) -> None:
     """The trainer's wiring: judge against the cache, store fronts, the report draws them."""
     report_path = run_dir / "report.json"
     run = json.loads(report_path.read_text())
-    config = Config(**run["config"])
+    config = Config.from_settings(run["config"])
     problem = make_problem(config.problem, **config.problem_kwargs)
     (run_dir / EXPERT_TRACES).unlink(missing_ok=True)  # an earlier test's report cached it
     simulated = expert_reference(run_dir, problem, max_starts=8, executor=IN_PROCESS)  # fills it
@@ -133,7 +133,7 @@ def test_runs_with_different_settings_are_judged_on_the_same_starts(tmp_path: Pa
     problem = dataclasses.replace(make_problem("FlyingRobot-v0"), expert=lambda **kw: _Hover())
     references = []
     for eps, seed in ((0.8, 0), (1.2, 1)):
-        config = Config(eps=eps, seed=seed, n_jobs=1, progress=False)
+        config = Config.from_settings(dict(eps=eps, seed=seed, n_jobs=1, progress=False))
         run = Run(config, tmp_path / f"eps{eps}", problem)
         run.state.policy = make_policy(config.policy, *problem.spaces)
         run.paper.judge(run.state.policy, IterationWork(1))

@@ -46,7 +46,17 @@ from cegil_gym.executors import Executor, connect
 from cegil_gym.problems import check_problem
 from trainers.bc import BC
 from trainers.cegil import CEGIL
-from trainers.config import Config, configure, json_object, load_toml, parse_eps, parse_hidden
+from trainers.config import (
+    FLAT_NAMES,
+    Config,
+    configure,
+    json_object,
+    load_toml,
+    parse_eps,
+    parse_hidden,
+    setting_field,
+    setting_names,
+)
 from trainers.dagger import DAGGER
 from trainers.policies import make_policy
 from trainers.report import report
@@ -62,6 +72,16 @@ ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (CEGIL, DAGGER, BC)}
 
 # -- command line ---------------------------------------------------------------------------
 
+SECTION_TITLES = {
+    "fit": "Train(D) of a new network (the first iteration's)",
+    "warm_fit": "Train(D) going on from the previous network (later iterations, --warm-start)",
+    "falsify": "the falsifier of each network (Algorithm 2) and the final search",
+    "validation": "uniform starts that a network the falsifier found clean must pass too",
+    "certificate": "the final network's Clopper-Pearson certificate",
+    "workers": "where the work runs",
+}
+"""``--help``'s group of each section of :class:`~trainers.config.Config`."""
+
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -73,39 +93,37 @@ def _parser() -> argparse.ArgumentParser:
         "the finished iterations are kept, use --resume).",
     )
     parser.add_argument("--config", type=Path, help="TOML file of settings (flags override it)")
+    defaults = Config().flat()
     parser.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR")
-    for f in dataclasses.fields(Config):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", "bool | None"):
-            parser.add_argument(
-                flag,
-                action=argparse.BooleanOptionalAction,
-                default=argparse.SUPPRESS,
-                help=f.metadata["help"],
-            )
-        else:
-            kinds = {
-                "int": int,
-                "float": float,
-                "Eps": parse_eps,
-                "dict[str, Any]": json_object,
-                "Hidden | None": parse_hidden,
-            }
-            kind = kinds.get(str(f.type), str)
-            parser.add_argument(
-                flag,
-                type=kind,
-                default=argparse.SUPPRESS,
-                help=f"{f.metadata['help']} (default: {_default(f)})",
-            )
+    groups = {"run": parser.add_argument_group("the run")}
+    for section, title in SECTION_TITLES.items():
+        groups[section] = parser.add_argument_group(f"{section} (TOML [{section}]): {title}")
+    for name in setting_names():
+        section = FLAT_NAMES.get(name, ("run",))[0]
+        _add_flag(groups[section], name, setting_field(name), defaults[name])
     return parser
 
 
-def _default(f: dataclasses.Field) -> Any:
-    """A field's default as ``--help`` shows it."""
-    if f.default is not dataclasses.MISSING:
-        return f.default
-    return f.default_factory()  # type: ignore[misc]
+def _add_flag(group: Any, name: str, f: dataclasses.Field, default: Any) -> None:
+    """The flag of setting ``name`` (``--warm-lr`` for ``warm_lr``), typed as its field."""
+    flag = "--" + name.replace("_", "-")
+    if f.type in ("bool", "bool | None"):
+        group.add_argument(
+            flag, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS,
+            help=f.metadata["help"],
+        )  # fmt: skip
+        return
+    kinds = {
+        "int": int,
+        "float": float,
+        "Eps": parse_eps,
+        "dict[str, Any]": json_object,
+        "Hidden | None": parse_hidden,
+    }
+    group.add_argument(
+        flag, type=kinds.get(str(f.type), str), default=argparse.SUPPRESS,
+        help=f"{f.metadata['help']} (default: {default})",
+    )  # fmt: skip
 
 
 def _settings(args: argparse.Namespace) -> dict[str, Any]:
@@ -152,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _executor(config: Config) -> AbstractContextManager[Executor]:
     """Where the run's parallel work goes: its ``--scheduler``, else ``--n-jobs`` processes."""
-    return connect(config.scheduler, config.n_jobs)
+    return connect(config.workers.scheduler, config.workers.n_jobs)
 
 
 def _import_torch_dynamo() -> None:
@@ -169,7 +187,7 @@ def _train(run: Run, resumed: bool) -> int:
     print(f"run directory: {run.dir}", flush=True)
     # Training's threads, for the process: the network's rollouts run in NumPy, the expert's
     # in worker processes (why 2: docs/design.md, "Why the defaults are what they are").
-    torch.set_num_threads(run.config.torch_threads)
+    torch.set_num_threads(run.config.workers.torch_threads)
     if resumed and run.state.status != NEW_DATA and not run.needs_certificate():
         print(
             f"the run already ended at iteration {run.state.history[-1].iteration} with "

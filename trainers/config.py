@@ -58,8 +58,113 @@ def parse_eps(text: str) -> Eps:
 
 
 @dataclass
+class Fit:
+    """One ``Train(D)`` fit: how long, how fast and when to stop (``fit``: a new network;
+    ``warm_fit``: one that goes on training the previous network)."""
+
+    epochs: int = field(default=150, metadata={"help": "most epochs; a cosine schedule spans them"})
+    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
+    patience: int = field(default=60, metadata={"help": "early-stopping patience, epochs"})
+    schedule: str = field(
+        default="cosine",
+        metadata={"help": f"the learning rate: {' or '.join(SCHEDULES)} (cosine: from lr down "
+                  "to 0 over the epochs)"},
+    )  # fmt: skip
+
+
+@dataclass
+class Falsify:
+    """The falsifier of each network (Algorithm 2) and the last search before the end."""
+
+    method: str = field(
+        default=DEFAULT_METHOD, metadata={"help": f"falsifier: {', '.join(METHODS)}"}
+    )
+    budget: int = field(default=2000, metadata={"help": "falsification budget, simulations"})
+    final_search: int = field(
+        default=20_000,
+        metadata={"help": "simulations of a last falsification after a clean validation, "
+                  "before 'No counter-example found.' (0: none)"},
+    )  # fmt: skip
+
+
+@dataclass
+class Validation:
+    """Uniform starts a network the falsifier found clean must pass too."""
+
+    starts: int = field(
+        default=100_000,
+        metadata={
+            "help": "i.i.d. uniform starts of X0 that must be clean too before 'No "
+            "counter-example found.'; violating ones are counter-examples (0: the paper's loop)"
+        },
+    )
+    stop: bool = field(
+        default=True,
+        metadata={"help": "end a validation at the first round of four batches (2,048 starts "
+                  "each) that holds a violation; a clean one judges every start"},
+    )  # fmt: skip
+
+
+@dataclass
+class CertificateSettings:
+    """The final network's Clopper-Pearson certificate."""
+
+    samples: int = field(
+        default=100_000,
+        metadata={"help": "held-out uniform starts of the final certificate (0: none)"},
+    )
+    confidence: float = field(
+        default=0.95, metadata={"help": "confidence 1 - delta of the certificate's bound"}
+    )
+
+
+@dataclass
+class Workers:
+    """Where the run's work goes: processes, a Dask cluster, torch's threads."""
+
+    n_jobs: int = field(default=2, metadata={"help": "worker processes for the expert"})
+    scheduler: str | None = field(
+        default=None,
+        metadata={
+            "help": "run the expert's simulations on the Dask cluster at this address "
+            "(tcp://host:8786), or 'local[:N]': N worker processes started for the run "
+            "(default 2); 'none': joblib's n_jobs, e.g. to resume a run without its cluster"
+        },
+    )
+    torch_threads: int = field(
+        default=2,
+        metadata={"help": "torch threads for training (the expert's workers idle meanwhile); "
+                  "1 on a machine that other jobs load: beside another job, 2 threads trained "
+                  "~3x slower than alone"},
+    )  # fmt: skip
+
+
+SECTIONS: dict[str, tuple[type, dict[str, str]]] = {
+    "fit": (Fit, {"epochs": "epochs", "lr": "lr", "patience": "patience",
+                  "schedule": "lr_schedule"}),
+    "warm_fit": (Fit, {"epochs": "warm_epochs", "lr": "warm_lr", "patience": "warm_patience",
+                       "schedule": "warm_schedule"}),
+    "falsify": (Falsify, {"method": "method", "budget": "budget", "final_search": "final_search"}),
+    "validation": (Validation, {"starts": "validation", "stop": "validation_stop"}),
+    "certificate": (CertificateSettings, {"samples": "certificate", "confidence": "confidence"}),
+    "workers": (Workers, {"n_jobs": "n_jobs", "scheduler": "scheduler",
+                          "torch_threads": "torch_threads"}),
+}  # fmt: skip
+"""Each section of :class:`Config`: its class, and each of its fields' flat name (the flag
+``--warm-lr`` and the TOML key ``warm_lr`` are ``warm_fit.lr``)."""
+FLAT_NAMES: dict[str, tuple[str, str]] = {
+    flat: (section, name)
+    for section, (_, names) in SECTIONS.items()
+    for name, flat in names.items()
+}
+"""A section field's flat name -> (its section, its name there)."""
+
+
+@dataclass
 class Config:
-    """Settings of a run; every field is also a command-line flag (``--k-max`` for k_max)."""
+    """Settings of a run: top-level ones and sections (``config.warm_fit.lr``). Every setting
+    is also a command-line flag and a TOML key by its flat name (``--k-max``, ``--warm-lr``);
+    TOML also takes the sections as tables (``[warm_fit] lr = 3e-4``)."""
 
     problem: str = field(
         default="FlyingRobot-v0",
@@ -91,40 +196,12 @@ class Config:
                   "FlyingRobot-v0: 2)"},
     )  # fmt: skip
     k_max: int = field(default=15, metadata={"help": "most iterations of Algorithm 1"})
-    budget: int = field(default=2000, metadata={"help": "falsification budget, simulations"})
-    method: str = field(
-        default=DEFAULT_METHOD, metadata={"help": f"falsifier: {', '.join(METHODS)}"}
-    )
-    validation: int = field(
-        default=100_000,
-        metadata={
-            "help": "i.i.d. uniform starts of X0 that must be clean too before 'No "
-            "counter-example found.'; violating ones are counter-examples (0: the paper's loop)"
-        },
-    )
-    validation_stop: bool = field(
-        default=True,
-        metadata={"help": "end a validation at the first round of four batches (2,048 starts "
-                  "each) that holds a violation; a clean one judges every start"},
-    )  # fmt: skip
-    final_search: int = field(
-        default=20_000,
-        metadata={"help": "simulations of a last falsification after a clean validation, "
-                  "before 'No counter-example found.' (0: none)"},
-    )  # fmt: skip
-    certificate: int = field(
-        default=100_000,
-        metadata={"help": "held-out uniform starts of the final certificate (0: none)"},
-    )
     judging: int = field(
         default=32,
         metadata={
             "help": "held-out uniform starts of X0 on which sigma compares each network's "
             "Pareto front with the expert's (one expert trace each, once per run)"
         },
-    )
-    confidence: float = field(
-        default=0.95, metadata={"help": "confidence 1 - delta of the certificate's bound"}
     )
     neigh_budget: int = field(
         default=128,
@@ -141,35 +218,7 @@ class Config:
                   "(6 x 256); default: the problem's (AdaptiveCruise-v0: 32,32), else the "
                   "policy's own (imitation: paper)"},
     )  # fmt: skip
-    epochs: int = field(
-        default=150,
-        metadata={"help": "most epochs of the first fit; its cosine schedule spans them"},
-    )
-    lr_schedule: str = field(
-        default="cosine",
-        metadata={"help": f"the first fit's learning rate: {' or '.join(SCHEDULES)} (cosine: "
-                  "from lr down to 0 over the epochs)"},
-    )  # fmt: skip
     batch_size: int = field(default=256, metadata={"help": "training minibatch size"})
-    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
-    patience: int = field(default=60, metadata={"help": "early-stopping patience, epochs"})
-    warm_lr: float = field(
-        default=3e-4, metadata={"help": "Adam learning rate when continuing the previous network"}
-    )
-    warm_patience: int = field(
-        default=10,
-        metadata={"help": "early-stopping patience when continuing the previous network"},
-    )
-    warm_epochs: int = field(
-        default=150,
-        metadata={"help": "most epochs of a fit that continues the previous network; a cosine "
-                  "warm_schedule spans them"},
-    )  # fmt: skip
-    warm_schedule: str = field(
-        default="constant",
-        metadata={"help": f"the warm fits' learning rate: {' or '.join(SCHEDULES)} (cosine: "
-                  "from warm_lr down to 0 over warm_epochs)"},
-    )  # fmt: skip
     warm_start: bool = field(
         default=True, metadata={"help": "continue training the previous network each iteration"}
     )
@@ -179,27 +228,56 @@ class Config:
     dagger_beta: float = field(
         default=0.5, metadata={"help": "dagger: expert share of the mixture, decays as beta^k"}
     )
-    n_jobs: int = field(default=2, metadata={"help": "worker processes for the expert"})
-    scheduler: str | None = field(
-        default=None,
-        metadata={
-            "help": "run the expert's simulations on the Dask cluster at this address "
-            "(tcp://host:8786), or 'local[:N]': N worker processes started for the run "
-            "(default 2); 'none': joblib's n_jobs, e.g. to resume a run without its cluster"
-        },
-    )
-    torch_threads: int = field(
-        default=2,
-        metadata={"help": "torch threads for training (the expert's workers idle meanwhile); "
-                  "1 on a machine that other jobs load: beside another job, 2 threads trained "
-                  "~3x slower than alone"},
-    )  # fmt: skip
     seed: int = field(default=0, metadata={"help": "seed of everything random"})
     output_dir: str = field(default="runs", metadata={"help": "where run directories go"})
     progress: bool | None = field(
         default=None,
         metadata={"help": "show progress bars (default: only when stdout is a terminal)"},
     )
+    fit: Fit = field(default_factory=Fit)
+    warm_fit: Fit = field(
+        default_factory=lambda: Fit(epochs=150, lr=3e-4, patience=10, schedule="constant")
+    )
+    falsify: Falsify = field(default_factory=Falsify)
+    validation: Validation = field(default_factory=Validation)
+    certificate: CertificateSettings = field(default_factory=CertificateSettings)
+    workers: Workers = field(default_factory=Workers)
+
+    @classmethod
+    def from_settings(cls, settings: Mapping[str, Any]) -> Config:
+        """A config from settings by flat name (``warm_lr``), by section (``{"warm_fit":
+        {"lr": ...}}``, as ``report.json`` holds them), or both; the rest at their defaults.
+
+        :raises ConfigurationError: a name that is no setting, or a value :class:`Config`
+            rejects.
+        """
+        flat = flat_settings(settings)
+        unknown = sorted(set(flat) - set(setting_names()))
+        if unknown:
+            raise ConfigurationError(f"unknown settings {unknown}; known: {setting_names()}")
+        top = {k: v for k, v in flat.items() if k not in FLAT_NAMES}
+        sections = {}
+        for f in dataclasses.fields(cls):
+            if f.name in SECTIONS:
+                names = SECTIONS[f.name][1]
+                given = {
+                    name: flat[flat_name] for name, flat_name in names.items() if flat_name in flat
+                }
+                default = f.default_factory()  # type: ignore[misc]
+                sections[f.name] = dataclasses.replace(default, **given)
+        return cls(**top, **sections)
+
+    def flat(self) -> dict[str, Any]:
+        """Every setting by its flat name (the flags' and :meth:`from_settings`' names)."""
+        flat = {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if f.name not in SECTIONS
+        }
+        for section, (_, names) in SECTIONS.items():
+            for name, flat_name in names.items():
+                flat[flat_name] = getattr(getattr(self, section), name)
+        return flat
 
     def __post_init__(self) -> None:
         if self.problem not in list_problems() and ":" not in self.problem:
@@ -207,50 +285,21 @@ class Config:
                 f"unknown problem {self.problem!r}; registered: {', '.join(list_problems())}, "
                 "or give package.module:factory"
             )
-        if self.scheduler == "none":  # TOML has no null; --resume may leave a saved cluster
-            self.scheduler = None
-        if self.scheduler is not None:
-            local_workers(self.scheduler)  # a bad local:N fails here, with the other settings
+        if self.workers.scheduler == "none":  # TOML has no null; a resume may drop the cluster
+            self.workers.scheduler = None
+        if self.workers.scheduler is not None:
+            local_workers(self.workers.scheduler)  # a bad local:N fails here, with the rest
         if self.algorithm not in ALGORITHMS:
             raise ConfigurationError(
                 f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}"
             )
-        for name in ("lr_schedule", "warm_schedule"):
-            if getattr(self, name) not in SCHEDULES:
-                raise ConfigurationError(
-                    f"{name} must be one of {SCHEDULES}, got {getattr(self, name)!r}"
-                )
         net_arch = self.net_arch
         if net_arch is not None and (not net_arch or min(net_arch) < 1):
             raise ConfigurationError(
                 f"hidden needs one or more layer sizes >= 1 or a preset "
                 f"({', '.join(HIDDEN_PRESETS)}), got {self.hidden!r}"
             )
-        if self.method not in METHODS:
-            raise ConfigurationError(f"method must be one of {METHODS}, got {self.method!r}")
-        for name in ("eps", "state_eps", "fine_eps", "lr", "warm_lr"):
-            if not np.all(np.asarray(getattr(self, name)) > 0):
-                raise ConfigurationError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("validation", "final_search", "certificate", "settle"):
-            if getattr(self, name) < 0:
-                raise ConfigurationError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not 0 < self.confidence < 1:
-            raise ConfigurationError(f"confidence must lie in (0, 1), got {self.confidence}")
-        for name in (
-            "k_max",
-            "budget",
-            "judging",
-            "neigh_budget",
-            "epochs",
-            "patience",
-            "warm_patience",
-            "warm_epochs",
-            "batch_size",
-            "n_jobs",
-            "torch_threads",
-        ):
-            if getattr(self, name) < 1:
-                raise ConfigurationError(f"{name} must be >= 1, got {getattr(self, name)}")
+        _check_flat(self.flat())
 
     @property
     def net_arch(self) -> list[int] | None:
@@ -271,8 +320,59 @@ class Config:
         return {} if self.net_arch is None else {"net_arch": self.net_arch}
 
 
+def _check_flat(flat: Mapping[str, Any]) -> None:
+    """The range of each setting, named by its flat name (as the user wrote it)."""
+    for name in ("lr_schedule", "warm_schedule"):
+        if flat[name] not in SCHEDULES:
+            raise ConfigurationError(f"{name} must be one of {SCHEDULES}, got {flat[name]!r}")
+    if flat["method"] not in METHODS:
+        raise ConfigurationError(f"method must be one of {METHODS}, got {flat['method']!r}")
+    for name in ("eps", "state_eps", "fine_eps", "lr", "warm_lr"):
+        if not np.all(np.asarray(flat[name]) > 0):
+            raise ConfigurationError(f"{name} must be > 0, got {flat[name]}")
+    for name in ("validation", "final_search", "certificate", "settle"):
+        if flat[name] < 0:
+            raise ConfigurationError(f"{name} must be >= 0, got {flat[name]}")
+    if not 0 < flat["confidence"] < 1:
+        raise ConfigurationError(f"confidence must lie in (0, 1), got {flat['confidence']}")
+    positive = ("k_max", "budget", "judging", "neigh_budget", "epochs", "patience",
+                "warm_patience", "warm_epochs", "batch_size", "n_jobs",
+                "torch_threads")  # fmt: skip
+    for name in positive:
+        if flat[name] < 1:
+            raise ConfigurationError(f"{name} must be >= 1, got {flat[name]}")
+
+
+def setting_names() -> list[str]:
+    """Every setting's flat name, top-level ones first."""
+    top = [f.name for f in dataclasses.fields(Config) if f.name not in SECTIONS]
+    return top + list(FLAT_NAMES)
+
+
+def setting_field(name: str) -> dataclasses.Field:
+    """The dataclass field of the setting ``name`` (its type, default and help)."""
+    if name in FLAT_NAMES:
+        section, inner = FLAT_NAMES[name]
+        return {f.name: f for f in dataclasses.fields(SECTIONS[section][0])}[inner]
+    return {f.name: f for f in dataclasses.fields(Config)}[name]
+
+
+def flat_settings(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """``settings`` with each section's table spread into flat names (``{"warm_fit": {"lr":
+    x}}`` -> ``{"warm_lr": x}``), flat names kept; a section's table wins over a flat name.
+    No checks: old runs' ``report.json`` configs (all flat) read through it too."""
+    flat = {k: v for k, v in settings.items() if not (k in SECTIONS and isinstance(v, Mapping))}
+    for section, (_, names) in SECTIONS.items():
+        table = settings.get(section)
+        if isinstance(table, Mapping):
+            for name, value in table.items():
+                flat[names.get(name, f"{section}.{name}")] = value
+    return flat
+
+
 _TYPES: dict[str, tuple[type, ...]] = {
     "str": (str,),
+    "str | None": (str,),
     "int": (int,),
     "float": (int, float),
     "Eps": (int, float, list),
@@ -286,9 +386,11 @@ _LIST_ITEMS: dict[str, tuple[type, ...]] = {"Eps": (int, float), "Hidden | None"
 
 
 def load_toml(path: Path) -> dict[str, Any]:
-    """Settings from a TOML file, each key and value checked against :class:`Config`.
+    """Settings from a TOML file by flat name, each key and value checked against
+    :class:`Config`.
 
-    Keys may be spelled as the flags are (``k-max`` for ``k_max``).
+    Keys may be spelled as the flags are (``k-max`` for ``k_max``), and a section's settings
+    may be a table of it (``[warm_fit]`` with ``lr = 3e-4`` is ``warm_lr = 3e-4``).
 
     :raises ConfigurationError: naming the file, the key, the value and what was expected.
     """
@@ -296,15 +398,14 @@ def load_toml(path: Path) -> dict[str, Any]:
         raw = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigurationError(f"{path}: not valid TOML: {e}") from e
-    fields = {f.name: f for f in dataclasses.fields(Config)}
+    known = setting_names()
     settings = {}
-    for key, value in raw.items():
-        name = key.replace("-", "_")
-        if name not in fields:
-            close = difflib.get_close_matches(name, fields, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else f"; known: {sorted(fields)}"
+    for key, value in flat_settings(_underscored(raw)).items():
+        if key not in known:
+            close = difflib.get_close_matches(key, known, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else f"; known: {sorted(known)}"
             raise ConfigurationError(f"{path}: unknown setting {key!r}{hint}")
-        kind = str(fields[name].type)
+        kind = str(setting_field(key).type)
         expected = _TYPES[kind]
         # bool is an int to Python, not to a user: epochs = true is a mistake.
         wrong = not isinstance(value, expected) or (
@@ -320,8 +421,16 @@ def load_toml(path: Path) -> dict[str, Any]:
             raise ConfigurationError(
                 f"{path}: {key} = {value!r} must be {kinds}, got {type(value).__name__}"
             )
-        settings[name] = value
+        settings[key] = value
     return settings
+
+
+def _underscored(table: Mapping[str, Any]) -> dict[str, Any]:
+    """TOML keys as Python names (``k-max`` -> ``k_max``), in section tables too."""
+    return {
+        k.replace("-", "_"): _underscored(v) if isinstance(v, Mapping) else v
+        for k, v in table.items()
+    }
 
 
 def json_object(text: str) -> dict[str, Any]:
@@ -350,4 +459,4 @@ def configure(settings: Mapping[str, Any]) -> tuple[Config, Problem]:
     if not isinstance(kwargs, Mapping):
         raise ConfigurationError(f"problem_kwargs must be a JSON object, got {kwargs!r}")
     problem = make_problem(problem_id, **kwargs)
-    return Config(**{**problem.settings, **settings}), problem
+    return Config.from_settings({**problem.settings, **flat_settings(settings)}), problem

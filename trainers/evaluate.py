@@ -27,10 +27,10 @@ from cegil_gym.errors import CheckpointError
 from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import Policy
 from trainers.certificate import HELD_OUT_SEED, Judgement, certify, judge
-from trainers.config import Config
+from trainers.config import CertificateSettings
 from trainers.falsify import corners, from_unit
 from trainers.policies import load_policy, numpy_form
-from trainers.state import read_report
+from trainers.state import read_report, run_config
 
 
 def fresh_seed() -> int:
@@ -79,7 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     path = args.policy or args.run_dir / "policy.pt"
     try:
-        config = read_report(args.run_dir)[1]["config"]
+        config = run_config(args.run_dir, read_report(args.run_dir)[1])
     except CheckpointError as e:
         parser.error(str(e))
     try:
@@ -88,17 +88,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"{path} is no policy: {e}")
     samples = args.samples
     if samples is None:
-        samples = config.get("certificate") or Config.certificate
-    confidence = (
-        args.confidence
-        if args.confidence is not None
-        else config.get("confidence", Config.confidence)
-    )
+        samples = config.certificate.samples or CertificateSettings().samples
+    confidence = config.certificate.confidence if args.confidence is None else args.confidence
     if samples < 1 or not 0 < confidence < 1:
         parser.error(f"need --samples >= 1 and 0 < --confidence < 1, got {samples}, {confidence}")
     # As the run did: more OpenMP threads than free cores slow batched rollouts many times over.
-    torch.set_num_threads(config["torch_threads"])
-    problem = make_problem(config["problem"], **config["problem_kwargs"])
+    torch.set_num_threads(config.workers.torch_threads)
+    problem = make_problem(config.problem, **config.problem_kwargs)
     seed = fresh_seed() if args.seed is None else args.seed
     certificate, uniform = certify(policy, problem, samples, confidence=confidence, seed=seed)
     at_corners = judge(policy, problem, corner_starts(problem.x0))

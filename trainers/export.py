@@ -38,7 +38,7 @@ from cegil_gym.stl import violated
 from trainers.certificate import judge, uniform_starts
 from trainers.dataset import Dataset
 from trainers.policies import act, load_policy, network_of
-from trainers.state import read_report
+from trainers.state import read_report, run_config
 from trainers.storage import atomic_write
 
 FORMATS = {"onnx": ".onnx", "numpy": ".npz"}
@@ -177,7 +177,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if output.suffix != FORMATS[args.format]:
         parser.error(f"--format {args.format} writes a {FORMATS[args.format]} file, not {output}")
     try:
-        config = read_report(args.run_dir)[1]["config"]
+        config = run_config(args.run_dir, read_report(args.run_dir)[1])
     except CheckpointError as e:
         parser.error(str(e))
     try:
@@ -185,8 +185,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         dataset = Dataset.load(args.run_dir / "dataset.npz")
     except (OSError, KeyError, ValueError) as e:
         parser.error(f"{args.run_dir} is not a finished run directory: {e}")
-    torch.set_num_threads(config["torch_threads"])  # as the run did (see trainers.evaluate)
-    problem = make_problem(config["problem"], **config["problem_kwargs"])
+    torch.set_num_threads(config.workers.torch_threads)  # as the run did (trainers.evaluate)
+    problem = make_problem(config.problem, **config.problem_kwargs)
     data, exported = export_bytes(policy, args.format)
     what = f"ONNX (opset {OPSET})" if args.format == "onnx" else "NumPy"
     try:

@@ -127,9 +127,9 @@ class Helpers:
         simulations). The first check that finds any is the iteration's ``source``."""
         controller = numpy_form(policy)
         checks = [(FALSIFICATION, self._falsify)]
-        if self.config.validation:
+        if self.config.validation.starts:
             checks.append((VALIDATION, self._validate))
-            if self.config.final_search:
+            if self.config.falsify.final_search:
                 checks.append((FINAL_SEARCH, self._final_search))
         for source, check in checks:
             with work.timed(source):
@@ -142,7 +142,7 @@ class Helpers:
     def _falsify(self, controller: Policy, work: IterationWork) -> list[Trajectory]:
         """``falsify(N)``: counter-example traces of the network, worst first."""
         seed = self.config.seed + work.k
-        work.falsified = self._search(controller, self.config.budget, seed, work)
+        work.falsified = self._search(controller, self.config.falsify.budget, seed, work)
         return work.falsified.counter_examples
 
     def _validate(self, controller: Policy, work: IterationWork) -> list[Trajectory]:
@@ -151,8 +151,8 @@ class Helpers:
         certificate's starts."""
         rng = np.random.default_rng((self.config.seed, work.k, VALIDATION_STREAM))
         work.validated = validate(
-            controller, self.problem, self.config.validation, rng, executor=self.executor,
-            stop_at_violation=self.config.validation_stop,
+            controller, self.problem, self.config.validation.starts, rng, executor=self.executor,
+            stop_at_violation=self.config.validation.stop,
         )  # fmt: skip
         return work.validated.counter_examples
 
@@ -161,7 +161,7 @@ class Helpers:
         (seed, k, FINAL_SEARCH_STREAM): the last look for rare violations before "No
         counter-example found." that the falsifier's budget and the validation can miss."""
         seed = (self.config.seed, work.k, FINAL_SEARCH_STREAM)
-        work.final_searched = self._search(controller, self.config.final_search, seed, work)
+        work.final_searched = self._search(controller, self.config.falsify.final_search, seed, work)
         return work.final_searched.counter_examples
 
     def _search(
@@ -169,7 +169,7 @@ class Helpers:
     ) -> FalsificationResult:
         """The run's falsifier; its starts count in X0's coverage."""
         result = falsify(
-            controller, self.problem, budget=budget, method=self.config.method,
+            controller, self.problem, budget=budget, method=self.config.falsify.method,
             seed=seed, progress=self.progress,
         )  # fmt: skip
         work.starts.append(result.starts)
@@ -179,8 +179,8 @@ class Helpers:
         """``Train(D)``: fit a network to D by RMSE (validation split, early stopping).
 
         With ``warm_start`` (the default) a copy of ``policy``, the previous network, goes on
-        training with the warm settings (``warm_epochs``, ``warm_lr``, ``warm_patience``,
-        ``warm_schedule``); otherwise, or before the first, a new network with the first fit's.
+        training with the ``warm_fit`` settings; otherwise, or before the first, a new network
+        with the ``fit`` settings.
         Why these defaults: docs/design.md, "Why the defaults are what they are".
         """
         torch.manual_seed(self.config.seed + work.k)
@@ -191,13 +191,12 @@ class Helpers:
             if warm
             else make_policy(c.policy, *self.problem.spaces, **c.policy_kwargs())
         )
+        fit = c.warm_fit if warm else c.fit
         with work.timed("training"):
             work.fit = fit_policy(
                 learner, data, batch_size=c.batch_size, seed=c.seed, progress=self.progress,
-                prepare=not warm, epochs=c.warm_epochs if warm else c.epochs,
-                lr=c.warm_lr if warm else c.lr,
-                patience=c.warm_patience if warm else c.patience,
-                schedule=c.warm_schedule if warm else c.lr_schedule,
+                prepare=not warm, epochs=fit.epochs, lr=fit.lr, patience=fit.patience,
+                schedule=fit.schedule,
             )  # fmt: skip
         return learner
 

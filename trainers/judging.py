@@ -30,7 +30,7 @@ from trainers.certificate import Certificate, certify, uniform_starts
 from trainers.config import Config
 from trainers.iteration import IterationReport
 from trainers.policies import load_policy, numpy_form
-from trainers.state import read_report
+from trainers.state import read_report, run_config
 from trainers.storage import atomic_write
 
 EXPERT_TRACES = "expert_traces.npz"
@@ -210,7 +210,7 @@ def judge_run(
     :raises CheckpointError: no finished run in ``directory`` (:func:`trainers.state.read_report`).
     """
     _, run = read_report(directory)
-    config = Config(**run["config"])
+    config = run_config(directory, run)
     problem = make_problem(config.problem, **config.problem_kwargs)
     policy = numpy_form(load_policy(directory / "policy.pt"))
     reference = expert_reference(
@@ -249,5 +249,7 @@ def run_certificate(
     if run.get("certificate") and path.exists():
         with np.load(path) as saved:
             return Certificate(**run["certificate"]), saved["robustness"]
-    certificate, judgement = certify(policy, problem, samples, confidence=config.confidence)
+    certificate, judgement = certify(
+        policy, problem, samples, confidence=config.certificate.confidence
+    )
     return certificate, judgement.robustness

@@ -40,7 +40,7 @@ from cegil_gym.stl.semantics import violated
 from cegil_gym.stl.syntax import Formula, Predicate, Var
 from trainers.iteration import IterationReport
 from trainers.judging import JUDGING_SEED, JUDGING_WORKERS, RunJudgement, judge_run
-from trainers.state import read_report
+from trainers.state import read_report, run_config
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -318,8 +318,8 @@ def key_numbers(judged: RunJudgement, sigma_slice: float) -> dict[str, str]:
     return {
         "status": f"{last.status} (after {last.iteration} iterations)",
         "learner": f"{config.policy} ({config.algorithm}; eps {config.eps}, k_max {config.k_max}, "
-        f"falsification {config.method}, budget {config.budget}, validation "
-        f"{config.validation:,} starts, final search {config.final_search:,})",
+        f"falsification {config.falsify.method}, budget {config.falsify.budget}, validation "
+        f"{config.validation.starts:,} starts, final search {config.falsify.final_search:,})",
         "sigma(C, N), whole box": f"{judged.sigma:.4f}",
         "what sigma means": "vol False(N) / vol False(C), the volume of the parameter "
         "valuations the learner N violates over the expert C's: 1 is the expert's, larger is "
@@ -372,7 +372,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not (args.run_dir / "policy.pt").exists():
         parser.error(f"{args.run_dir} is not a finished run directory: no policy.pt")
     # As the run did: more OpenMP threads than free cores slow batched rollouts many times over.
-    torch.set_num_threads(run["config"]["torch_threads"])
+    torch.set_num_threads(run_config(args.run_dir, run).workers.torch_threads)
     with ExitStack() as stack:
         try:
             executor = stack.enter_context(connect(args.scheduler, args.n_jobs))

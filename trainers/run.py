@@ -24,7 +24,7 @@ from cegil_gym.errors import ConfigurationError
 from cegil_gym.executors import Executor, local
 from cegil_gym.problems import Problem, make_problem
 from trainers.certificate import Certificate, certify
-from trainers.config import Config
+from trainers.config import Config, flat_settings
 from trainers.dataset import Dataset
 from trainers.environment import environment
 from trainers.grid import coverage
@@ -83,7 +83,7 @@ class Run:
     ):
         self.config, self.dir = config, directory
         problem = problem or make_problem(config.problem, **config.problem_kwargs)
-        executor = local(config.n_jobs) if executor is None else executor
+        executor = local(config.workers.n_jobs) if executor is None else executor
         self.paper = Helpers(problem, config, directory, executor)
         if state is None:
             state = LoopState.empty(problem)
@@ -112,19 +112,17 @@ class Run:
         :raises ConfigurationError: a setting that may not change mid-run, named as its flag.
         """
         state, saved = LoopState.load(directory)
-        before, config = Config(**saved), Config(**{**saved, **overrides})
-        changed = {
-            name: value
-            for name, value in dataclasses.asdict(config).items()
-            if value != getattr(before, name)
-        }
+        before = Config.from_settings(saved)
+        config = Config.from_settings({**before.flat(), **flat_settings(overrides)})
+        was = before.flat()
+        changed = {name: value for name, value in config.flat().items() if value != was[name]}
         fixed = sorted(set(changed) - RESUMABLE)
         if fixed:
             flags = ", ".join(f"--{name.replace('_', '-')}" for name in fixed)
             allowed = ", ".join(f"--{name.replace('_', '-')}" for name in sorted(RESUMABLE))
             raise ConfigurationError(
                 f"{flags} cannot change on --resume: the run's iterations so far were made "
-                f"with {', '.join(f'{n} = {getattr(before, n)!r}' for n in fixed)}, and the "
+                f"with {', '.join(f'{n} = {was[n]!r}' for n in fixed)}, and the "
                 f"rest must be too; a resume may change only {allowed} (start a new run to "
                 "change anything else)"
             )
@@ -145,7 +143,8 @@ class Run:
             result = algorithm.step(self.state, self.paper, work)
             status = result.status
             self._end_iteration(work, result)
-        if status == NEW_DATA and not algorithm.checks_each_network and self.config.validation:
+        unchecked = status == NEW_DATA and not algorithm.checks_each_network
+        if unchecked and self.config.validation.starts:
             status = self._check_last_network()
         return status
 
@@ -201,15 +200,15 @@ class Run:
 
     def needs_certificate(self) -> bool:
         """Whether the final network still lacks the certificate its settings ask for."""
-        asked = self.config.certificate > 0 and self.state.policy is not None
+        asked = self.config.certificate.samples > 0 and self.state.policy is not None
         return asked and self.state.certificate is None
 
     def certify(self) -> Certificate:
         """The final network's certificate on the held-out starts, saved with the run; its rho
         kept for the report."""
         certificate, judgement = certify(
-            numpy_form(self.state.policy), self.problem, self.config.certificate,
-            confidence=self.config.confidence, executor=self.paper.executor,
+            numpy_form(self.state.policy), self.problem, self.config.certificate.samples,
+            confidence=self.config.certificate.confidence, executor=self.paper.executor,
         )  # fmt: skip
         with atomic_write(self.dir / CERTIFICATE_RHO) as fh:
             np.savez(fh, robustness=judgement.robustness)
@@ -236,7 +235,7 @@ def _session(from_iteration: int, changed: dict[str, Any], config: Config) -> di
     return {
         "from_iteration": from_iteration,
         "overrides": changed,
-        "environment": environment(config.torch_threads),
+        "environment": environment(config.workers.torch_threads),
     }
 
 

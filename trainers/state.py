@@ -12,9 +12,10 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.base_class import BasePolicy
 
-from cegil_gym.errors import CheckpointError
+from cegil_gym.errors import CheckpointError, ConfigurationError
 from cegil_gym.problems import Problem
 from trainers.certificate import Certificate
+from trainers.config import Config
 from trainers.dataset import Dataset
 from trainers.iteration import IterationReport
 from trainers.policies import load_policy, save_policy
@@ -140,6 +141,18 @@ def read_report(directory: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise CheckpointError(f"{directory}/report.json is not a run's report: {e}") from e
     return checkpoint, report
+
+
+def run_config(directory: Path, report: dict[str, Any]) -> Config:
+    """The settings the run in ``directory`` was made with, from its ``report.json``
+    (sections, or the flat settings of runs made before there were sections).
+
+    :raises CheckpointError: a config this version cannot read.
+    """
+    try:
+        return Config.from_settings(report["config"])
+    except (ConfigurationError, TypeError) as e:
+        raise CheckpointError(f"{directory}/report.json's config cannot be read: {e}") from e
 
 
 def saved_iteration(directory: Path) -> int | None:

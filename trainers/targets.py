@@ -9,7 +9,7 @@ from pathlib import Path
 from cegil_gym.errors import CheckpointError, ConfigurationError
 from cegil_gym.problems import Problem, make_problem
 from trainers.config import Config, configure, json_object
-from trainers.state import read_report
+from trainers.state import read_report, run_config
 
 
 def add_target_arguments(parser: argparse.ArgumentParser, files: str) -> None:
@@ -39,10 +39,7 @@ def resolve_target(args: argparse.Namespace) -> tuple[Config, Problem, Path]:
                 "--problem and --problem-kwargs are for a policy file; a run directory says "
                 f"its own problem ({args.target}/report.json)"
             )
-        try:
-            config = Config(**read_report(args.target)[1]["config"])
-        except TypeError as e:
-            raise CheckpointError(f"{args.target}/report.json is not a run's report: {e}") from e
+        config = run_config(args.target, read_report(args.target)[1])
         problem = make_problem(config.problem, **config.problem_kwargs)
         return config, problem, args.target / "policy.pt"
     if args.target.is_file():

@@ -28,7 +28,7 @@ from cegil_gym.errors import CheckpointError, InputError, MissingExtraError
 from cegil_gym.problems import Problem
 from cegil_gym.rollout import Policy
 from cegil_gym.stl import violated
-from trainers.config import Config
+from trainers.config import Config, Falsify
 from trainers.evaluate import load_controller
 from trainers.falsify import DEFAULT_METHOD, METHODS, FalsificationResult, falsify
 from trainers.grid import StateGrid
@@ -40,7 +40,7 @@ def _parser() -> argparse.ArgumentParser:
     add_target_arguments(parser, ".pt, .onnx or .npz")
     parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD)
     parser.add_argument(
-        "--budget", type=int, help=f"most simulations (default: the run's, else {Config.budget})"
+        "--budget", type=int, help=f"most simulations (default: the run's, else {Falsify.budget})"
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the search's draws")
     parser.add_argument(
@@ -123,11 +123,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         policy, config, problem = _target(args)
     except InputError as e:  # the user's to fix; anything else is a bug
         parser.error(str(e))
-    budget = config.budget if args.budget is None else args.budget
+    budget = config.falsify.budget if args.budget is None else args.budget
     if budget < 1 or (args.stop_after is not None and args.stop_after < 1):
         parser.error(f"--budget and --stop-after must be >= 1, got {budget}, {args.stop_after}")
     # As the trainer: more OpenMP threads than free cores slow batched rollouts many times over.
-    torch.set_num_threads(config.torch_threads)
+    torch.set_num_threads(config.workers.torch_threads)
     result = falsify(
         policy, problem, budget=budget, method=args.method, stop_after=args.stop_after,
         seed=args.seed, progress=sys.stderr.isatty() and not args.json,
