@@ -1,4 +1,5 @@
-"""The settings of a training run: one dataclass, every field a command-line flag and a TOML key."""
+"""The settings of a training run: :class:`Config`, its top-level settings and its sections
+(:data:`SECTIONS`), every setting a command-line flag and a TOML key by its flat name."""
 
 from __future__ import annotations
 
