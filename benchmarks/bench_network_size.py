@@ -204,7 +204,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     gflops, load_before = matmul_gflops(), os.getloadavg()[0]
     bodies = []
     for problem_id in args.problems:
-        rows = []
+        rows, default = [], default_layers(problem_id)
         for size in args.sizes:
             output = args.output_dir / problem_id / size.replace(",", "x")
             flags = [*defaults, "--problem", problem_id, "--hidden", size]
@@ -214,8 +214,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                     print(f"{problem_id}, {size}, seed {seed}", flush=True)
                     run_dir, code, _ = run_trainer([*flags, "--seed", str(seed)], output)
                 row = run_row(run_dir, code, samples)
-                label = size_label(size, default_layers(problem_id))
-                rows.append({**row, "size_flag": size, "size": label})
+                rows.append({**row, "size_flag": size, "size": size_label(size, default)})
                 print(seeds_table(rows[-1:]).splitlines()[2], flush=True)
                 if not (holds(row) or args.all_seeds):
                     break

@@ -112,9 +112,8 @@ class Run:
         :raises ConfigurationError: a setting that may not change mid-run, named as its flag.
         """
         state, saved = LoopState.load(directory)
-        before = Config.from_settings(saved)
-        config = Config.from_settings({**before.flat(), **flat_settings(overrides)})
-        was = before.flat()
+        was = Config.from_settings(saved).flat()
+        config = Config.from_settings({**was, **flat_settings(overrides)})
         changed = {name: value for name, value in config.flat().items() if value != was[name]}
         fixed = sorted(set(changed) - RESUMABLE)
         if fixed:
