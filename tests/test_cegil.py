@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import psutil
 import pytest
+import torch
 
 from cegil_gym.errors import ConfigurationError
 from cegil_gym.problems import Box, make_problem
@@ -179,6 +180,57 @@ def test_warm_fits_take_their_own_epochs_lr_and_schedule(tmp_path):
                                atol=1e-12)  # fmt: skip
 
 
+class _Drawn(Exception):
+    """Raised by a recorder once it has the generator that a helper was about to use."""
+
+
+def _first_draws(paper, k: int, monkeypatch) -> dict[str, float]:
+    """The first number of each random stream that ``paper``'s iteration k seeds."""
+    draws: dict[str, float] = {}
+
+    def falsify(*args, seed, **kwargs):
+        draws[f"search {len(draws)}"] = np.random.default_rng(seed).random()
+        raise _Drawn
+
+    def validate(controller, problem, samples, rng, **kwargs):
+        draws["validation"] = rng.random()
+        raise _Drawn
+
+    def fit_policy(*args, seed, **kwargs):
+        draws["split"] = np.random.default_rng(seed).random()
+        raise _Drawn
+
+    monkeypatch.setattr("trainers.helpers.falsify", falsify)
+    monkeypatch.setattr("trainers.helpers.validate", validate)
+    monkeypatch.setattr("trainers.helpers.fit_policy", fit_policy)
+    work = IterationWork(k)
+    for helper in (paper._falsify, paper._final_search, paper._validate):
+        with pytest.raises(_Drawn):
+            helper(None, work)
+    with pytest.raises(_Drawn):
+        paper.train(None, None, work)
+    draws["init"] = torch.rand(1).item()  # torch's generator as the fit left it
+    return draws
+
+
+def test_no_two_runs_iterations_or_streams_share_a_generator(tmp_path, monkeypatch):
+    """Each stream is seeded (seed, k, STREAM): seed 0's iteration 3 is not seed 1's iteration
+    2 (``seed + k`` made them the same), and no stream is the certificate's starts."""
+
+    def run(seed):
+        settings = dict(seed=seed, n_jobs=1, progress=False, output_dir=str(tmp_path))
+        return Run(Config.from_settings(settings), tmp_path).paper
+
+    seen = {"certificate": np.random.default_rng(HELD_OUT_SEED).random()}
+    for seed, k in ((0, 3), (1, 2), (0, 2)):
+        draws = _first_draws(run(seed), k, monkeypatch)
+        seen |= {(seed, k, name): value for name, value in draws.items()}
+    split = [seen[(seed, k, "split")] for seed, k in ((0, 3), (1, 2), (0, 2))]
+    assert split[0] == split[2] != split[1]  # a run's split does not move as D grows
+    values = [v for key, v in seen.items() if key[-1] != "split"] + split[:2]
+    assert len(set(values)) == len(values) == 1 + 3 * 4 + 2
+
+
 def test_dagger_baseline_runs(tmp_path):
     code = main(
         [
@@ -207,6 +259,7 @@ def test_dagger_baseline_runs(tmp_path):
     [
         (["--method", "breach"], "method must be one of"),
         (["--eps", "0"], "eps must be > 0"),
+        (["--seed", "-1"], "seed must be >= 0"),
         (["--problem", "CartPole-v1"], "unknown problem 'CartPole-v1'"),
         (["--problem-kwargs", '{"dynamic": "x"}'], "unexpected keyword argument 'dynamic'"),
         (["--problem-kwargs", "[1]"], "needs a JSON object {...}, got '[1]'"),

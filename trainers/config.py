@@ -331,7 +331,7 @@ def _check_flat(flat: Mapping[str, Any]) -> None:
     for name in ("eps", "state_eps", "fine_eps", "lr", "warm_lr"):
         if not np.all(np.asarray(flat[name]) > 0):
             raise ConfigurationError(f"{name} must be > 0, got {flat[name]}")
-    for name in ("validation", "final_search", "certificate", "settle"):
+    for name in ("seed", "validation", "final_search", "certificate", "settle"):
         if flat[name] < 0:
             raise ConfigurationError(f"{name} must be >= 0, got {flat[name]}")
     if not 0 < flat["confidence"] < 1:

@@ -14,7 +14,7 @@ from cegil_gym.rollout import Policy, RolloutOptions, Trajectory, label, rollout
 from trainers.cegil import epsilon_net_data
 from trainers.certificate import uniform_starts
 from trainers.dataset import Dataset
-from trainers.helpers import DAGGER_STREAM, Helpers
+from trainers.helpers import DAGGER_STREAM, MIXTURE_STREAM, Helpers
 from trainers.iteration import IterationWork
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, Algorithm, StepResult
 from trainers.state import LoopState
@@ -39,7 +39,9 @@ class _Mixture:
     episode as in ``simNominal``.
     """
 
-    def __init__(self, expert: Policy, learner: BasePolicy, beta: float, seed: int) -> None:
+    def __init__(
+        self, expert: Policy, learner: BasePolicy, beta: float, seed: tuple[int, ...]
+    ) -> None:
         self.expert, self.learner, self.beta = expert, learner, beta
         self.rng = np.random.default_rng(seed)
         self.expert_solves = 0
@@ -111,7 +113,7 @@ def dagger_data(state: LoopState, paper: Helpers, work: IterationWork) -> Datase
     starts = uniform_starts(paper.problem.x0, config.dagger_rollouts, rng)
     work.starts.append(starts)
     beta = ExponentialBeta(config.dagger_beta)(k)
-    mixture = _Mixture(paper.expert, state.policy, beta, config.seed + k)
+    mixture = _Mixture(paper.expert, state.policy, beta, (config.seed, k, MIXTURE_STREAM))
     catch = paper.problem.expert_failures
     # In this process: the mixture draws from its own generator, step after step.
     traces = rollout(mixture, paper.problem, starts, RolloutOptions(batched=False, catch=catch))

@@ -31,12 +31,31 @@ from trainers.iteration import FALSIFICATION, FINAL_SEARCH, VALIDATION, Iteratio
 from trainers.judging import ExpertReference, expert_reference, learner_front
 from trainers.policies import fit_policy, make_policy, numpy_form
 
+# Each random stream of a run is seeded (seed, k, STREAM), with a distinct non-zero stream word:
+# no two runs, iterations or streams share a generator (``seed + k`` made seed 0's iteration 3
+# seed 1's iteration 2), and none is the certificate's ``default_rng(12345)`` (a zero last word
+# would be: ``SeedSequence(12345) == SeedSequence((12345, 0))``).
 VALIDATION_STREAM = 1
 """Third word of the validation starts' seed, (seed, k, VALIDATION_STREAM)."""
 DAGGER_STREAM = 2
 """Third word of the seed of DAgger's rollout starts in iteration k, (seed, k, DAGGER_STREAM)."""
 FINAL_SEARCH_STREAM = 3
 """Third word of the seed of the final search in iteration k, (seed, k, FINAL_SEARCH_STREAM)."""
+FALSIFY_STREAM = 4
+"""Third word of the seed of the falsifier in iteration k, (seed, k, FALSIFY_STREAM)."""
+INIT_STREAM = 5
+"""Third word of torch's seed before iteration k's fit: the new network's initial weights."""
+SPLIT_STREAM = 6
+"""Third word of the fits' split and batch order, (seed, 0, SPLIT_STREAM): the same in every
+iteration, so that a sample held out for early stopping stays held out as D grows."""
+MIXTURE_STREAM = 7
+"""Third word of the seed of DAgger's expert-or-learner draws in iteration k."""
+
+
+def stream_seed(seed: int, k: int, stream: int) -> int:
+    """One integer seed of the stream (seed, k, stream), for the APIs that take an int
+    (``torch.manual_seed``, :func:`trainers.policies.fit_policy`)."""
+    return int(np.random.SeedSequence((seed, k, stream)).generate_state(1, np.uint64)[0])
 
 
 class Helpers:
@@ -141,7 +160,7 @@ class Helpers:
 
     def _falsify(self, controller: Policy, work: IterationWork) -> list[Trajectory]:
         """``falsify(N)``: counter-example traces of the network, worst first."""
-        seed = self.config.seed + work.k
+        seed = (self.config.seed, work.k, FALSIFY_STREAM)
         work.falsified = self._search(controller, self.config.falsify.budget, seed, work)
         return work.falsified.counter_examples
 
@@ -183,7 +202,7 @@ class Helpers:
         with the ``fit`` settings.
         Why these defaults: docs/design.md, "Why the defaults are what they are".
         """
-        torch.manual_seed(self.config.seed + work.k)
+        torch.manual_seed(stream_seed(self.config.seed, work.k, INIT_STREAM))
         warm = self.config.warm_start and policy is not None
         c = self.config
         learner = (
@@ -194,9 +213,9 @@ class Helpers:
         fit = c.warm_fit if warm else c.fit
         with work.timed("training"):
             work.fit = fit_policy(
-                learner, data, batch_size=c.batch_size, seed=c.seed, progress=self.progress,
-                prepare=not warm, epochs=fit.epochs, lr=fit.lr, patience=fit.patience,
-                schedule=fit.schedule,
+                learner, data, batch_size=c.batch_size, progress=self.progress,
+                seed=stream_seed(c.seed, 0, SPLIT_STREAM), prepare=not warm, epochs=fit.epochs,
+                lr=fit.lr, patience=fit.patience, schedule=fit.schedule,
             )  # fmt: skip
         return learner
 
