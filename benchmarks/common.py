@@ -33,6 +33,24 @@ def machine() -> str:
     )
 
 
+def commit() -> str:
+    """The commit of the code that measures, so that a section's figures can be rebuilt by
+    checking it out: its short hash, with "+ changes" if the work tree differs from it (but for
+    BENCHMARKS.md, which the benchmarks write)."""
+
+    def git(*args: str) -> str:
+        run = subprocess.run(["git", *args], cwd=BENCHMARKS_MD.parent, capture_output=True,
+                             text=True, check=True)  # fmt: skip
+        return run.stdout.strip()
+
+    try:
+        head = git("rev-parse", "--short", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!BENCHMARKS.md")
+    except (OSError, subprocess.CalledProcessError):
+        return "an unknown commit (no git checkout)"
+    return head + (" + changes" if dirty else "")
+
+
 def matmul_gflops() -> float:
     """The host's speed at the learner's hot path as it is now (shared hosts vary by the
     hour): float32 products of a 4,096 x 256 batch by a 256 x 256 layer, GFLOP/s."""
@@ -101,7 +119,7 @@ def write_section(title: str, body: str, command: str) -> None:
     stamp = datetime.date.today().isoformat()
     section = (
         f"## {title}\n\n"
-        f"Measured {stamp} on {machine()}.\n\n"
+        f"Measured {stamp} at commit {commit()} on {machine()}.\n\n"
         f"Command: `{command}`\n\n{body.strip()}\n"
     )
     text = (

@@ -6,6 +6,7 @@ import dataclasses
 import importlib.util
 import json
 import os
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -32,6 +33,7 @@ from benchmarks import (
     bench_seeds,
     bench_stl,
     bench_verify,
+    common,
     work,
 )
 from benchmarks.common import BENCHMARKS_MD, QUICK_TRAINER_FLAGS, layers_label, learner_layers
@@ -54,6 +56,28 @@ def tiny_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("policy") / "tiny.pt"
     save_policy(policy, path)
     return path
+
+
+def test_a_section_names_the_commit_that_measured_it(tmp_path: Path, monkeypatch) -> None:
+    """So that a section's figures can be rebuilt at that commit; BENCHMARKS.md's own edits
+    (the benchmarks write it) do not count as changes, any other file's do."""
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(tmp_path), *args], check=True,
+                              capture_output=True, text=True).stdout.strip()  # fmt: skip
+
+    git("init", "-q")
+    (tmp_path / "BENCHMARKS.md").write_text("# Benchmarks\n")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "first")
+    monkeypatch.setattr(common, "BENCHMARKS_MD", tmp_path / "BENCHMARKS.md")
+    head = git("rev-parse", "--short", "HEAD")
+    common.write_section("A", "body", "python -m benchmarks.a")
+    assert f"at commit {head} on " in (tmp_path / "BENCHMARKS.md").read_text()
+    assert common.commit() == head
+    (tmp_path / "code.py").write_text("x = 2\n")
+    assert common.commit() == f"{head} + changes"
 
 
 @pytest.mark.parametrize(
