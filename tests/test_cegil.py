@@ -367,6 +367,20 @@ def test_a_config_reads_back_from_its_sections_and_from_old_flat_reports():
         Config.from_settings({"warm_fit": {"lr": 0}})
 
 
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="Linux affinity")
+def test_workers_and_threads_default_to_the_cores_the_process_may_use() -> None:
+    """Not the machine's count: a process pinned to one core gets one worker and one thread
+    (loky's count, which also reads a cgroup's CPU quota)."""
+    code = (
+        "import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
+        "from trainers.config import Config; w = Config().workers; "
+        "print(w.n_jobs, w.torch_threads)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout  # fmt: skip
+    assert out.split() == ["1", "1"]
+
+
 def test_help_groups_the_flags_by_section(capsys):
     with pytest.raises(SystemExit):
         main(["--help"])

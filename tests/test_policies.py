@@ -242,3 +242,15 @@ def test_fit_is_reproducible() -> None:
     first = quick_fit(build("imitation"), (obs, actions), epochs=3)
     second = quick_fit(build("imitation"), (obs, actions), epochs=3)
     np.testing.assert_array_equal(first.val_history, second.val_history)
+
+
+def test_the_fitted_weights_do_not_depend_on_torch_s_threads() -> None:
+    """Why ``torch_threads`` may follow the host's cores: 1 and 2 threads fit the same
+    network (the paper's 256-wide layers, where the products split across threads)."""
+    obs, actions = target_data(1200)
+    fits = []
+    for threads in (1, 2):
+        policy = build("imitation", net_arch=[256, 256])
+        quick_fit(policy, (obs, actions), epochs=3, num_threads=threads)
+        fits.append(torch.cat([p.detach().flatten() for p in policy.parameters()]))
+    assert torch.equal(*fits)

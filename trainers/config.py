@@ -19,6 +19,7 @@ import cegil_gym  # noqa: F401  (registers the problems)
 from cegil_gym.errors import ConfigurationError, ProblemError
 from cegil_gym.executors import local_workers
 from cegil_gym.problems import Problem, list_problems, make_problem
+from trainers.environment import usable_cores
 from trainers.falsify import DEFAULT_METHOD, METHODS
 
 Schedule = Literal["constant", "cosine"]
@@ -123,7 +124,11 @@ class CertificateSettings:
 class Workers:
     """Where the run's work goes: processes, a Dask cluster, torch's threads."""
 
-    n_jobs: int = field(default=2, metadata={"help": "worker processes for the expert"})
+    n_jobs: int = field(
+        default_factory=usable_cores,
+        metadata={"help": "worker processes for the expert; by default the cores this process "
+                  "may use (its CPU affinity and cgroup quota), here"},
+    )  # fmt: skip
     scheduler: str | None = field(
         default=None,
         metadata={
@@ -133,10 +138,10 @@ class Workers:
         },
     )
     torch_threads: int = field(
-        default=2,
-        metadata={"help": "torch threads for training (the expert's workers idle meanwhile); "
-                  "1 on a machine that other jobs load: beside another job, 2 threads trained "
-                  "~3x slower than alone"},
+        default_factory=usable_cores,
+        metadata={"help": "torch threads for training (the expert's workers idle meanwhile), "
+                  "which the fitted weights do not depend on; by default the cores this "
+                  "process may use, here"},
     )  # fmt: skip
 
 

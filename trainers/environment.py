@@ -29,11 +29,12 @@ def cpu_name() -> str:
 
 
 def usable_cores() -> int:
-    """The cores this process may run on (its affinity), not the machine's count."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
+    """The cores this process may use: its CPU affinity and its cgroup's CPU quota (a
+    container's or a batch job's limit), not the machine's count (loky's ``cpu_count``, which
+    reads both, so that workers and threads never outnumber what the process gets)."""
+    from joblib.externals.loky import cpu_count
+
+    return cpu_count()
 
 
 def environment(torch_threads: int) -> dict[str, Any]:

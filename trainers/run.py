@@ -224,7 +224,7 @@ class Run:
         return saved_iteration(self.dir)
 
 
-RESUMABLE = frozenset({"k_max", "n_jobs", "scheduler", "progress"})
+RESUMABLE = frozenset({"k_max", "n_jobs", "scheduler", "torch_threads", "progress"})
 """The settings a ``--resume`` may change: how far the loop goes and where and how visibly its
 work runs, none of which changes what an iteration computes."""
 
