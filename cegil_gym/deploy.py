@@ -297,16 +297,18 @@ class ExportedPolicy:
         return cls(network.forward, network.obs_dim, source)
 
     @classmethod
-    def from_onnx(cls, model: bytes | str | os.PathLike[str], source: str = "") -> ExportedPolicy:
-        """An ONNX Runtime session on a model file or its bytes, on one CPU thread.
+    def from_onnx(
+        cls, model: bytes | str | os.PathLike[str], source: str = "", threads: int = 1
+    ) -> ExportedPolicy:
+        """An ONNX Runtime session on a model file or its bytes, on ``threads`` CPU threads.
 
-        One intra-op thread: a batch-1 step of the 6 x 256 network is too small to share
-        (docs/design.md, "Why the defaults are what they are"). Not thread-safe: the
+        One intra-op thread by default: a batch-1 step of the 6 x 256 network is too small to
+        share (docs/design.md, "Why the defaults are what they are"). Not thread-safe: the
         single-observation path reuses its buffers, so give each thread its own policy.
         """
         ort = require("onnxruntime")
         options = ort.SessionOptions()
-        options.intra_op_num_threads = 1
+        options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
         model = model if isinstance(model, bytes) else os.fspath(model)
         session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])

@@ -26,6 +26,7 @@ from benchmarks import (
     bench_expert,
     bench_falsify,
     bench_imitation,
+    bench_inference,
     bench_landscape,
     bench_learning,
     bench_main_job,
@@ -590,6 +591,18 @@ def test_imitation_benchmark_quick_mode(tmp_path: Path, capsys: pytest.CaptureFi
         ["--quick", "--imitation-python", str(IMITATION_PYTHON), "--output", str(tmp_path)]
     )
     assert " DAgger | imitation's defaults | 152 | 2 | - |" in capsys.readouterr().out
+    assert BENCHMARKS_MD.read_text() == before
+
+
+def test_inference_quick_mode_times_every_path_against_float64(tiny_run, capsys) -> None:
+    """Each path's loop on the same starts, compared with torch float64's rho."""
+    before = BENCHMARKS_MD.read_text()
+    bench_inference.main(["--quick", "--problems", "FlyingRobot-v0", "--runs", str(tiny_run[0])])
+    out = capsys.readouterr().out
+    for path in ("NumPy float32", "torch float32", "ONNX Runtime float32"):
+        assert f"| {path}" in out
+    assert "| torch float64 |" in out and "| 0.0e+00 | 0 |" in out  # the reference itself
+    assert "the run's validations judged" in out
     assert BENCHMARKS_MD.read_text() == before
 
 
