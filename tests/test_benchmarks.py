@@ -21,6 +21,7 @@ from torch import nn
 import cegil_gym  # noqa: F401  (registers the env)
 from benchmarks import (
     bench_acc,
+    bench_contention,
     bench_controller,
     bench_env,
     bench_expert,
@@ -592,6 +593,22 @@ def test_imitation_benchmark_quick_mode(tmp_path: Path, capsys: pytest.CaptureFi
     )
     assert " DAgger | imitation's defaults | 152 | 2 | - |" in capsys.readouterr().out
     assert BENCHMARKS_MD.read_text() == before
+
+
+@pytest.mark.slow
+def test_contention_quick_mode_times_both_jobs_alone_and_busy(tiny_run, capsys) -> None:
+    """Four subprocess jobs, ~1 min: opt-in."""
+    before = BENCHMARKS_MD.read_text()
+    bench_contention.main(["--quick", "--run", str(tiny_run[0])])
+    out = capsys.readouterr().out
+    assert out.count("x: met |") + out.count("x: missed |") == 2
+    assert "| validation | `python -m trainers.evaluate" in out and "| first iteration |" in out
+    assert BENCHMARKS_MD.read_text() == before
+
+
+def test_contention_names_a_job_that_crashed() -> None:
+    with pytest.raises(RuntimeError, match="exit code 2"):
+        bench_contention.timed([sys.executable, "-c", "raise SystemExit(2)"], busy=True)
 
 
 def test_inference_quick_mode_times_every_path_against_float64(tiny_run, capsys) -> None:
