@@ -286,11 +286,22 @@ class ExportedPolicy:
     """
 
     def __init__(
-        self, forward: Callable[[np.ndarray], np.ndarray], obs_dim: int, source: str
+        self,
+        forward: Callable[[np.ndarray], np.ndarray],
+        obs_dim: int,
+        source: str,
+        rebuild: tuple[Callable[..., ExportedPolicy], tuple[Any, ...]] | None = None,
     ) -> None:
         self.forward = forward
         self.obs_dim = obs_dim
         self.source = source
+        self._rebuild = rebuild
+
+    def __reduce_ex__(self, protocol: Any) -> Any:
+        """Pickled, e.g. to a worker process, as the call that ``rebuild`` names where the
+        forward cannot travel itself (an ONNX Runtime session: rebuilt from the model's
+        bytes), else as it is."""
+        return self._rebuild if self._rebuild is not None else super().__reduce_ex__(protocol)
 
     @classmethod
     def from_network(cls, network: Network, source: str = "NumPy network") -> ExportedPolicy:
@@ -310,8 +321,8 @@ class ExportedPolicy:
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
-        model = model if isinstance(model, bytes) else os.fspath(model)
-        session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+        data = model if isinstance(model, bytes) else Path(model).read_bytes()
+        session = ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
         (obs_input,), outputs = session.get_inputs(), session.get_outputs()
         if obs_input.name != "obs" or [o.name for o in outputs] != ["action"]:
             raise CheckpointError(
@@ -335,7 +346,8 @@ class ExportedPolicy:
             session.run_with_iobinding(binding)
             return action_buffer[0].copy()
 
-        return cls(forward, obs_buffer.shape[1], source or "ONNX model")
+        source = source or "ONNX model"
+        return cls(forward, obs_buffer.shape[1], source, (cls.from_onnx, (data, source, threads)))
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> ExportedPolicy:

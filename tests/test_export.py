@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import pickle
 import sys
 from contextlib import redirect_stdout
 from pathlib import Path
@@ -104,6 +105,39 @@ def test_evaluate_certifies_the_exported_file(
     with pytest.raises(SystemExit):
         evaluate.main([str(run_dir), "--policy", str(run_dir / "report.json")])
     assert "no policy" in capsys.readouterr().err
+
+
+def test_evaluate_judges_an_onnx_file_alike_on_one_or_two_workers(
+    exports: dict[str, tuple[Path, str]],
+    tiny_run: tuple[Path, int],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Three batches: on two workers each rebuilds the ONNX Runtime session from the bytes."""
+    run_dir, _ = tiny_run
+    printed = []
+    for n_jobs in ("1", "2"):
+        evaluate.main([str(run_dir), "--policy", str(exports["onnx"][0]), "--samples", "4100",
+                       "--seed", "7", "--n-jobs", n_jobs])  # fmt: skip
+        printed.append(capsys.readouterr().out)
+    assert printed[0] == printed[1] and "of 4,100 uniform starts" in printed[0]
+
+
+def test_an_onnx_policy_pickles_as_its_model() -> None:
+    rng = np.random.default_rng(0)
+    network = Network(
+        np.zeros(3),
+        np.ones(3),
+        (rng.normal(size=(3, 4)), rng.normal(size=(4, 2))),
+        (np.zeros(4), np.zeros(2)),
+        ("relu",),
+        True,
+        -np.ones(2),
+        np.ones(2),
+    )
+    policy = ExportedPolicy.from_onnx(network.to_onnx())
+    obs = rng.uniform(-1, 1, (5, 3)).astype(np.float32)
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(policy)).forward(obs),
+                                  policy.forward(obs))  # fmt: skip
 
 
 def verdicts(printed: str) -> list[str]:

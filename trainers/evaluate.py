@@ -1,7 +1,8 @@
 """``python -m trainers.evaluate RUN_DIR``: an independent check of a trained policy.
 
 Simulates the saved policy from N i.i.d. uniform starts of X0 and from every corner of X0, in
-batches through the vector env. By default the starts are fresh: drawn from a new seed at each
+batches through the vector env, on ``--n-jobs`` worker processes as the trainer's validation
+(the same rho on any count). By default the starts are fresh: drawn from a new seed at each
 call (printed, so ``--seed N`` replays them), never the trainer's, so the check is independent
 of everything the run saw; ``--seed 12345`` replays the run's own held-out certificate set and
 prints the bound the trainer wrote. N and the confidence are the run's certificate's unless
@@ -24,10 +25,12 @@ import torch
 
 from cegil_gym.deploy import ExportedPolicy
 from cegil_gym.errors import CheckpointError
+from cegil_gym.executors import local
 from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import Policy
 from trainers.certificate import HELD_OUT_SEED, Judgement, certify, judge
 from trainers.config import CertificateSettings
+from trainers.environment import usable_cores
 from trainers.falsify import corners, from_unit
 from trainers.policies import load_policy, numpy_form
 from trainers.state import read_report, run_config
@@ -76,7 +79,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--policy", type=Path, help="a .pt, .onnx or .npz policy (default: RUN_DIR/policy.pt)"
     )
+    parser.add_argument(
+        "--n-jobs", type=int, default=usable_cores(),
+        help="worker processes that simulate the batches, one thread each, as the trainer's "
+        "validation (default: the cores this process may use)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    if args.n_jobs < 1:
+        parser.error(f"--n-jobs must be >= 1, got {args.n_jobs}")
     path = args.policy or args.run_dir / "policy.pt"
     try:
         config = run_config(args.run_dir, read_report(args.run_dir)[1])
@@ -96,7 +106,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(config.workers.torch_threads)
     problem = make_problem(config.problem, **config.problem_kwargs)
     seed = fresh_seed() if args.seed is None else args.seed
-    certificate, uniform = certify(policy, problem, samples, confidence=confidence, seed=seed)
+    certificate, uniform = certify(
+        policy, problem, samples, confidence=confidence, seed=seed, executor=local(args.n_jobs)
+    )
     at_corners = judge(policy, problem, corner_starts(problem.x0))
     print(f"certificate: {certificate.summary()}")
     print(f"uniform starts: {worst(uniform)}")
