@@ -28,6 +28,7 @@ from cegil_gym.rollout import Policy, RolloutOptions, rollout
 from cegil_gym.stl.mining import ParetoFront, check_monotone, mine_front, similarity_from_fronts
 from trainers.certificate import Certificate, certify, uniform_starts
 from trainers.config import Config
+from trainers.environment import usable_cores
 from trainers.iteration import IterationReport
 from trainers.policies import load_policy, numpy_form
 from trainers.state import read_report, run_config
@@ -37,9 +38,6 @@ EXPERT_TRACES = "expert_traces.npz"
 """The expert's traces from the judging starts, cached in the run directory."""
 CERTIFICATE_RHO = "certificate.npz"
 """The final policy's rho from each held-out start, beside report.json's certificate."""
-JUDGING_WORKERS = 2
-"""Worker processes of the expert's judging traces when a run is judged without its
-executor (as the trainer's default ``--n-jobs``)."""
 JUDGING_SEED = 271828
 """Seed of sigma's judging starts: not the certificate's (``HELD_OUT_SEED``) nor a run's."""
 
@@ -99,7 +97,8 @@ def expert_reference(
         the same starts and plant, else (re)written.
     :param problem: the run's problem (X0, spec, expert).
     :param max_starts: how many judging starts (:func:`judging_starts`).
-    :param executor: where the expert runs (None: :data:`JUDGING_WORKERS` local processes).
+    :param executor: where the expert runs (None: :func:`~trainers.environment.usable_cores`
+        local processes, as the trainer's default ``--n-jobs``).
     """
     starts = judging_starts(problem.x0, max_starts)
     path = Path(directory) / EXPERT_TRACES
@@ -109,7 +108,7 @@ def expert_reference(
         expert, catch = problem.make_expert(), problem.expert_failures
         options = RolloutOptions(batched=False, catch=catch)
         trajectories = rollout(
-            expert, problem, starts, options, executor=executor or local(JUDGING_WORKERS)
+            expert, problem, starts, options, executor=executor or local(usable_cores())
         )
         cached = (
             [t.states for t in trajectories],
@@ -206,7 +205,8 @@ def judge_run(
 
     :param max_starts: how many judging starts (expert traces, cached); None: the run's.
     :param samples: held-out uniform starts of the certificate, when the run has none.
-    :param executor: where the expert runs (None: :data:`JUDGING_WORKERS` local processes).
+    :param executor: where the expert runs (None: :func:`~trainers.environment.usable_cores`
+        local processes, as the trainer's default ``--n-jobs``).
     :raises CheckpointError: no finished run in ``directory`` (:func:`trainers.state.read_report`).
     """
     _, run = read_report(directory)

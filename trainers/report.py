@@ -38,8 +38,9 @@ from cegil_gym.specs import PSTLSpec
 from cegil_gym.stl.mining import ParetoFront, similarity_from_fronts
 from cegil_gym.stl.semantics import violated
 from cegil_gym.stl.syntax import Formula, Predicate, Var
+from trainers.environment import usable_cores
 from trainers.iteration import IterationReport
-from trainers.judging import JUDGING_SEED, JUDGING_WORKERS, RunJudgement, judge_run
+from trainers.judging import JUDGING_SEED, RunJudgement, judge_run
 from trainers.state import read_report, run_config
 
 if TYPE_CHECKING:
@@ -273,7 +274,7 @@ def report(
     :param directory: a finished run directory (``report.json``, ``policy.pt``).
     :param max_starts: how many judging starts (expert traces, cached); None: the run's.
     :param samples: held-out uniform starts of the certificate, when the run has none.
-    :param executor: where the expert runs (None: ``JUDGING_WORKERS`` local processes).
+    :param executor: where the expert runs (None: one local process per usable core).
     """
     judged = judge_run(directory, max_starts=max_starts, samples=samples, executor=executor)
     sigma_slice = draw(directory, judged)
@@ -357,7 +358,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--samples", type=int, default=10_000, help="certificate starts, if the run has none"
     )
     parser.add_argument(
-        "--n-jobs", type=int, default=JUDGING_WORKERS, help="worker processes, expert"
+        "--n-jobs",
+        type=int,
+        default=usable_cores(),
+        help="worker processes, expert (default: the cores this process may use)",
     )
     parser.add_argument(
         "--scheduler",
