@@ -21,10 +21,12 @@ BENCHMARKS = (
     "bench_dask",
     "bench_falsify",
     "bench_controller",
+    "bench_inference",
     "bench_acc",
     "bench_verify",
     "bench_learning",
     "bench_main_job",
+    "bench_contention",
     "bench_seeds",
 )
 """Every benchmark module, in the order they run; missing ones are skipped."""
