@@ -6,7 +6,9 @@ user runs it (a subprocess, defaults otherwise):
 
 - the 100,000-start validation of a finished run's final network, ``python -m
   trainers.evaluate RUN --seed 20261215 --samples 100000`` (``--run``: the default main job's
-  seed-0 run; else one is trained here first);
+  seed-0 run; else one is trained here first), on its worker processes and, for reference,
+  in its own process with ``--n-jobs 1`` (evaluate's path until 514d02a, OpenBLAS's threads
+  on every core);
 - a first iteration, ``python -m trainers.cegil_dagger --k-max 1 --certificate 0 --seed 0``
   (the epsilon-net's expert traces and the first fit).
 
@@ -72,13 +74,12 @@ def alone_and_busy(command: Sequence[str], repeats: int) -> tuple[float, float]:
 
 
 def row(job: str, command: Sequence[str], alone: float, busy: float) -> str:
+    """A job's line; a job without a goal is a reference (the path the default replaced)."""
     ratio = busy / alone
-    verdict = "met" if ratio <= GOALS[job] else "missed"
+    goal = GOALS.get(job)
+    verdict = "-" if goal is None else f"<= {goal}x: {'met' if ratio <= goal else 'missed'}"
     shown = " ".join(command).replace(sys.executable, "python")
-    return (
-        f"| {job} | `{shown}` | {alone:.1f} | {busy:.1f} | {ratio:.2f}x | "
-        f"<= {GOALS[job]}x: {verdict} |"
-    )
+    return f"| {job} | `{shown}` | {alone:.1f} | {busy:.1f} | {ratio:.2f}x | {verdict} |"
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -93,9 +94,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = args.run or run_trainer([*quick, "--seed", "0"], Path(tmp) / "runs")[0]
         samples = "256" if args.quick else "100000"
+        validation = [sys.executable, "-m", "trainers.evaluate", str(run_dir),
+                      "--seed", str(FRESH_SEED), "--samples", samples]  # fmt: skip
         jobs = {
-            "validation": [sys.executable, "-m", "trainers.evaluate", str(run_dir),
-                           "--seed", str(FRESH_SEED), "--samples", samples],
+            "validation": validation,
+            "validation in one process (before 514d02a)": [*validation, "--n-jobs", "1"],
             "first iteration": [sys.executable, "-m", "trainers.cegil_dagger", *quick,
                                 "--k-max", "1", "--certificate", "0", "--seed", "0",
                                 "--no-progress", "--output-dir", str(Path(tmp) / "first")],

@@ -603,6 +603,7 @@ def test_contention_quick_mode_times_both_jobs_alone_and_busy(tiny_run, capsys) 
     out = capsys.readouterr().out
     assert out.count("x: met |") + out.count("x: missed |") == 2
     assert "| validation | `python -m trainers.evaluate" in out and "| first iteration |" in out
+    assert "--n-jobs 1` |" in out and out.count(" | - |") == 1  # the reference path, no goal
     assert BENCHMARKS_MD.read_text() == before
 
 

@@ -381,6 +381,16 @@ def test_workers_and_threads_default_to_the_cores_the_process_may_use() -> None:
     assert out.split() == ["1", "1"]
 
 
+def test_torch_s_openmp_threads_spin_briefly_unless_the_user_says_otherwise() -> None:
+    """Set by importing trainers, before torch loads (libgomp reads it then)."""
+    code = "import os, trainers, torch; print(os.environ['GOMP_SPINCOUNT'])"
+    env = {k: v for k, v in os.environ.items() if k != "GOMP_SPINCOUNT"}
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                           check=True, env=e).stdout.strip()
+            for e in (env, {**env, "GOMP_SPINCOUNT": "5"})]  # fmt: skip
+    assert runs == ["1000", "5"]
+
+
 def test_help_groups_the_flags_by_section(capsys):
     with pytest.raises(SystemExit):
         main(["--help"])

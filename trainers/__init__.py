@@ -3,9 +3,17 @@
 ``trainers.load_policy(path)`` reloads a policy saved by a run (any SB3 policy class).
 """
 
+import os
 from typing import Any
 
 __all__ = ["load_policy"]
+
+# torch's OpenMP (libgomp) lets a waiting thread spin 300,000 times before it sleeps, and spins
+# less only when its own threads outnumber the cores: another process on them is invisible to
+# it. Beside one busy process a first fit then took 3.1x its time alone, with 1,000 spins (the
+# count libgomp itself falls back to) 2.2x, and the same alone within 3% (docs/design.md, "Why
+# the defaults are what they are"). Read when torch loads: set before, and a user's own wins.
+os.environ.setdefault("GOMP_SPINCOUNT", "1000")
 
 
 def __getattr__(name: str) -> Any:
