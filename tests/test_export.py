@@ -122,6 +122,20 @@ def test_evaluate_judges_an_onnx_file_alike_on_one_or_two_workers(
     assert printed[0] == printed[1] and "of 4,100 uniform starts" in printed[0]
 
 
+def test_evaluate_takes_torch_s_threads_from_this_host_not_the_run(
+    tiny_run: tuple[Path, int], monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    """A run recorded on a larger host must not oversubscribe this one."""
+    monkeypatch.setattr(evaluate, "usable_cores", lambda: 1)
+    before = torch.get_num_threads()
+    try:
+        evaluate.main([str(tiny_run[0]), "--samples", "16", "--seed", "7", "--n-jobs", "1"])
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    capsys.readouterr()
+
+
 def test_an_onnx_policy_pickles_as_its_model() -> None:
     rng = np.random.default_rng(0)
     network = Network(

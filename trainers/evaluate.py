@@ -102,8 +102,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     confidence = config.certificate.confidence if args.confidence is None else args.confidence
     if samples < 1 or not 0 < confidence < 1:
         parser.error(f"need --samples >= 1 and 0 < --confidence < 1, got {samples}, {confidence}")
-    # As the run did: more OpenMP threads than free cores slow batched rollouts many times over.
-    torch.set_num_threads(config.workers.torch_threads)
+    # torch's own default is the machine's count, which a container's quota can undercut, and
+    # more OpenMP threads than cores slow batched rollouts many times over.
+    torch.set_num_threads(usable_cores())
     problem = make_problem(config.problem, **config.problem_kwargs)
     seed = fresh_seed() if args.seed is None else args.seed
     certificate, uniform = certify(

@@ -37,6 +37,7 @@ from cegil_gym.rollout import rollout
 from cegil_gym.stl import violated
 from trainers.certificate import judge, uniform_starts
 from trainers.dataset import Dataset
+from trainers.environment import usable_cores
 from trainers.policies import act, load_policy, network_of
 from trainers.state import read_report, run_config
 from trainers.storage import atomic_write
@@ -185,7 +186,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         dataset = Dataset.load(args.run_dir / "dataset.npz")
     except (OSError, KeyError, ValueError) as e:
         parser.error(f"{args.run_dir} is not a finished run directory: {e}")
-    torch.set_num_threads(config.workers.torch_threads)  # as the run did (trainers.evaluate)
+    torch.set_num_threads(usable_cores())  # as trainers.evaluate, and why
     problem = make_problem(config.problem, **config.problem_kwargs)
     data, exported = export_bytes(policy, args.format)
     what = f"ONNX (opset {OPSET})" if args.format == "onnx" else "NumPy"

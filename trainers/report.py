@@ -41,7 +41,7 @@ from cegil_gym.stl.syntax import Formula, Predicate, Var
 from trainers.environment import usable_cores
 from trainers.iteration import IterationReport
 from trainers.judging import JUDGING_SEED, RunJudgement, judge_run
-from trainers.state import read_report, run_config
+from trainers.state import read_report
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -370,13 +370,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     try:
-        _, run = read_report(args.run_dir)
+        read_report(args.run_dir)  # a broken run is named here, before any judging
     except CheckpointError as e:
         parser.error(str(e))
     if not (args.run_dir / "policy.pt").exists():
         parser.error(f"{args.run_dir} is not a finished run directory: no policy.pt")
-    # As the run did: more OpenMP threads than free cores slow batched rollouts many times over.
-    torch.set_num_threads(run_config(args.run_dir, run).workers.torch_threads)
+    torch.set_num_threads(usable_cores())  # as trainers.evaluate, and why
     with ExitStack() as stack:
         try:
             executor = stack.enter_context(connect(args.scheduler, args.n_jobs))
