@@ -542,7 +542,9 @@ def test_sigterm_stops_as_ctrl_c_does_and_takes_the_workers_along(tmp_path: Path
 
 
 def test_ctrl_c_before_the_first_iteration_leaves_nothing_to_resume(tmp_path: Path) -> None:
-    process = _trainer([*TINY_RUN, "--output-dir", str(tmp_path)])
+    # A finer epsilon-net than the tiny run's (~200 expert traces, not 12): on a fast host the
+    # tiny run's first iteration ended within the second this test waits.
+    process = _trainer([*TINY_RUN, "--eps", "0.6", "--output-dir", str(tmp_path)])
     for line in process.stdout:
         if line.startswith("run directory: "):
             break
