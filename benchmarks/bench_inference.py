@@ -1,16 +1,16 @@
 """The learner's inference paths in the batched closed loops that judge it, side by side.
 
 Run: ``python -m benchmarks.bench_inference [--problems ID ...] [--runs DIR ...] [--quick]``;
-writes the "Inference paths" section of BENCHMARKS.md (not with ``--quick``). For each problem, its
-default learner (a finished run of the default main job, seed 0: ``--runs``, else one is
-trained here) is simulated from one judging batch (``certificate.BATCH_SIZE`` held-out starts
-of X0) exactly as the validation, the certificate and ``trainers.evaluate`` simulate it
-(``certificate._judge_batch``: the vector env, rho of each trace), with the network behind
-each path in turn: the NumPy form (float32, the trainers' path today), torch float32 on 1
-and on all usable threads, torch float64 (the accuracy reference), and ONNX Runtime float32
-on 1 and on all usable intra-op threads. Each path's rho are compared with float64's: the
-largest difference and the verdicts that differ. The table also gives the network's own
-share of a loop (its forward calls, timed alone on the loop's observations).
+writes the "Inference paths" section of BENCHMARKS.md (not with ``--quick``). For each
+problem, its default learner (a finished run of the default main job, seed 0: ``--runs``, else
+one is trained here) is simulated from one judging batch (``certificate.BATCH_SIZE`` held-out
+starts of X0) exactly as the validation, the certificate and ``trainers.evaluate`` simulate it
+(``certificate.judge`` of one batch, in this process: the vector env, rho of each trace), with
+the network behind each path in turn: the NumPy form (float32, the trainers' path today),
+torch float32 on 1 and on all usable threads, torch float64 (the accuracy reference), and ONNX
+Runtime float32 on 1 and on all usable intra-op threads. Each path's rho are compared with
+float64's: the largest difference and the verdicts that differ. The table also gives the
+network's own share of a loop (its forward calls, timed alone on the loop's observations).
 
 Then the early stop of a trace whose verdict is decided (a violated ``always``): the run's
 own report bounds what it could save. Only a count of verdicts could use it: the
@@ -45,7 +45,7 @@ from benchmarks.common import (
 from cegil_gym.deploy import ExportedPolicy
 from cegil_gym.problems import Problem, make_problem
 from trainers import load_policy
-from trainers.certificate import BATCH_SIZE, HELD_OUT_SEED, _judge_batch, uniform_starts
+from trainers.certificate import BATCH_SIZE, HELD_OUT_SEED, judge, uniform_starts
 from trainers.config import flat_settings
 from trainers.environment import usable_cores
 from trainers.policies import act, deployed_action, network_of, numpy_form
@@ -94,16 +94,19 @@ def limited(threads: int) -> Iterator[None]:
         torch.set_num_threads(previous)
 
 
-def recorded_observations(policy: ExportedPolicy, problem: Problem, starts: np.ndarray) -> list:
-    """The observation batches one closed-loop batch feeds its network, step by step."""
+def recorded(
+    policy: ExportedPolicy, problem: Problem, starts: np.ndarray
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """The observation batches one closed-loop batch feeds ``policy``, step by step, and the
+    rho of its traces."""
     seen: list[np.ndarray] = []
 
     def forward(obs: np.ndarray) -> np.ndarray:
         seen.append(np.array(obs, dtype=np.float32))
         return policy.forward(obs)
 
-    _judge_batch(ExportedPolicy(forward, policy.obs_dim, "recorder"), problem, starts, False)
-    return seen
+    recorder = ExportedPolicy(forward, policy.obs_dim, "recorder")
+    return seen, judge(recorder, problem, starts).robustness
 
 
 def measure(
@@ -113,15 +116,13 @@ def measure(
     and rho's agreement."""
     starts = uniform_starts(problem.x0, samples, np.random.default_rng(HELD_OUT_SEED))
     found = paths(policy, threads)
-    reference = found[-1][1]
-    observations = recorded_observations(reference, problem, starts)
-    rho_reference = _judge_batch(reference, problem, starts, False)[0]
+    observations, rho_reference = recorded(found[-1][1], problem, starts)
     rows = []
     for name, path, path_threads in found:
         with limited(path_threads):
-            loop = median_time(lambda p=path: _judge_batch(p, problem, starts, False), repeats)
+            loop = median_time(lambda p=path: judge(p, problem, starts), repeats)
             forward = median_time(lambda p=path: [p.forward(o) for o in observations], repeats)
-            rho = _judge_batch(path, problem, starts, False)[0]
+            rho = judge(path, problem, starts).robustness
         rows.append({
             "path": name, "loop": loop, "forward": forward,
             "rho_difference": float(np.abs(rho - rho_reference).max()),
@@ -171,8 +172,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     threads = usable_cores()
     repeats, samples = (1, 32) if args.quick else (5, BATCH_SIZE)
     load_before = os.getloadavg()[0]
-    given = {flat_settings(json.loads((d / "report.json").read_text())["config"])["problem"]: d
-             for d in args.runs}  # fmt: skip
+    reports = {d: json.loads((d / "report.json").read_text()) for d in args.runs}
+    given = {flat_settings(r["config"])["problem"]: d for d, r in reports.items()}
     sections = []
     with tempfile.TemporaryDirectory() as tmp:
         for problem_id in args.problems:
@@ -182,7 +183,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 run_dir, _, _ = run_trainer(
                     [*flags, *(QUICK_TRAINER_FLAGS if args.quick else [])], Path(tmp) / "runs"
                 )
-            report = json.loads((run_dir / "report.json").read_text())
+            report = reports.get(run_dir) or json.loads((run_dir / "report.json").read_text())
             layers = layers_label(learner_layers(flat_settings(report["config"])))
             rows = measure(make_problem(problem_id), load_policy(run_dir / "policy.pt"),
                            samples, repeats, threads)  # fmt: skip
