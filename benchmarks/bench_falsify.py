@@ -72,7 +72,7 @@ from trainers.certificate import judge, uniform_starts
 from trainers.config import Config, Falsify
 from trainers.falsify import DEFAULT_METHOD, falsify, to_unit
 from trainers.grid import StateGrid
-from trainers.policies import numpy_form
+from trainers.policies import judging_form
 from trainers.storage import atomic_write
 
 CACHE = Path(__file__).resolve().parent / ".cache"
@@ -436,7 +436,7 @@ def goal(results: dict[str, Trials], budget: int) -> Verdict:
 
 def falsify_loop(loop: Loop, sizes: Sizes) -> tuple[str, Verdict]:
     """Every tool's trials on one closed loop: its text and the goal's verdict there."""
-    policy = numpy_form(load_policy(loop.path))
+    policy = judging_form(load_policy(loop.path))
     view = landscape(policy, loop.problem, sizes.share_starts)
     results: dict[str, Trials] = {}
     for name, tool in tools().items():

@@ -6,9 +6,11 @@ problem, its default learner (a finished run of the default main job, seed 0: ``
 one is trained here) is simulated from one judging batch (``certificate.BATCH_SIZE`` held-out
 starts of X0) exactly as the validation, the certificate and ``trainers.evaluate`` simulate it
 (``certificate.judge`` of one batch, in this process: the vector env, rho of each trace), with
-the network behind each path in turn: the NumPy form (float32, the trainers' path today),
-torch float32 on 1 and on all usable threads, torch float64 (the accuracy reference), and ONNX
-Runtime float32 on 1 and on all usable intra-op threads. Each path's rho are compared with
+the network behind each path in turn: ONNX Runtime float32 on one intra-op thread (the
+trainers' path, ``judging_form``) and on all usable ones, the NumPy export (float32, OpenBLAS,
+the trainers' path before 2026-12-24) and torch float32, each on 1 and on all usable threads,
+and torch float64 (the accuracy reference). The section names the kernels NumPy's OpenBLAS
+chose on this host (its ``threadpoolctl`` architecture). Each path's rho are compared with
 float64's: the largest difference and the verdicts that differ. The table also gives the
 network's own share of a loop (its forward calls, timed alone on the loop's observations).
 
@@ -31,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from threadpoolctl import threadpool_limits
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from benchmarks.common import (
     QUICK_TRAINER_FLAGS,
@@ -48,7 +50,7 @@ from trainers import load_policy
 from trainers.certificate import BATCH_SIZE, HELD_OUT_SEED, judge, uniform_starts
 from trainers.config import flat_settings
 from trainers.environment import usable_cores
-from trainers.policies import act, deployed_action, network_of, numpy_form
+from trainers.policies import act, deployed_action, judging_form, network_of
 
 PROBLEMS = ("FlyingRobot-v0", "AdaptiveCruise-v0")
 REFERENCE = "torch float64"
@@ -70,14 +72,15 @@ def paths(policy: torch.nn.Module, threads: int) -> list[tuple[str, ExportedPoli
         return act(policy, obs)
 
     onnx = network.to_onnx()
-    counts = sorted({1, threads})
+    counts = sorted({1, threads} - {1})
     return [
-        *((f"NumPy float32 (numpy_form, today's), {n} thread(s)", numpy_form(policy), n)
+        ("ONNX Runtime float32 (judging_form, the trainers'), 1 thread", judging_form(policy), 1),
+        *((f"ONNX Runtime float32, {n} threads", ExportedPolicy.from_onnx(onnx, threads=n), n)
           for n in counts),
+        *((f"NumPy float32 (the NumPy export), {n} thread(s)",
+           ExportedPolicy.from_network(network), n) for n in (1, *counts)),
         *((f"torch float32, {n} thread(s)", ExportedPolicy(torch_float32, network.obs_dim,
-          "torch"), n) for n in counts),
-        *((f"ONNX Runtime float32, {n} thread(s)", ExportedPolicy.from_onnx(onnx, threads=n), n)
-          for n in counts),
+          "torch"), n) for n in (1, *counts)),
         (REFERENCE, ExportedPolicy(torch_float64, network.obs_dim, REFERENCE), 1),
     ]  # fmt: skip
 
@@ -132,10 +135,10 @@ def measure(
 
 
 def table(rows: list[dict]) -> str:
-    """One problem's paths, with each one's loop time as a ratio to today's path's."""
+    """One problem's paths, with each one's loop time as a ratio to the trainers' path's."""
     today = rows[0]["loop"]
     lines = [
-        "| path | ms per batch closed loop | today's / this | network's share | "
+        "| path | ms per batch closed loop | trainers' / this | network's share | "
         f"max abs rho difference to {REFERENCE} | verdicts that differ |",
         "|---|---:|---:|---:|---:|---:|",
     ]
@@ -161,6 +164,12 @@ def early_stop_bound(report: dict) -> str:
         f"step would save at most that share of the validation's {validation:.0f} s "
         f"({validation / total:.0%} of the iterations' {total:.0f} s)"
     )
+
+
+def openblas_kernels() -> str:
+    """The kernels NumPy's OpenBLAS chose for this CPU (e.g. Haswell: AVX2, SkylakeX: AVX-512)."""
+    found = [i.get("architecture") for i in threadpool_info() if i["internal_api"] == "openblas"]
+    return "/".join(map(str, found)) or "no OpenBLAS"
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -194,7 +203,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     body = (
         f"One judging batch of {samples:,} held-out starts (seed {HELD_OUT_SEED}) in the "
         "vector env with rho of each trace, as the validation, the certificate and "
-        f"`trainers.evaluate` run it, median of {repeats}; {threads} usable cores. "
+        f"`trainers.evaluate` run it, median of {repeats}; {threads} usable cores; NumPy's "
+        f"OpenBLAS runs its {openblas_kernels()} kernels here. "
         "*network's share*: the path's forward calls alone, on the observations of the same "
         f"loop. {load_note(load_before)}.\n\n" + "\n\n".join(sections)
     )

@@ -130,7 +130,7 @@ def run_problem(config: Mapping[str, Any]) -> Problem:
 
 def fresh_verdict(run_dir: Path, problem: Problem, samples: int) -> Certificate:
     """The final network's verdict on ``samples`` fresh starts (seed :data:`FRESH_SEED`):
-    the deployed controller (its NumPy form), as the run's certificate judged it. Kept in
+    the deployed controller (its judging form), as the run's certificate judged it. Kept in
     the run directory, so that a benchmark stopped part way does not judge again (a million
     starts take minutes)."""
     path = run_dir / f"fresh_{FRESH_SEED}_{samples}.json"

@@ -1,10 +1,10 @@
-"""The deployed controller: a learned network as plain arrays, run by NumPy or ONNX Runtime.
+"""The deployed controller: a learned network as plain arrays, run by ONNX Runtime or NumPy.
 
 Inference needs no torch: :class:`Network` holds the weights of an MLP policy (the paper's
 network: a scaling layer, ReLU layers, tanh onto the action box) as float32 arrays, with
-a pure-NumPy :meth:`Network.forward`, ``.npz`` storage and an ONNX graph of standard operators
-(:meth:`Network.to_onnx`). :class:`ExportedPolicy` puts either behind stable-baselines3's
-``predict``, so that :func:`cegil_gym.rollout.rollout`, the certificate and
+an ONNX graph of standard operators (:meth:`Network.to_onnx`), a pure-NumPy
+:meth:`Network.forward` and ``.npz`` storage. :class:`ExportedPolicy` puts either behind
+stable-baselines3's ``predict``, so that :func:`cegil_gym.rollout.rollout`, the certificate and
 ``python -m trainers.evaluate RUN --policy FILE`` judge the deployed artefact itself::
 
     from cegil_gym.deploy import ExportedPolicy
@@ -13,24 +13,24 @@ a pure-NumPy :meth:`Network.forward`, ``.npz`` storage and an ONNX graph of stan
     action, _ = policy.predict(obs)  # (obs_dim,) -> (act_dim,), (B, obs_dim) -> (B, act_dim)
 
 ``python -m trainers.export RUN_DIR`` writes both files from a run's ``policy.pt`` and checks
-them against it. ONNX needs the optional packages: ``pip install "cegil-gym[export]"``.
+them against it. The trainer judges a network as an ONNX Runtime session on its graph
+(``trainers.policies.judging_form``): there a state's action does not depend on the batch it is
+in or on the threads, where NumPy's OpenBLAS products round with both.
 """
 
 from __future__ import annotations
 
 import functools
-import importlib
 import io
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
 
-from cegil_gym.errors import CheckpointError, MissingExtraError
+from cegil_gym.errors import CheckpointError
 
 OPSET = 17
 """ONNX opset of the exported graph: every operator it uses is in opset 17, which ONNX Runtime
@@ -50,17 +50,6 @@ does not (docs/design.md, "Why the defaults are what they are"). OpenBLAS rounds
 rows differently with its row count, so this fixes a batch's float32 actions as much as the
 batch did (within 1e-6 of one row at a time)."""
 _ONNX_OPS = {"relu": "Relu", "tanh": "Tanh"}
-
-
-def require(module: str) -> ModuleType:
-    """Import an optional package of the ``[export]`` extra, or say how to install it."""
-    try:
-        return importlib.import_module(module)
-    except ImportError as e:
-        raise MissingExtraError(
-            f"{module} is not installed; ONNX export and inference need the optional "
-            f'packages: pip install "cegil-gym[export]"'
-        ) from e
 
 
 @dataclass(frozen=True, eq=False)
@@ -223,7 +212,8 @@ class Network:
         scaling layer), Gemm, Relu or Tanh, then Tanh, Mul and Add (the squash onto the box)
         or Max and Min (the clip of an unsquashed output).
         """
-        onnx = require("onnx")
+        import onnx
+
         helper, numpy_helper = onnx.helper, onnx.numpy_helper
         constants = {"mean": self.mean, "std": self.std}
         nodes = [
@@ -317,7 +307,8 @@ class ExportedPolicy:
         share (docs/design.md, "Why the defaults are what they are"). Not thread-safe: the
         single-observation path reuses its buffers, so give each thread its own policy.
         """
-        ort = require("onnxruntime")
+        import onnxruntime as ort
+
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1

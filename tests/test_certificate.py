@@ -38,7 +38,7 @@ from trainers.dataset import Dataset
 from trainers.evaluate import main as evaluate_main
 from trainers.helpers import Helpers
 from trainers.iteration import FINAL_SEARCH, VALIDATION, IterationReport, IterationWork
-from trainers.policies import make_policy, numpy_form
+from trainers.policies import judging_form, make_policy
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, Run, StepResult
 
 
@@ -240,7 +240,7 @@ def test_validation_zero_is_the_papers_loop(tmp_path: Path) -> None:
 
 def test_validation_starts_are_a_stream_of_their_own(tmp_path: Path) -> None:
     run = _trained_run(tmp_path, 6.1)
-    controller = numpy_form(run.state.policy)
+    controller = judging_form(run.state.policy)
     second, third = IterationWork(2), IterationWork(3)
     run.paper._validate(controller, second)
     run.paper._validate(controller, third)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import io
 import pickle
-import sys
 from contextlib import redirect_stdout
 from pathlib import Path
 
@@ -27,7 +26,7 @@ from trainers.export import (
     network_of,
     rho_tolerance,
 )
-from trainers.policies import ImitationPolicy, act, load_policy, make_policy, numpy_form
+from trainers.policies import ImitationPolicy, act, judging_form, load_policy, make_policy
 
 STANDARD_OPS = {"Sub", "Div", "Gemm", "Relu", "Tanh", "Mul", "Add"}
 """The operators of the paper's network's graph: scaling, ReLU MLP, tanh onto the box."""
@@ -248,13 +247,13 @@ def test_a_policy_it_cannot_express_is_refused_by_name() -> None:
         Network.load(_npz(mean=np.zeros(8)))
 
 
-def test_numpy_form_is_the_network_where_a_network_can_express_it(
+def test_judging_form_is_the_network_where_a_network_can_express_it(
     tiny_run: tuple[Path, int],
 ) -> None:
-    """What the trainer simulates to judge its network: the NumPy export of an MLP policy, any
+    """What the trainer simulates to judge its network: the ONNX export of an MLP policy, any
     other policy (or the expert, no SB3 policy) as it is."""
     policy = load_policy(tiny_run[0] / "policy.pt")
-    fast = numpy_form(policy)
+    fast = judging_form(policy)
     assert isinstance(fast, ExportedPolicy) and "ImitationPolicy" in fast.source
     obs = np.random.default_rng(1).uniform(-4, 4, (64, 8))
     np.testing.assert_allclose(fast.predict(obs)[0], policy.predict(obs, deterministic=True)[0],
@@ -262,8 +261,25 @@ def test_numpy_form_is_the_network_where_a_network_can_express_it(
     env = gym.make("FlyingRobot-v0")
     sac = make_policy("stable_baselines3.sac.policies:SACPolicy", env.observation_space,
                       env.action_space, net_arch=[8])  # fmt: skip
-    assert numpy_form(sac) is sac
-    assert numpy_form(fast) is fast
+    assert judging_form(sac) is sac
+    assert judging_form(fast) is fast
+
+
+def test_the_judging_form_acts_the_same_in_any_batch_and_on_any_threads(
+    tiny_run: tuple[Path, int],
+) -> None:
+    """A state's action is the same bits alone, in a batch of any size and on 1 or 2 threads:
+    what makes a counter-example's rho the one the falsifier saw, whatever batch validation or
+    a replay puts it in. NumPy's OpenBLAS products round with the batch's rows."""
+    policy = load_policy(tiny_run[0] / "policy.pt")
+    judged = judging_form(policy)
+    obs = np.random.default_rng(3).uniform(-4, 4, (1031, 8)).astype(np.float32)
+    actions = judged.predict(obs)[0]
+    for rows in (1, 2, 7, 64, 513):
+        np.testing.assert_array_equal(judged.predict(obs[:rows])[0], actions[:rows])
+    np.testing.assert_array_equal(judged.predict(obs[5])[0], actions[5])
+    two = ExportedPolicy.from_onnx(network_of(policy).to_onnx(), threads=2)
+    np.testing.assert_array_equal(two.predict(obs)[0], actions)
 
 
 def _npz(**arrays: np.ndarray) -> io.BytesIO:
@@ -288,17 +304,6 @@ def test_a_network_with_nan_or_inf_weights_is_refused_by_name() -> None:
         Network.load(_npz(**arrays))
 
 
-@pytest.mark.parametrize("module", ["onnx", "onnxruntime"])
-def test_a_missing_extra_is_named(module: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    network = Network(np.zeros(2), np.ones(2), (np.eye(2),), (np.zeros(2),), (), True,
-                      -np.ones(2), np.ones(2))  # fmt: skip
-    model = network.to_onnx()
-    monkeypatch.setitem(sys.modules, module, None)  # `import module` now raises ImportError
-    build = network.to_onnx if module == "onnx" else lambda: ExportedPolicy.from_onnx(model)
-    with pytest.raises(ImportError, match=r'pip install "cegil-gym\[export\]"'):
-        build()
-
-
 class HalfAction(ImitationPolicy):
     """A user's network whose action is its own code's: half the network's squashed action."""
 
@@ -312,13 +317,13 @@ def test_a_subclass_that_overrides_the_action_is_judged_as_it_acts() -> None:
     export refuses it by name."""
     env = gym.make("FlyingRobot-v0")
     policy = make_policy("tests.test_export:HalfAction", env.observation_space, env.action_space)
-    assert numpy_form(policy) is policy
+    assert judging_form(policy) is policy
     with pytest.raises(ValueError, match=r"overrides HalfAction\._predict"):
         network_of(policy)
     obs = np.random.default_rng(2).uniform(-4, 4, (16, 8))
     plain = ImitationPolicy(env.observation_space, env.action_space)
     plain.load_state_dict(policy.state_dict())
-    ours, base = policy.predict(obs)[0], numpy_form(plain).predict(obs)[0]
+    ours, base = policy.predict(obs)[0], judging_form(plain).predict(obs)[0]
     assert not np.allclose(ours, base, atol=1e-3)  # judging the base network would differ
 
 

@@ -32,7 +32,7 @@ from trainers.certificate import HELD_OUT_SEED, Judgement, certify, judge
 from trainers.config import CertificateSettings
 from trainers.environment import usable_cores
 from trainers.falsify import corners, from_unit
-from trainers.policies import load_policy, numpy_form
+from trainers.policies import judging_form, load_policy
 from trainers.state import read_report, run_config
 
 
@@ -48,12 +48,12 @@ def corner_starts(x0: Box) -> np.ndarray:
 
 
 def load_controller(path: Path) -> Policy:
-    """A saved policy as the trainer judged it: a ``.pt`` in its NumPy form, an ``.onnx`` or
+    """A saved policy as the trainer judged it: a ``.pt`` in its judging form, an ``.onnx`` or
     ``.npz`` export as it is (:class:`~cegil_gym.deploy.ExportedPolicy`).
 
     :raises OSError, KeyError, ValueError: no such file, or not a policy.
     """
-    return numpy_form(load_policy(path)) if path.suffix == ".pt" else ExportedPolicy.load(path)
+    return judging_form(load_policy(path)) if path.suffix == ".pt" else ExportedPolicy.load(path)
 
 
 def worst(judgement: Judgement) -> str:

@@ -29,7 +29,7 @@ from trainers.falsify import FalsificationResult, falsify
 from trainers.grid import StateGrid
 from trainers.iteration import FALSIFICATION, FINAL_SEARCH, VALIDATION, IterationWork
 from trainers.judging import ExpertReference, expert_reference, learner_front
-from trainers.policies import fit_policy, make_policy, numpy_form
+from trainers.policies import fit_policy, judging_form, make_policy
 
 # Each random stream of a run is seeded (seed, k, STREAM), with a distinct non-zero stream word:
 # no two runs, iterations or streams share a generator (``seed + k`` made seed 0's iteration 3
@@ -144,7 +144,7 @@ class Helpers:
         """``falsify(N)``; if it finds nothing, ``validation`` i.i.d. uniform starts of X0; if
         they are clean too, the final search (the falsifier with ``final_search``
         simulations). The first check that finds any is the iteration's ``source``."""
-        controller = numpy_form(policy)
+        controller = judging_form(policy)
         checks = [(FALSIFICATION, self._falsify)]
         if self.config.validation.starts:
             checks.append((VALIDATION, self._validate))
@@ -232,5 +232,5 @@ class Helpers:
                     executor=self.executor,
                 )  # fmt: skip
                 work.expert_failures += self._reference.failures
-            front = learner_front(numpy_form(policy), self._reference.starts, self.problem)
+            front = learner_front(judging_form(policy), self._reference.starts, self.problem)
         return similarity_from_fronts(self._reference.front, front), front.to_dict()

@@ -30,7 +30,7 @@ from trainers.certificate import Certificate, certify, uniform_starts
 from trainers.config import Config
 from trainers.environment import usable_cores
 from trainers.iteration import IterationReport
-from trainers.policies import load_policy, numpy_form
+from trainers.policies import judging_form, load_policy
 from trainers.state import read_report, run_config
 from trainers.storage import atomic_write
 
@@ -201,7 +201,7 @@ def judge_run(
     executor: Executor | None = None,
 ) -> RunJudgement:
     """Judge the final network of the finished run in ``directory``, as the trainer judged it
-    (its NumPy form).
+    (its judging form, :func:`~trainers.policies.judging_form`).
 
     :param max_starts: how many judging starts (expert traces, cached); None: the run's.
     :param samples: held-out uniform starts of the certificate, when the run has none.
@@ -212,7 +212,7 @@ def judge_run(
     _, run = read_report(directory)
     config = run_config(directory, run)
     problem = make_problem(config.problem, **config.problem_kwargs)
-    policy = numpy_form(load_policy(directory / "policy.pt"))
+    policy = judging_form(load_policy(directory / "policy.pt"))
     reference = expert_reference(
         directory,
         problem,

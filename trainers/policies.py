@@ -307,16 +307,19 @@ def _overrides(policy: BasePolicy) -> list[str]:
     return []
 
 
-def numpy_form(policy: Policy) -> Policy:
-    """``policy`` as the trainer simulates it to judge it: its :func:`network_of` behind
-    ``predict`` (NumPy, float32, the deployed controller), or ``policy`` unchanged where a
-    :class:`Network` cannot express it: a user's subclass that overrides how the action is
-    computed (then it is falsified, validated and certified through its own ``predict``, as
-    it was trained), or no SB3 policy at all (the expert).
+def judging_form(policy: Policy) -> Policy:
+    """``policy`` as the trainer simulates it to judge it: its :func:`network_of` as an ONNX
+    Runtime session on one thread (float32, the deployed controller), or ``policy`` unchanged
+    where a :class:`Network` cannot express it: a user's subclass that overrides how the
+    action is computed (then it is falsified, validated and certified through its own
+    ``predict``, as it was trained), or no SB3 policy at all (the expert).
 
-    The same function as ``predict``, in float32 rounding (the same rho to 4 digits), without
-    SB3's per-call overhead, which makes the falsifier's simulations faster (docs/design.md,
-    "Why the defaults are what they are").
+    The same function as ``predict`` in float32 rounding (rho within 1e-4 of float64's),
+    without SB3's per-call overhead. ONNX Runtime rather than NumPy: a state's action is the
+    same bits in a batch of any size and on any number of threads, so a counter-example's rho
+    is the one the falsifier saw, whatever batch validation or a replay puts it in (OpenBLAS
+    rounds with both); and it is the faster path measured (docs/design.md, "Simulating and
+    deploying the network").
     """
     if not isinstance(policy, BasePolicy):
         return policy
@@ -324,7 +327,8 @@ def numpy_form(policy: Policy) -> Policy:
         network = network_of(policy)
     except ValueError:
         return policy
-    return ExportedPolicy.from_network(network, f"the NumPy form of a {type(policy).__name__}")
+    source = f"the ONNX form of a {type(policy).__name__}"
+    return ExportedPolicy.from_onnx(network.to_onnx(), source)
 
 
 @dataclass(frozen=True, eq=False)

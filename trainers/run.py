@@ -31,7 +31,7 @@ from trainers.grid import coverage
 from trainers.helpers import Helpers
 from trainers.iteration import IterationReport, IterationWork
 from trainers.judging import CERTIFICATE_RHO
-from trainers.policies import numpy_form
+from trainers.policies import judging_form
 from trainers.state import LoopState, saved_iteration
 from trainers.storage import atomic_write
 
@@ -206,7 +206,7 @@ class Run:
         """The final network's certificate on the held-out starts, saved with the run; its rho
         kept for the report."""
         certificate, judgement = certify(
-            numpy_form(self.state.policy), self.problem, self.config.certificate.samples,
+            judging_form(self.state.policy), self.problem, self.config.certificate.samples,
             confidence=self.config.certificate.confidence, executor=self.paper.executor,
         )  # fmt: skip
         with atomic_write(self.dir / CERTIFICATE_RHO) as fh:

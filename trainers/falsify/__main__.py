@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from cegil_gym.errors import CheckpointError, InputError, MissingExtraError
+from cegil_gym.errors import CheckpointError, InputError
 from cegil_gym.problems import Problem
 from cegil_gym.rollout import Policy
 from cegil_gym.stl import violated
@@ -59,8 +59,6 @@ def _target(args: argparse.Namespace) -> tuple[Policy, Config, Problem]:
     config, problem, path = resolve_target(args)
     try:
         policy = load_controller(path)
-    except MissingExtraError:
-        raise  # the file may be a policy: the message says what to install
     except (OSError, KeyError, ValueError) as e:
         raise CheckpointError(f"{path} is not a policy: {e}") from e
     _check_shapes(policy, problem, path)
