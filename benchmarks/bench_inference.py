@@ -169,7 +169,7 @@ def early_stop_bound(report: dict) -> str:
 def openblas_kernels() -> str:
     """The kernels NumPy's OpenBLAS chose for this CPU (e.g. Haswell: AVX2, SkylakeX: AVX-512)."""
     found = [i.get("architecture") for i in threadpool_info() if i["internal_api"] == "openblas"]
-    return "/".join(map(str, found)) or "no OpenBLAS"
+    return "/".join(sorted(set(map(str, found)))) or "no OpenBLAS"
 
 
 def main(argv: Sequence[str] | None = None) -> None:

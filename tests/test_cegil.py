@@ -86,6 +86,25 @@ def test_end_to_end_run_and_resume(tiny_run, tmp_path):
     assert len(logged) == 1 + len(resumed)  # the header, then every iteration, old ones too
 
 
+def test_a_run_computes_the_same_in_one_process_as_on_two_workers(tiny_run, tmp_path):
+    """``--n-jobs`` changes where a run computes, not what (README "Cores"): the tiny run (one
+    process) again with two worker processes, which simulate the expert and judge the network
+    there, gives the same record, rho to the last bit, and the same data."""
+    assert main([*TINY_RUN, "--n-jobs", "2", "--output-dir", str(tmp_path)]) == tiny_run[1]
+    (run,) = tmp_path.iterdir()
+
+    def record(directory: Path) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+        report = json.loads((directory / "report.json").read_text())
+        timings = ("wall_time", "phases")
+        rows = [{k: v for k, v in r.items() if k not in timings} for r in report["iterations"]]
+        return rows, report["certificate"]
+
+    assert record(run) == record(tiny_run[0])
+    np.testing.assert_array_equal(
+        Dataset.load(run / "dataset.npz").obs, Dataset.load(tiny_run[0] / "dataset.npz").obs
+    )
+
+
 def test_settings_load_without_torch(tmp_path):
     """Reading and checking settings (a TOML file, --help's fields) is quick: trainers.config
     imports neither torch nor stable-baselines3."""

@@ -314,7 +314,7 @@ def judging_form(policy: Policy) -> Policy:
     action is computed (then it is falsified, validated and certified through its own
     ``predict``, as it was trained), or no SB3 policy at all (the expert).
 
-    The same function as ``predict`` in float32 rounding (rho within 1e-4 of float64's),
+    The same function as ``predict`` in float32 rounding (rho within 2e-4 of float64's),
     without SB3's per-call overhead. ONNX Runtime rather than NumPy: a state's action is the
     same bits in a batch of any size and on any number of threads, so a counter-example's rho
     is the one the falsifier saw, whatever batch validation or a replay puts it in (OpenBLAS
