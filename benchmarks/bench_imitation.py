@@ -44,7 +44,6 @@ from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from torch import nn
 
 import cegil_gym
-from benchmarks.common import load_note, write_section
 from cegil_gym.executors import local
 from cegil_gym.experts import FlyingRobotMPC
 
@@ -329,6 +328,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.imitation_python is None:
         parser.error("--imitation-python is required")
     from benchmarks.bench_learning import expert_solves
+    from benchmarks.common import load_note, write_section  # trainers: gymnasium 1.x only
 
     if args.solves is not None:
         solves = args.solves

@@ -591,7 +591,7 @@ def test_imitation_benchmark_quick_mode(tmp_path: Path, capsys: pytest.CaptureFi
     bench_imitation.main(
         ["--quick", "--imitation-python", str(IMITATION_PYTHON), "--output", str(tmp_path)]
     )
-    assert " DAgger | imitation's defaults | 152 | 2 | - |" in capsys.readouterr().out
+    assert " DAgger | imitation's defaults | 152 | 1.00x | 2 | - |" in capsys.readouterr().out
     assert BENCHMARKS_MD.read_text() == before
 
 
