@@ -25,7 +25,6 @@ workers started by hand need a Dask config file with
 from __future__ import annotations
 
 import contextlib
-import importlib
 import itertools
 import os
 import re
@@ -96,16 +95,9 @@ IN_PROCESS = InProcess()
 
 @dataclass(frozen=True)
 class JoblibExecutor:
-    """``n_jobs`` loky worker processes on this machine (joblib).
-
-    ``preload``: modules each worker imports as it starts, before its first task. loky takes
-    a worker's memory after its first task as its size and replaces a worker that grows
-    300 MB past it as leaking (a warning, and a worker started again); a worker whose first
-    task was light and whose next one imports torch grows that much without leaking.
-    """
+    """``n_jobs`` loky worker processes on this machine (joblib)."""
 
     n_jobs: int
-    preload: tuple[str, ...] = ()
     task_size: ClassVar[int] = 1
 
     @property
@@ -132,9 +124,7 @@ class JoblibExecutor:
 
         for attempt in range(WORKER_RETRIES + 1):
             try:
-                backend = LokyBackend(
-                    initializer=start_worker, initargs=(os.getpid(), self.preload)
-                )
+                backend = LokyBackend(initializer=exit_with_parent, initargs=(os.getpid(),))
                 parallel = Parallel(n_jobs=self.n_jobs, return_as="generator", backend=backend)
                 for result in parallel(jobs()):
                     unfinished.popleft()
@@ -149,13 +139,6 @@ class JoblibExecutor:
                     file=sys.stderr,
                     flush=True,
                 )
-
-
-def start_worker(parent: int, preload: tuple[str, ...]) -> None:
-    """A worker process's initializer: import ``preload``, then :func:`exit_with_parent`."""
-    for module in preload:
-        importlib.import_module(module)
-    exit_with_parent(parent)
 
 
 def exit_with_parent(parent: int) -> None:
@@ -292,10 +275,10 @@ def _one_at_a_time(fn: Callable[..., T], *args: Any) -> T:
         return fn(*args)
 
 
-def local(n_jobs: int, preload: tuple[str, ...] = ()) -> Executor:
+def local(n_jobs: int) -> Executor:
     """Where ``--n-jobs N`` runs work: in this process for 1, else N loky worker processes
-    (joblib's -1: one per core) that import ``preload`` as they start."""
-    return IN_PROCESS if n_jobs == 1 else JoblibExecutor(n_jobs, preload)
+    (joblib's -1: one per core)."""
+    return IN_PROCESS if n_jobs == 1 else JoblibExecutor(n_jobs)
 
 
 def local_workers(scheduler: str) -> int | None:

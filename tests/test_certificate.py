@@ -12,7 +12,6 @@ import signal
 import subprocess
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -36,11 +35,10 @@ from trainers.certificate import (
 )
 from trainers.config import Config
 from trainers.dataset import Dataset
-from trainers.environment import WORKER_MODULES
 from trainers.evaluate import main as evaluate_main
 from trainers.helpers import Helpers
 from trainers.iteration import FINAL_SEARCH, VALIDATION, IterationReport, IterationWork
-from trainers.policies import judging_form, load_policy, make_policy
+from trainers.policies import judging_form, make_policy
 from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, Run, StepResult
 
 
@@ -135,26 +133,6 @@ def test_judging_on_workers_equals_judging_here() -> None:
     assert [t.initial_state.tolist() for t in there.counter_examples] == [
         t.initial_state.tolist() for t in here.counter_examples
     ]
-
-
-def test_workers_that_judge_after_a_light_first_task_are_not_taken_for_leaking(
-    tiny_run: tuple[Path, int],
-) -> None:
-    """loky sizes a worker after its first task and replaces one that grows 300 MB past it,
-    with a warning: a light first task, then judging (torch, ONNX Runtime) grew ~300 MB. The
-    trainers' workers import those modules as they start (``WORKER_MODULES``)."""
-    problem = make_problem("FlyingRobot-v0")
-    executor = JoblibExecutor(2, WORKER_MODULES)
-    starts = uniform_starts(problem.x0, 700, np.random.default_rng(3))
-    with warnings.catch_warnings(record=True) as caught:  # loky's "A worker stopped ..."
-        warnings.simplefilter("always")
-        list(executor.map(os.getpid, [()] * 4))  # light first tasks: no module to import
-        many = uniform_starts(problem.x0, 8192, np.random.default_rng(4))
-        judge(judging_form(load_policy(tiny_run[0] / "policy.pt")), problem, many,
-              executor=executor)  # fmt: skip
-        judge(make_policy("imitation", *problem.spaces), problem, starts, executor=executor,
-              batch_size=128)  # fmt: skip
-    assert not [w for w in caught if "worker stopped" in str(w.message)]
 
 
 class _ClaimsWorkers:

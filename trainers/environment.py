@@ -28,12 +28,6 @@ def cpu_name() -> str:
     return platform.processor() or "unknown CPU"
 
 
-WORKER_MODULES = ("trainers.certificate", "onnxruntime")
-"""What the trainers' worker processes import as they start (``cegil_gym.executors.local``'s
-``preload``): the judging's modules, torch with them, and ONNX Runtime, so that loky does not
-take a worker that judges after a light first task for a leaking one."""
-
-
 def usable_cores() -> int:
     """The cores this process may use: its CPU affinity and its cgroup's CPU quota (a
     container's or a batch job's limit), not the machine's count (loky's ``cpu_count``, which

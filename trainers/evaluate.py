@@ -30,7 +30,7 @@ from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import Policy
 from trainers.certificate import HELD_OUT_SEED, Judgement, certify, judge
 from trainers.config import CertificateSettings
-from trainers.environment import WORKER_MODULES, usable_cores
+from trainers.environment import usable_cores
 from trainers.falsify import corners, from_unit
 from trainers.policies import judging_form, load_policy
 from trainers.state import read_report, run_config
@@ -108,12 +108,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     problem = make_problem(config.problem, **config.problem_kwargs)
     seed = fresh_seed() if args.seed is None else args.seed
     certificate, uniform = certify(
-        policy,
-        problem,
-        samples,
-        confidence=confidence,
-        seed=seed,
-        executor=local(args.n_jobs, WORKER_MODULES),
+        policy, problem, samples, confidence=confidence, seed=seed, executor=local(args.n_jobs)
     )
     at_corners = judge(policy, problem, corner_starts(problem.x0))
     print(f"certificate: {certificate.summary()}")

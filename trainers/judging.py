@@ -28,7 +28,7 @@ from cegil_gym.rollout import Policy, RolloutOptions, rollout
 from cegil_gym.stl.mining import ParetoFront, check_monotone, mine_front, similarity_from_fronts
 from trainers.certificate import Certificate, certify, uniform_starts
 from trainers.config import Config
-from trainers.environment import WORKER_MODULES, usable_cores
+from trainers.environment import usable_cores
 from trainers.iteration import IterationReport
 from trainers.policies import judging_form, load_policy
 from trainers.state import read_report, run_config
@@ -108,11 +108,7 @@ def expert_reference(
         expert, catch = problem.make_expert(), problem.expert_failures
         options = RolloutOptions(batched=False, catch=catch)
         trajectories = rollout(
-            expert,
-            problem,
-            starts,
-            options,
-            executor=executor or local(usable_cores(), WORKER_MODULES),
+            expert, problem, starts, options, executor=executor or local(usable_cores())
         )
         cached = (
             [t.states for t in trajectories],

@@ -26,7 +26,7 @@ from cegil_gym.problems import Problem, make_problem
 from trainers.certificate import Certificate, certify
 from trainers.config import Config, flat_settings
 from trainers.dataset import Dataset
-from trainers.environment import WORKER_MODULES, environment
+from trainers.environment import environment
 from trainers.grid import coverage
 from trainers.helpers import Helpers
 from trainers.iteration import IterationReport, IterationWork
@@ -83,7 +83,7 @@ class Run:
     ):
         self.config, self.dir = config, directory
         problem = problem or make_problem(config.problem, **config.problem_kwargs)
-        executor = local(config.workers.n_jobs, WORKER_MODULES) if executor is None else executor
+        executor = local(config.workers.n_jobs) if executor is None else executor
         self.paper = Helpers(problem, config, directory, executor)
         if state is None:
             state = LoopState.empty(problem)
