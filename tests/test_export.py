@@ -18,7 +18,7 @@ import cegil_gym  # noqa: F401  (registers the envs)
 from cegil_gym.deploy import BLOCK_ROWS, OPSET, ExportedPolicy, Network
 from cegil_gym.errors import CheckpointError
 from cegil_gym.problems import make_problem
-from trainers import evaluate, export
+from trainers import environment, evaluate, export
 from trainers.export import (
     ExportCheckError,
     check_actions,
@@ -125,7 +125,7 @@ def test_evaluate_takes_torch_s_threads_from_this_host_not_the_run(
     tiny_run: tuple[Path, int], monkeypatch: pytest.MonkeyPatch, capsys
 ) -> None:
     """A run recorded on a larger host must not oversubscribe this one."""
-    monkeypatch.setattr(evaluate, "usable_cores", lambda: 1)
+    monkeypatch.setattr(environment, "usable_cores", lambda: 1)
     before = torch.get_num_threads()
     try:
         evaluate.main([str(tiny_run[0]), "--samples", "16", "--seed", "7", "--n-jobs", "1"])

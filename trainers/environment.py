@@ -37,6 +37,16 @@ def usable_cores() -> int:
     return cpu_count()
 
 
+def set_torch_threads_to_usable_cores() -> None:
+    """torch on :func:`usable_cores` threads, for the commands that read a run (evaluate,
+    export, falsify, report): torch's own default is the machine's count, which a container's
+    quota can undercut, more OpenMP threads than cores slow batched rollouts many times over,
+    and the run's recorded ``torch_threads`` are those of the host that trained it."""
+    import torch
+
+    torch.set_num_threads(usable_cores())
+
+
 def environment(torch_threads: int) -> dict[str, Any]:
     """The host, the Python and library versions and the threads of this process."""
     versions = {}

@@ -21,7 +21,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from cegil_gym.deploy import ExportedPolicy
 from cegil_gym.errors import CheckpointError
@@ -30,7 +29,7 @@ from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import Policy
 from trainers.certificate import HELD_OUT_SEED, Judgement, certify, judge
 from trainers.config import CertificateSettings
-from trainers.environment import usable_cores
+from trainers.environment import set_torch_threads_to_usable_cores, usable_cores
 from trainers.falsify import corners, from_unit
 from trainers.policies import judging_form, load_policy
 from trainers.state import read_report, run_config
@@ -102,9 +101,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     confidence = config.certificate.confidence if args.confidence is None else args.confidence
     if samples < 1 or not 0 < confidence < 1:
         parser.error(f"need --samples >= 1 and 0 < --confidence < 1, got {samples}, {confidence}")
-    # torch's own default is the machine's count, which a container's quota can undercut, and
-    # more OpenMP threads than cores slow batched rollouts many times over.
-    torch.set_num_threads(usable_cores())
+    set_torch_threads_to_usable_cores()
     problem = make_problem(config.problem, **config.problem_kwargs)
     seed = fresh_seed() if args.seed is None else args.seed
     certificate, uniform = certify(

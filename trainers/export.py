@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 from stable_baselines3.common.policies import BasePolicy
 
 from cegil_gym.deploy import OPSET, ExportedPolicy, Network
@@ -37,7 +36,7 @@ from cegil_gym.rollout import rollout
 from cegil_gym.stl import violated
 from trainers.certificate import judge, uniform_starts
 from trainers.dataset import Dataset
-from trainers.environment import usable_cores
+from trainers.environment import set_torch_threads_to_usable_cores
 from trainers.policies import act, load_policy, network_of
 from trainers.state import read_report, run_config
 from trainers.storage import atomic_write
@@ -186,7 +185,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         dataset = Dataset.load(args.run_dir / "dataset.npz")
     except (OSError, KeyError, ValueError) as e:
         parser.error(f"{args.run_dir} is not a finished run directory: {e}")
-    torch.set_num_threads(usable_cores())  # as trainers.evaluate, and why
+    set_torch_threads_to_usable_cores()
     problem = make_problem(config.problem, **config.problem_kwargs)
     data, exported = export_bytes(policy, args.format)
     what = f"ONNX (opset {OPSET})" if args.format == "onnx" else "NumPy"

@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from cegil_gym.errors import CheckpointError, InputError, SpecificationError
 from cegil_gym.executors import Executor, connect
@@ -38,7 +37,7 @@ from cegil_gym.specs import PSTLSpec
 from cegil_gym.stl.mining import ParetoFront, similarity_from_fronts
 from cegil_gym.stl.semantics import violated
 from cegil_gym.stl.syntax import Formula, Predicate, Var
-from trainers.environment import usable_cores
+from trainers.environment import set_torch_threads_to_usable_cores, usable_cores
 from trainers.iteration import IterationReport
 from trainers.judging import JUDGING_SEED, RunJudgement, judge_run
 from trainers.state import read_report
@@ -375,7 +374,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(e))
     if not (args.run_dir / "policy.pt").exists():
         parser.error(f"{args.run_dir} is not a finished run directory: no policy.pt")
-    torch.set_num_threads(usable_cores())  # as trainers.evaluate, and why
+    set_torch_threads_to_usable_cores()
     with ExitStack() as stack:
         try:
             executor = stack.enter_context(connect(args.scheduler, args.n_jobs))

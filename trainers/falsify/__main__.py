@@ -22,14 +22,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from cegil_gym.errors import CheckpointError, InputError
 from cegil_gym.problems import Problem
 from cegil_gym.rollout import Policy
 from cegil_gym.stl import violated
 from trainers.config import Config, Falsify
-from trainers.environment import usable_cores
+from trainers.environment import set_torch_threads_to_usable_cores
 from trainers.evaluate import load_controller
 from trainers.falsify import DEFAULT_METHOD, METHODS, FalsificationResult, falsify
 from trainers.grid import StateGrid
@@ -125,7 +124,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     budget = config.falsify.budget if args.budget is None else args.budget
     if budget < 1 or (args.stop_after is not None and args.stop_after < 1):
         parser.error(f"--budget and --stop-after must be >= 1, got {budget}, {args.stop_after}")
-    torch.set_num_threads(usable_cores())  # as trainers.evaluate, and why
+    set_torch_threads_to_usable_cores()
     result = falsify(
         policy, problem, budget=budget, method=args.method, stop_after=args.stop_after,
         seed=args.seed, progress=sys.stderr.isatty() and not args.json,
