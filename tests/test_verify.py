@@ -27,7 +27,7 @@ from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import RolloutOptions, rollout
 from cegil_gym.stl import parse, robustness
 from trainers import verify as verify_module
-from trainers.policies import make_policy, save_policy
+from trainers.policies import judging_form, make_policy, save_policy
 from trainers.state import read_report
 from trainers.storage import CHECKPOINT, commit, stage, write_json
 from trainers.verify import (
@@ -35,7 +35,7 @@ from trainers.verify import (
     rho_lower_bound,
     verify,
 )
-from trainers.verify.__main__ import main, record
+from trainers.verify.__main__ import load_network, main, record
 from trainers.verify.picture import add_section
 
 ACC = "AdaptiveCruise-v0"
@@ -252,6 +252,23 @@ def test_bad_targets_exit_2(tmp_path: Path, capsys):
         with pytest.raises(SystemExit) as exit_:
             main([str(target), "--problem", ACC])
         assert exit_.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_pt_is_simulated_as_the_trainer_judged_it(tmp_path: Path, problem):
+    """A policy.pt's falsified boxes show the traces the trainer's falsifier computes: its
+    actions are the judging form's to the bit (NumPy's products round otherwise)."""
+    env = gymnasium.make(ACC)
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        policy = make_policy("imitation", env.observation_space, env.action_space,
+                             net_arch=[64, 64])  # fmt: skip
+    save_policy(policy, tmp_path / "policy.pt")
+    _, simulated = load_network(tmp_path / "policy.pt")
+    obs = np.random.default_rng(0).uniform(-100, 100, (1031, 7)).astype(np.float32)
+    assert np.array_equal(
+        simulated.predict(obs, deterministic=True)[0],
+        judging_form(policy).predict(obs, deterministic=True)[0],
+    )
 
 
 def acc_without_reachability():

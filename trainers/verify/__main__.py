@@ -100,17 +100,22 @@ def parse_x0(text: str, problem: Problem) -> Box:
 
 def load_network(path: Path) -> tuple[Network, Policy]:
     """The controller of a ``.pt`` (its :func:`~trainers.policies.network_of`) or ``.npz``
-    file, as weights and as the policy the simulator runs.
+    file, as weights and as the policy the simulator runs: a ``.pt`` as the trainer judged it
+    (:func:`~trainers.policies.judging_form`, ONNX Runtime), so a falsified box's trace is the
+    one the trainer's falsifier and certificate would compute, bit for bit; a ``.npz`` through
+    NumPy, the form it deploys in.
 
     :raises CheckpointError: no such file, another format, or no network in it.
     """
     try:
         if path.suffix == ".npz":
             network = Network.load(path)
+            policy = ExportedPolicy.from_network(network, str(path))
         elif path.suffix == ".pt":
-            from trainers.policies import load_policy, network_of
+            from trainers.policies import judging_form, load_policy, network_of
 
-            network = network_of(load_policy(path))
+            loaded = load_policy(path)
+            network, policy = network_of(loaded), judging_form(loaded)
         else:
             raise CheckpointError(
                 f"{path}: trainers.verify needs a network's weights, a .pt or .npz file "
@@ -118,7 +123,7 @@ def load_network(path: Path) -> tuple[Network, Policy]:
             )
     except (OSError, KeyError, ValueError) as e:
         raise CheckpointError(f"{path} is not a network policy: {e}") from e
-    return network, ExportedPolicy.from_network(network, str(path))
+    return network, policy
 
 
 def _target(args: argparse.Namespace) -> tuple[Network, Policy, Problem, Box]:
