@@ -13,16 +13,19 @@ missed:
 * ``iteration_3``, the default run stopped by k_max after iteration 3 (exit code 4):
   ``python -m trainers.cegil_dagger --k-max 3 --seed 0 --method global-nelder-mead``;
 * ``iteration_5``, a rare loop: that run's falsifier found nothing in iteration 6, its
-  validation 5 of 8,192 starts:
+  validation 3 of 16,384 starts (at c86319d):
   ``python -m trainers.cegil_dagger --k-max 5 --seed 0 --method global-nelder-mead``;
-* ``iteration_6``, rarer: the falsifier found nothing in iteration 7, the validation 1 of
-  24,576: ``python -m trainers.cegil_dagger --k-max 6 --seed 0 --method global-nelder-mead``;
+* ``iteration_6``, rarer: the falsifier and the 100,000-start validation find nothing after
+  iteration 6, the final search (20,000 simulations) 131 counter-examples; it is the final
+  network of ``python -m trainers.cegil_dagger --seed 0 --method global-nelder-mead
+  --final-search 0``, in which 1,000,000 fresh uniform starts find none (at c86319d):
+  ``python -m trainers.cegil_dagger --k-max 6 --seed 0 --method global-nelder-mead``;
 * ``acc_iteration_1``, the adaptive cruise control's first network:
   ``python -m trainers.cegil_dagger --problem AdaptiveCruise-v0 --k-max 1 --seed 0``.
 
-``--policy PATH ...`` tests saved learners of the flying robot instead (e.g. that run's final
-network, rarer still: ``python -m trainers.cegil_dagger --seed 0 --method global-nelder-mead
---final-search 0``, whose ~1e-5 of X0 that violates no tool meets in 2,000 simulations).
+Which loop is how rare depends on the path the seeded runs take (the commit, the host): the
+section prints each loop's violating share as measured. ``--policy PATH ...`` tests saved
+learners of the flying robot instead.
 ``--quick`` builds only the quick two-iteration run's network (:data:`QUICK_LOOPS`, seconds),
 in a temporary directory.
 
