@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from cegil_gym.deploy import ExportedPolicy, Network
+from cegil_gym.deploy import Network
 from cegil_gym.errors import CheckpointError, ConfigurationError, InputError
 from cegil_gym.problems import Box, Problem
 from cegil_gym.rollout import Policy
@@ -100,27 +100,28 @@ def parse_x0(text: str, problem: Problem) -> Box:
 
 def load_network(path: Path) -> tuple[Network, Policy]:
     """The controller of a ``.pt`` (its :func:`~trainers.policies.network_of`) or ``.npz``
-    file, as weights and as the policy the simulator runs: a ``.pt`` as the trainer judged it
-    (:func:`~trainers.policies.judging_form`, ONNX Runtime), so a falsified box's trace is the
-    one the trainer's falsifier and certificate would compute, bit for bit; a ``.npz`` through
-    NumPy, the form it deploys in.
+    file, as weights and as the policy the simulator runs: the one
+    :func:`trainers.evaluate.load_controller` gives (a ``.pt`` as the trainer judged it), so a
+    falsified box's trace is the one ``trainers.evaluate`` and ``trainers.falsify`` compute.
+    The file is read twice (once each), milliseconds beside the proof.
 
     :raises CheckpointError: no such file, another format, or no network in it.
     """
     try:
         if path.suffix == ".npz":
             network = Network.load(path)
-            policy = ExportedPolicy.from_network(network, str(path))
         elif path.suffix == ".pt":
-            from trainers.policies import judging_form, load_policy, network_of
+            from trainers.policies import load_policy, network_of
 
-            loaded = load_policy(path)
-            network, policy = network_of(loaded), judging_form(loaded)
+            network = network_of(load_policy(path))
         else:
             raise CheckpointError(
                 f"{path}: trainers.verify needs a network's weights, a .pt or .npz file "
                 "(python -m trainers.export RUN --format numpy writes one)"
             )
+        from trainers.evaluate import load_controller
+
+        policy = load_controller(path)
     except (OSError, KeyError, ValueError) as e:
         raise CheckpointError(f"{path} is not a network policy: {e}") from e
     return network, policy
