@@ -9,7 +9,12 @@ import warnings
 import numpy as np
 import pytest
 
-from cegil_gym.specs import PSTLParameter, PSTLSpec, flying_robot_requirement
+from cegil_gym.specs import (
+    PSTLParameter,
+    PSTLSpec,
+    flying_robot_requirement,
+    state_norm_signals,
+)
 from cegil_gym.stl import parse, robustness
 from cegil_gym.stl.mining import (
     ParetoFront,
@@ -95,6 +100,18 @@ def test_front_along_s_ov_is_the_maximum_of_y(seed: int) -> None:
     max_y = max(y.max() for y in traces)
     assert np.all(s_ov[stabilises] >= max_y)
     assert np.all(s_ov[stabilises] <= max_y + front.tol)
+
+
+def test_a_spec_of_one_parameter_has_a_front_of_one_point() -> None:
+    """G(y <= s): the least valid s is max y, within tol (a one-parameter spec has no grid)."""
+    spec = PSTLSpec(
+        parse("always(y <= s)"), (PSTLParameter("s", 1.0, 0.0, 10.0, 1),), state_norm_signals
+    )
+    traces = random_traces(0)
+    front = mine_front(spec, {"y": traces}, DT, tol=1e-3)
+    max_y = max(y.max() for y in traces)
+    assert front.points.shape == (1, 1) and not front.unsatisfiable.any()
+    assert max_y <= front.points[0, 0] <= max_y + 1e-3
 
 
 def test_direction_minus_one() -> None:

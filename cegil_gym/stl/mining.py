@@ -201,11 +201,12 @@ def _bisect(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per grid point, the least-easy valid value of ``target`` and whether none is in range.
 
-    :param fixed: the other parameters' values at each of the G grid points, name -> (G,).
+    :param fixed: the other parameters' values at each of the G grid points, name -> (G,);
+        empty for a spec of one parameter, whose "grid" is one point.
     :return: values (G,), on the valid side within ``tol`` (the easy end where none is
         valid), and the (G,) mask of grid points with no valid value.
     """
-    size = len(next(iter(fixed.values())))
+    size = len(next(iter(fixed.values()))) if fixed else 1
     hard, easy = (target.low, target.high) if target.direction > 0 else (target.high, target.low)
     ends = _min_robustness(
         spec, signals, dt, {**_tile(fixed, 2), target.name: np.repeat([hard, easy], size)}
