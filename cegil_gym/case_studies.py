@@ -34,11 +34,15 @@ The learner is 2 x 32 ReLU, not the paper's 6 x 256 (``--hidden paper``): the sm
 that ended "No counter-example found." with a clean certificate on seeds 0-4, 4x cheaper at
 batch 1 and provable by ``python -m trainers.verify`` (docs/design.md, "The learner's size")."""
 
-ROBOT_SETTINGS = {"settle": 2, "neigh_budget": 256}
+ROBOT_SETTINGS = {"settle": 2, "neigh_budget": 256, "margin": 0.05}
 """The flying robot's expert traces end once the robot holds still (0.8 s within one 0.2 cell,
 :class:`cegil_gym.rollout.Settle`): the NMPC stabilises it near the origin, where every later
 state falls in cells already visited. The ACC gets whole episodes: its cars drive on, so a
 slow stretch is no equilibrium.
+
+The loop samples X0 inflated by 5% of each free side (``--margin``): the last violations of
+the robot's networks trained on X0 alone were the edges of violating regions just outside X0,
+where no phase of the loop trained or looked (docs/design.md, "The training margin").
 
 selectNeigh replays up to 256 counter-example states an iteration, not 128: the falsifier's
 first iterations find hundreds of violating traces, and at 128 the run crept through a tail of

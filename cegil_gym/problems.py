@@ -27,10 +27,11 @@ The env contract (checked by :func:`check_problem` before any expert time is spe
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib
 import inspect
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -87,6 +88,30 @@ class Box:
         """
         points = check_points(points, self.dim, "points")
         return np.all((points >= self.low) & (points <= self.high), axis=-1)
+
+    def inflate(self, margin: float | Sequence[float] | np.ndarray, within: Box) -> Box:
+        """This box grown on both sides of each free dimension by ``margin`` times its side,
+        then clipped to ``within``; fixed dimensions stay fixed (a margin of 0 gives the box
+        back, to the bit).
+
+        :param margin: one share of the side for every free dimension, or one per free
+            dimension, in their order; each >= 0.
+        :raises ProblemError: a margin of another length, or one that is negative or not finite.
+        """
+        free = ~self.fixed
+        share = np.asarray(margin, dtype=np.float64)
+        if share.ndim > 1 or share.size not in (1, int(free.sum())):
+            raise ProblemError(
+                f"a margin needs one share or one per free dimension ({int(free.sum())}), "
+                f"got {share.size}"
+            )
+        if not (np.isfinite(share).all() and (share >= 0).all()):
+            raise ProblemError(f"a margin needs shares >= 0, got {share.tolist()}")
+        grow = np.zeros(self.dim)
+        grow[free] = share * (self.high - self.low)[free]
+        return Box(
+            np.maximum(self.low - grow, within.low), np.minimum(self.high + grow, within.high)
+        )
 
 
 def check_points(points: np.ndarray, dim: int, name: str) -> np.ndarray:
@@ -226,6 +251,22 @@ class Problem:
         if steps is None:
             raise ProblemError(f"problem {self.id!r}: {self.env_id} has no max_episode_steps")
         return steps
+
+    def with_margin(self, margin: float | Sequence[float]) -> Problem:
+        """This problem with X0 inflated by ``margin`` (:meth:`Box.inflate` within the state
+        box): the set the CEGIL loop trains and searches on (``--margin``). The requirement's
+        X0 is ``self.x0``; a margin of 0 returns this problem itself.
+
+        :raises ProblemError: a margin :meth:`Box.inflate` rejects, naming the free states.
+        """
+        try:
+            x0 = self.x0.inflate(margin, self.state_box)
+        except ProblemError as e:
+            free = [
+                n for n, fixed in zip(self.state_names, self.x0.fixed, strict=True) if not fixed
+            ]
+            raise ProblemError(f"problem {self.id!r}: {e}; its free states are {free}") from None
+        return dataclasses.replace(self, x0=x0) if np.any(np.asarray(margin)) else self
 
     def make_expert(self) -> Any:
         """A new expert for this plant."""

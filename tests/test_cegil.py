@@ -612,10 +612,14 @@ def test_a_ctrl_c_that_a_finalizer_swallows_still_stops_the_run(tmp_path, capsys
 
 
 def _ended(tiny_run: tuple[Path, int], tmp_path: Path, status: str) -> Path:
-    """A copy of the tiny run whose last iteration ended the loop with ``status``."""
+    """A copy of the tiny run whose last iteration ended the loop with ``status`` (and, for
+    "No counter-example found.", whose certificate found nothing: else the loop goes on)."""
     directory = Path(shutil.copytree(tiny_run[0], tmp_path / "ended"))
     run = Run.resume(directory, {})
     run.state.history[-1].status = status
+    if status == NO_COUNTER_EXAMPLE:
+        clean = dataclasses.replace(run.state.certificate, violations=0, violating_starts=[])
+        run.state.certificate, run.state.looks = clean, [clean]
     run.save()
     return directory
 

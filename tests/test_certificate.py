@@ -273,10 +273,14 @@ def test_certificate_in_the_report_and_evaluate_prints_the_same(tiny_run, capsys
     config = report["config"]
     assert set(cert) == {
         "samples", "violations", "confidence", "upper_bound", "seed",
-        "rho_min", "rho_q01", "rho_median",
+        "rho_min", "rho_q01", "rho_median", "look", "looks", "iteration", "violating_starts",
     }  # fmt: skip
     assert (cert["samples"], cert["seed"]) == (config["certificate"]["samples"], HELD_OUT_SEED)
-    assert cert["upper_bound"] == upper_bound(cert["violations"], cert["samples"], 0.95)
+    assert (cert["look"], cert["looks"], cert["iteration"]) == (1, 3, 2)
+    assert cert["confidence"] == pytest.approx(1 - 0.05 / 3)  # Bonferroni over 3 looks
+    assert cert["upper_bound"] == upper_bound(cert["violations"], cert["samples"], 1 - 0.05 / 3)
+    assert report["certificate_looks"] == [cert]
+    assert len(cert["violating_starts"]) == cert["violations"]  # fewer than KEPT_VIOLATIONS
     with np.load(directory / "certificate.npz") as saved:
         assert int((saved["robustness"] < 0).sum()) == cert["violations"]
     page = (directory / "report.md").read_text()
@@ -284,7 +288,8 @@ def test_certificate_in_the_report_and_evaluate_prints_the_same(tiny_run, capsys
 
     code = evaluate_main([str(directory), "--seed", str(HELD_OUT_SEED)])  # the replay
     out = capsys.readouterr().out
-    assert f"certificate: {Certificate(**cert).summary()}" in out
+    replayed = dataclasses.replace(Certificate(**cert), confidence=0.95, look=1, looks=1)
+    assert f"certificate: {replayed.summary()}".split(" at ")[0] in out  # the same counts
     assert "corners of X0:" in out
     assert code == (0 if cert["violations"] == 0 and "corners of X0: 0 of" in out else 1)
     seeds = []

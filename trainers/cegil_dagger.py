@@ -8,18 +8,23 @@ with the settings of :class:`trainers.config.Config` from flags and ``--config F
 Each iteration is checkpointed all or nothing in the run directory (a Ctrl-C at any moment
 leaves one whole iteration) and a run resumes with ``--resume DIR``. The final network gets a
 certificate: the Clopper-Pearson bound on its violation probability from fresh held-out
-uniform starts (:mod:`trainers.certificate`), in ``report.json`` and the last line.
+uniform starts (:mod:`trainers.certificate`), in ``report.json`` and the last line. A
+certificate that finds violating starts is a look, not the end: their traces go through
+fixAndMerge, the loop goes on, and the next network is certified on fresh starts, up to
+``--certificate-looks`` looks, each bound at confidence 1 - delta / looks.
 
 With ``--scheduler tcp://host:8786`` (or ``local[:N]``) the expert's simulations run on a Dask
 cluster (:mod:`cegil_gym.executors`), with the same results; a scheduler that does not answer
 is an error (exit 2) before any work.
 
 Exit codes: 0 "No counter-example found.", 3 "Counter-examples do not add new data.",
-4 k_max reached with "New data available for training.", 2 bad arguments, 130 interrupted
-(Ctrl-C) and 143 terminated (SIGTERM: ``kill``, ``timeout``, a batch system's time limit),
-both with the last whole iteration kept (resume with ``--resume``); ``--resume`` of a run
-that already ended with one of the first two statuses says so and exits 0 (a run stopped by
-k_max goes on with a larger ``--k-max``). Bad arguments are an
+4 k_max reached with "New data available for training.", 6 "The certificate found
+counter-examples." (the loop found none, the last certificate look did, and no look,
+``--certificate-looks``, or iteration, ``--k-max``, was left to fix them), 2 bad arguments,
+130 interrupted (Ctrl-C) and 143 terminated (SIGTERM: ``kill``, ``timeout``, a batch
+system's time limit), both with the last whole iteration kept (resume with ``--resume``);
+``--resume`` of a run that already ended (and has nothing left to do) says so and exits 0
+(a run stopped by k_max goes on with a larger ``--k-max``). Bad arguments are an
 :class:`~cegil_gym.errors.InputError`, a file that cannot be read or written, or a scheduler
 that does not answer; any other exception is a bug, and ends the command with its traceback
 (exit 1).
@@ -60,9 +65,16 @@ from trainers.config import (
 from trainers.dagger import DAGGER
 from trainers.policies import make_policy
 from trainers.report import report
-from trainers.run import NEW_DATA, NO_COUNTER_EXAMPLE, NO_NEW_DATA, Algorithm, Run
+from trainers.run import (
+    CERTIFICATE_VIOLATED,
+    NEW_DATA,
+    NO_COUNTER_EXAMPLE,
+    NO_NEW_DATA,
+    Algorithm,
+    Run,
+)
 
-EXIT_CODES = {NO_COUNTER_EXAMPLE: 0, NO_NEW_DATA: 3, NEW_DATA: 4}
+EXIT_CODES = {NO_COUNTER_EXAMPLE: 0, NO_NEW_DATA: 3, NEW_DATA: 4, CERTIFICATE_VIOLATED: 6}
 EXIT_CLUSTER = 5
 EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 143
@@ -89,8 +101,9 @@ def _parser() -> argparse.ArgumentParser:
         description="Counter-example guided imitation learning of the NMPC expert (Dang et al.).",
         epilog="Exit codes: 0 no counter-example found (or --resume of a run that already "
         "ended); 3 counter-examples add no new data; 4 k_max reached with new data; 2 bad "
-        "arguments; 5 the Dask cluster failed; 130 interrupted, 143 terminated (5, 130, 143: "
-        "the finished iterations are kept, use --resume).",
+        "arguments; 5 the Dask cluster failed; 6 the loop found no counter-example but the "
+        "last certificate look did, with no look or iteration left; 130 interrupted, 143 "
+        "terminated (5, 130, 143: the finished iterations are kept, use --resume).",
     )
     parser.add_argument("--config", type=Path, help="TOML file of settings (flags override it)")
     defaults = Config().flat()
@@ -188,10 +201,10 @@ def _train(run: Run, resumed: bool) -> int:
     # Training's threads, for the process: the network's rollouts run in NumPy, the expert's
     # in worker processes (why 2: docs/design.md, "Why the defaults are what they are").
     torch.set_num_threads(run.config.workers.torch_threads)
-    if resumed and run.state.status != NEW_DATA and not run.needs_certificate():
+    if resumed and not run.goes_on() and run.status != NEW_DATA and not run.needs_certificate():
         print(
             f"the run already ended at iteration {run.state.history[-1].iteration} with "
-            f'"{run.state.status}": there is nothing to continue',
+            f'"{run.status}": there is nothing to continue',
             flush=True,
         )
         return 0

@@ -20,7 +20,7 @@ Two uses, each on its own seed stream so that neither reuses the other's starts:
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -37,6 +37,9 @@ BATCH_SIZE = 2048
 """Closed loops simulated together (the vector env): as fast per loop as 4,096 a batch at half
 the memory (docs/design.md, "Why the defaults are what they are"). A worker process that grows
 by 300 MB past its first task is restarted by loky's leak check, with a warning in the log."""
+KEPT_VIOLATIONS = 8192
+"""Violating starts a certificate keeps, worst first, for the loop to replay: one validation
+round's worth (a network that violates more often never passed its validation)."""
 ROUND = 4
 """Batches per round of a judging that stops at its first violation (8,192 starts at
 :data:`BATCH_SIZE`): a fixed count, so that which starts are judged, and which
@@ -184,6 +187,13 @@ class Certificate:
     :param rho_min: the lowest robustness over the starts.
     :param rho_q01: its 1% quantile.
     :param rho_median: its median.
+    :param look: which of the run's certificates this is, 1 for the first (:func:`certify`).
+    :param looks: the most certificates the run may take, L; each look's bound is at
+        confidence 1 - delta / L, so that every bound the run reports holds at 1 - delta
+        (Bonferroni), however many looks it took.
+    :param iteration: the iteration whose network it certifies (None: not a run's).
+    :param violating_starts: the violating starts, worst first (at most
+        :data:`KEPT_VIOLATIONS`): the loop replays them as counter-examples.
     """
 
     samples: int
@@ -194,9 +204,16 @@ class Certificate:
     rho_min: float
     rho_q01: float
     rho_median: float
+    look: int = 1
+    looks: int = 1
+    iteration: int | None = None
+    violating_starts: list[list[float]] = field(default_factory=list)
 
     @classmethod
-    def from_robustness(cls, robustness: np.ndarray, confidence: float, seed: int) -> Certificate:
+    def from_robustness(
+        cls, robustness: np.ndarray, confidence: float, seed: int, **look: Any
+    ) -> Certificate:
+        """The bound of rho over i.i.d. starts; ``look`` holds the look's own fields."""
         k, n = int(violated(robustness).sum()), len(robustness)
         q01, median = np.quantile(robustness, [0.01, 0.5])
         return cls(
@@ -208,20 +225,39 @@ class Certificate:
             rho_min=float(robustness.min()),
             rho_q01=float(q01),
             rho_median=float(median),
+            **look,
         )
+
+    @property
+    def run_confidence(self) -> float:
+        """1 - delta: the confidence of the run's bound, over all its L looks."""
+        return 1 - self.looks * (1 - self.confidence)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     def summary(self) -> str:
         """One sentence that says what the bound is and what it is not."""
+        looks = (
+            f"; look {self.look} of at most {self.looks}, each at 1 - delta / {self.looks} "
+            f"(Bonferroni: {100 * self.run_confidence:.3g}% for the run)"
+            if self.looks > 1
+            else ""
+        )
         return (
             f"{self.violations} of {self.samples:,} uniform starts of X0 violate Phi(p_bar) "
             f"(seed {self.seed}): P(violation) <= {self.upper_bound:.2e} at "
-            f"{100 * self.confidence:g}% confidence, for a start drawn uniformly from X0 "
-            f"(not a guarantee for every start); rho min {self.rho_min:+.3f}, "
+            f"{100 * self.confidence:.4g}% confidence, for a start drawn uniformly from X0 "
+            f"(not a guarantee for every start){looks}; rho min {self.rho_min:+.3f}, "
             f"1% {self.rho_q01:+.3f}, median {self.rho_median:+.3f}"
         )
+
+
+def look_seed(look: int) -> int:
+    """The seed of look ``look``'s held-out starts: :data:`HELD_OUT_SEED` for the first (the
+    same documented set for every learner), the next integers for later looks (fresh starts
+    that no decision of the loop has seen)."""
+    return HELD_OUT_SEED + look - 1
 
 
 def certify(
@@ -230,10 +266,23 @@ def certify(
     samples: int,
     *,
     confidence: float = 0.95,
-    seed: int = HELD_OUT_SEED,
+    look: int = 1,
+    looks: int = 1,
+    iteration: int | None = None,
+    seed: int | None = None,
     executor: Executor = IN_PROCESS,
 ) -> tuple[Certificate, Judgement]:
-    """The certificate of ``policy`` on ``samples`` held-out uniform starts, and their rho."""
+    """The certificate of ``policy`` on ``samples`` held-out uniform starts of the problem's
+    X0, and their rho: look ``look`` of at most ``looks``, on starts of its own
+    (``seed``, by default :func:`look_seed`), its bound at confidence
+    1 - (1 - ``confidence``) / ``looks``."""
+    seed = look_seed(look) if seed is None else seed
     starts = uniform_starts(problem.x0, samples, np.random.default_rng(seed))
     judgement = judge(policy, problem, starts, executor=executor)
-    return Certificate.from_robustness(judgement.robustness, confidence, seed), judgement
+    bad = np.flatnonzero(violated(judgement.robustness))
+    worst = bad[np.argsort(judgement.robustness[bad], kind="stable")][:KEPT_VIOLATIONS]
+    certificate = Certificate.from_robustness(
+        judgement.robustness, 1 - (1 - confidence) / looks, seed, look=look, looks=looks,
+        iteration=iteration, violating_starts=starts[worst].tolist(),
+    )  # fmt: skip
+    return certificate, judgement

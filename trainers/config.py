@@ -118,6 +118,12 @@ class CertificateSettings:
     confidence: float = field(
         default=0.95, metadata={"help": "confidence 1 - delta of the certificate's bound"}
     )
+    looks: int = field(
+        default=3,
+        metadata={"help": "most certificates of a run: one that finds violations sends their "
+                  "traces through fixAndMerge and the loop goes on, the next on fresh starts; "
+                  "each look's bound is at confidence 1 - delta / looks (Bonferroni)"},
+    )  # fmt: skip
 
 
 @dataclass
@@ -152,7 +158,8 @@ SECTIONS: dict[str, tuple[type, dict[str, str]]] = {
                        "schedule": "warm_schedule"}),
     "falsify": (Falsify, {"method": "method", "budget": "budget", "final_search": "final_search"}),
     "validation": (Validation, {"starts": "validation", "stop": "validation_stop"}),
-    "certificate": (CertificateSettings, {"samples": "certificate", "confidence": "confidence"}),
+    "certificate": (CertificateSettings, {"samples": "certificate", "confidence": "confidence",
+                                          "looks": "certificate_looks"}),
     "workers": (Workers, {"n_jobs": "n_jobs", "scheduler": "scheduler",
                           "torch_threads": "torch_threads"}),
 }  # fmt: skip
@@ -195,6 +202,13 @@ class Config:
     fine_eps: Eps = field(
         default=0.1, metadata={"help": "half side of the finer grid of the coverage measure"}
     )
+    margin: Eps = field(
+        default=0.0,
+        metadata={"help": "share of each free side of X0 by which the epsilon-net, the "
+                  "falsifier, the validation and the final search reach past X0 on every side "
+                  "(clipped to the state box), one or one per free coordinate of X0; the "
+                  "certificate still judges X0 (0: X0 itself; FlyingRobot-v0: 0.05)"},
+    )  # fmt: skip
     settle: int = field(
         default=0,
         metadata={"help": "simNominal ends an expert trace once its last N + 1 states lie within "
@@ -336,13 +350,15 @@ def _check_flat(flat: Mapping[str, Any]) -> None:
     for name in ("eps", "state_eps", "fine_eps", "lr", "warm_lr"):
         if not np.all(np.asarray(flat[name]) > 0):
             raise ConfigurationError(f"{name} must be > 0, got {flat[name]}")
+    if not np.all(np.asarray(flat["margin"]) >= 0):
+        raise ConfigurationError(f"margin must be >= 0, got {flat['margin']}")
     for name in ("seed", "validation", "final_search", "certificate", "settle"):
         if flat[name] < 0:
             raise ConfigurationError(f"{name} must be >= 0, got {flat[name]}")
     if not 0 < flat["confidence"] < 1:
         raise ConfigurationError(f"confidence must lie in (0, 1), got {flat['confidence']}")
-    positive = ("k_max", "budget", "judging", "neigh_budget", "epochs", "patience",
-                "warm_patience", "warm_epochs", "batch_size", "n_jobs",
+    positive = ("k_max", "budget", "certificate_looks", "judging", "neigh_budget", "epochs",
+                "patience", "warm_patience", "warm_epochs", "batch_size", "n_jobs",
                 "torch_threads")  # fmt: skip
     for name in positive:
         if flat[name] < 1:
@@ -465,4 +481,9 @@ def configure(settings: Mapping[str, Any]) -> tuple[Config, Problem]:
     if not isinstance(kwargs, Mapping):
         raise ConfigurationError(f"problem_kwargs must be a JSON object, got {kwargs!r}")
     problem = make_problem(problem_id, **kwargs)
-    return Config.from_settings({**problem.settings, **flat_settings(settings)}), problem
+    config = Config.from_settings({**problem.settings, **flat_settings(settings)})
+    try:
+        problem.with_margin(config.margin)
+    except ProblemError as e:
+        raise ConfigurationError(f"margin = {config.margin}: {e}") from None
+    return config, problem

@@ -106,11 +106,12 @@ DAGGER = Algorithm("dagger", dagger_step, checks_each_network=True)
 
 
 def dagger_data(state: LoopState, paper: Helpers, work: IterationWork) -> Dataset:
-    """Iteration k's expert labels of pi_k's rollouts from fresh uniform starts of X0."""
+    """Iteration k's expert labels of pi_k's rollouts from fresh uniform starts of X0 (inflated
+    by the run's ``margin``)."""
     config, k = paper.config, work.k
     # A stream per iteration: a resumed run draws the starts an uninterrupted one draws.
     rng = np.random.default_rng((config.seed, k, DAGGER_STREAM))
-    starts = uniform_starts(paper.problem.x0, config.dagger_rollouts, rng)
+    starts = uniform_starts(paper.training.x0, config.dagger_rollouts, rng)
     work.starts.append(starts)
     beta = ExponentialBeta(config.dagger_beta)(k)
     mixture = _Mixture(paper.expert, state.policy, beta, (config.seed, k, MIXTURE_STREAM))

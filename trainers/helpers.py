@@ -22,12 +22,18 @@ from cegil_gym.executors import Executor
 from cegil_gym.problems import Problem
 from cegil_gym.rollout import Policy, RolloutOptions, Settle, Trajectory, rollout
 from cegil_gym.stl.mining import similarity_from_fronts
-from trainers.certificate import validate
+from trainers.certificate import judge, validate
 from trainers.config import Config
 from trainers.dataset import Dataset
 from trainers.falsify import FalsificationResult, falsify
 from trainers.grid import StateGrid
-from trainers.iteration import FALSIFICATION, FINAL_SEARCH, VALIDATION, IterationWork
+from trainers.iteration import (
+    CERTIFICATE,
+    FALSIFICATION,
+    FINAL_SEARCH,
+    VALIDATION,
+    IterationWork,
+)
 from trainers.judging import ExpertReference, expert_reference, learner_front
 from trainers.policies import fit_policy, judging_form, make_policy
 
@@ -58,6 +64,20 @@ def stream_seed(seed: int, k: int, stream: int) -> int:
     return int(np.random.SeedSequence((seed, k, stream)).generate_state(1, np.uint64)[0])
 
 
+def margin_label(margin: float | Sequence[float]) -> str:
+    """How the iteration line and report.md name X0 inflated by ``margin``.
+
+    >>> margin_label(0.0), margin_label(0.05), margin_label([0.05, 0.1, 0.05, 0.05])
+    ('X0', 'X0 + 5%', 'X0 + [5, 10, 5, 5]%')
+    """
+    shares = np.atleast_1d(np.asarray(margin, dtype=np.float64)) * 100
+    if not shares.any():
+        return "X0"
+    if shares.size == 1:
+        return f"X0 + {shares[0]:g}%"
+    return f"X0 + [{', '.join(f'{v:g}' for v in shares)}]%"
+
+
 class Helpers:
     """The paper's helpers for one run: its problem, settings, state grid, expert and workers.
 
@@ -68,6 +88,12 @@ class Helpers:
 
     def __init__(self, problem: Problem, config: Config, directory: Path, executor: Executor):
         self.problem, self.config, self.dir, self.executor = problem, config, directory, executor
+        self.training = problem.with_margin(config.margin)
+        """The problem with X0 inflated by ``margin``: where the epsilon-net, the falsifier,
+        the validation and the final search sample. ``problem.x0`` stays the requirement's
+        X0, which the certificate and sigma judge (docs/design.md, "The training margin")."""
+        self.sampled = margin_label(config.margin)
+        """The training set's name in the iteration line and the report: ``X0``, ``X0 + 5%``."""
         self.grid = StateGrid(problem.state_box, config.state_eps)
         self.expert = problem.make_expert()
         self.progress = sys.stdout.isatty() if config.progress is None else config.progress
@@ -143,9 +169,11 @@ class Helpers:
     def counter_examples(self, policy: BasePolicy, work: IterationWork) -> list[Trajectory]:
         """``falsify(N)``; if it finds nothing, ``validation`` i.i.d. uniform starts of X0; if
         they are clean too, the final search (the falsifier with ``final_search``
-        simulations). The first check that finds any is the iteration's ``source``."""
+        simulations). Before them all, the starts a certificate found violating (``work.known``),
+        replayed. The first check that finds any is the iteration's ``source``."""
         controller = judging_form(policy)
-        checks = [(FALSIFICATION, self._falsify)]
+        checks = [(CERTIFICATE, self._replay)] if len(work.known) else []
+        checks.append((FALSIFICATION, self._falsify))
         if self.config.validation.starts:
             checks.append((VALIDATION, self._validate))
             if self.config.falsify.final_search:
@@ -158,6 +186,14 @@ class Helpers:
                 return cex
         return []
 
+    def _replay(self, controller: Policy, work: IterationWork) -> list[Trajectory]:
+        """The traces of the starts a certificate found violating, worst first."""
+        replayed = judge(
+            controller, self.problem, work.known, keep_counter_examples=True,
+            executor=self.executor,
+        )  # fmt: skip
+        return replayed.counter_examples
+
     def _falsify(self, controller: Policy, work: IterationWork) -> list[Trajectory]:
         """``falsify(N)``: counter-example traces of the network, worst first."""
         seed = (self.config.seed, work.k, FALSIFY_STREAM)
@@ -165,12 +201,13 @@ class Helpers:
         return work.falsified.counter_examples
 
     def _validate(self, controller: Policy, work: IterationWork) -> list[Trajectory]:
-        """Counter-examples among ``validation`` uniform starts of X0, worst first, drawn from
+        """Counter-examples among ``validation`` uniform starts of the training set (X0 and
+        its margin), worst first, drawn from
         a stream of their own, (seed, k, VALIDATION_STREAM): neither the falsifier's nor the
         certificate's starts."""
         rng = np.random.default_rng((self.config.seed, work.k, VALIDATION_STREAM))
         work.validated = validate(
-            controller, self.problem, self.config.validation.starts, rng, executor=self.executor,
+            controller, self.training, self.config.validation.starts, rng, executor=self.executor,
             stop_at_violation=self.config.validation.stop,
         )  # fmt: skip
         return work.validated.counter_examples
@@ -186,9 +223,9 @@ class Helpers:
     def _search(
         self, controller: Policy, budget: int, seed: int | tuple[int, ...], work: IterationWork
     ) -> FalsificationResult:
-        """The run's falsifier; its starts count in X0's coverage."""
+        """The run's falsifier over the training set; its starts count in its coverage."""
         result = falsify(
-            controller, self.problem, budget=budget, method=self.config.falsify.method,
+            controller, self.training, budget=budget, method=self.config.falsify.method,
             seed=seed, progress=self.progress,
         )  # fmt: skip
         work.starts.append(result.starts)

@@ -19,7 +19,9 @@ from trainers.falsify import FalsificationResult
 from trainers.policies import FitReport
 
 FALSIFICATION, VALIDATION, FINAL_SEARCH = "falsification", "validation", "final search"
-"""Where an iteration's counter-examples came from (``IterationReport.source``)."""
+CERTIFICATE = "certificate"
+"""Where an iteration's counter-examples came from (``IterationReport.source``): the
+certificate's are the violating starts of the previous look (``IterationWork.known``)."""
 
 
 @dataclass
@@ -28,6 +30,8 @@ class IterationWork:
     the driver (:meth:`trainers.run.Run.learn`) turns it into the iteration's report."""
 
     k: int
+    known: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    """Starts known to make the current network violate (a certificate's), replayed first."""
     started: float = field(default_factory=time.perf_counter)
     expert_solves: int = 0
     expert_failures: int = 0
@@ -84,11 +88,15 @@ class IterationReport:
     final_search_counter_examples: int | None = None
     final_search_min_robustness: float | None = None
     source: str | None = None
-    """Which check found the counter-examples: falsification, validation or final search."""
+    """Which check found the counter-examples: the certificate (the previous look's violating
+    starts), falsification, validation or final search."""
     phases: dict[str, float] = dataclasses.field(default_factory=dict)
     epochs: int | None = None
     train_samples: int | None = None
     """Samples of the fit's training split; the rest of ``dataset_size`` validated it."""
+    sampled: str = "X0"
+    """The set the epsilon-net, the falsifier, the validation and the final search sampled:
+    X0, or X0 inflated by the run's margin (``X0 + 5%``); ``coverage_x0`` is of it."""
 
     @classmethod
     def of(cls, work: IterationWork, status: str, **figures: Any) -> IterationReport:
@@ -144,6 +152,7 @@ class IterationReport:
             f"cex {self.counter_examples} | min rho {rho} | "
             f"validation {validated} | final search {searched} | "
             f"cex from {self.source or '-'} | "
-            f"coverage {100 * self.coverage_x0:.1f}% of X0, {self.visited_cells} cells | "
+            f"coverage {100 * self.coverage_x0:.1f}% of {self.sampled}, {self.visited_cells} "
+            "cells | "
             f"sigma {sigma} | {self.wall_time:.0f} s ({times}) | {self.status}"
         )

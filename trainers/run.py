@@ -22,7 +22,7 @@ from stable_baselines3.common.logger import Logger, configure
 
 from cegil_gym.errors import ConfigurationError
 from cegil_gym.executors import Executor, local
-from cegil_gym.problems import Problem, make_problem
+from cegil_gym.problems import Box, Problem, make_problem
 from trainers.certificate import Certificate, certify
 from trainers.config import Config, flat_settings
 from trainers.dataset import Dataset
@@ -38,6 +38,10 @@ from trainers.storage import atomic_write
 NEW_DATA = "New data available for training."
 NO_COUNTER_EXAMPLE = "No counter-example found."
 NO_NEW_DATA = "Counter-examples do not add new data."
+CERTIFICATE_VIOLATED = "The certificate found counter-examples."
+"""A run whose loop ended "No counter-example found." but whose last certificate look found
+violating starts, with no look (``--certificate-looks``) or iteration (``--k-max``) left to
+fix them."""
 
 
 @dataclass(frozen=True)
@@ -132,22 +136,57 @@ class Run:
     def problem(self) -> Problem:
         return self.paper.problem
 
+    @property
+    def status(self) -> str:
+        """The run's status: its last iteration's, except that "No counter-example found."
+        whose certificate found violating starts is :data:`CERTIFICATE_VIOLATED`; "New data
+        available for training." before the first iteration (all is still to do)."""
+        status, certificate = self.state.status or NEW_DATA, self.state.certificate
+        if status == NO_COUNTER_EXAMPLE and certificate is not None and certificate.violations:
+            return CERTIFICATE_VIOLATED
+        return status
+
+    def goes_on(self) -> bool:
+        """Whether the loop has an iteration to run: new data, or a certificate's violations
+        with a look left to certify their fix, and k < k_max."""
+        looks_left = len(self.state.looks) < self.config.certificate.looks
+        fixable = self.status == CERTIFICATE_VIOLATED and looks_left
+        more = self.status == NEW_DATA or fixable
+        return more and self.state.iteration < self.config.k_max
+
     def learn(self, algorithm: Algorithm) -> str:
         """Run ``algorithm``'s step for iterations k = 1, 2, ... while it reports new data, up
         to k_max; then check N_{k_max}, which the loop trained but did not check (unless the
-        step checks each network). Returns the final status."""
-        status = self.state.status or NEW_DATA
-        while status == NEW_DATA and self.state.iteration < self.config.k_max:
-            work = IterationWork(self.state.iteration + 1)
-            result = algorithm.step(self.state, self.paper, work)
-            status = result.status
-            self._end_iteration(work, result)
-        unchecked = status == NEW_DATA and not algorithm.checks_each_network
-        if unchecked and self.config.validation.starts:
-            status = self._check_last_network()
-        return status
+        step checks each network). A network that ends the loop "No counter-example found."
+        is certified (:meth:`certify`); if the certificate finds violating starts, their
+        traces are the next iteration's counter-examples and the loop goes on, up to
+        ``certificate.looks`` certificates. Returns the final status."""
+        while True:
+            while self.goes_on():
+                work = IterationWork(self.state.iteration + 1, known=self.known_violations())
+                result = algorithm.step(self.state, self.paper, work)
+                self._end_iteration(work, result)
+            unchecked = self.status == NEW_DATA and not algorithm.checks_each_network
+            if unchecked and self.config.validation.starts:
+                self._check_last_network()
+            if self.status != NO_COUNTER_EXAMPLE or not self.needs_certificate():
+                return self.status
+            look = self.certify()
+            if not self.goes_on():
+                return self.status
+            print(f"certificate look {look.look}: {look.violations} of {look.samples:,} held-out "
+                  f"starts violate (rho min {look.rho_min:+.3f}); their traces go to fixAndMerge "
+                  f"and the next network is certified on fresh starts (look {look.look + 1} of "
+                  f"at most {look.looks})", flush=True)  # fmt: skip
 
-    def _check_last_network(self) -> str:
+    def known_violations(self) -> np.ndarray:
+        """Starts known to make the current network violate: its certificate's, (N, n)."""
+        certificate = self.state.certificate
+        if self.status != CERTIFICATE_VIOLATED or certificate is None:
+            return np.zeros((0, self.problem.state_dim))
+        return np.array(certificate.violating_starts).reshape(-1, self.problem.state_dim)
+
+    def _check_last_network(self) -> None:
         """Falsify, validate and final-search N_{k_max}: if none finds anything, iteration
         k_max + 1 is recorded as "No counter-example found."; otherwise nothing is recorded (no
         expert time is spent on data that no network would be trained on), so that ``--resume
@@ -156,10 +195,9 @@ class Run:
         cex = self.paper.counter_examples(self.state.policy, work)
         if not cex:
             self._end_iteration(work, StepResult(NO_COUNTER_EXAMPLE, self.state.dataset))
-            return NO_COUNTER_EXAMPLE
+            return
         print(f"k_max reached; the last network still fails: {len(cex)} counter-examples "
               f"(found by the {work.source})")  # fmt: skip
-        return NEW_DATA
 
     def _end_iteration(self, work: IterationWork, result: StepResult) -> None:
         """Iteration k into the state, judged, recorded, checkpointed, logged and printed."""
@@ -174,15 +212,16 @@ class Run:
             sigma, front = self.paper.judge(result.policy, work)
         report = IterationReport.of(
             work, result.status, dataset_size=len(state.dataset),
-            coverage_x0=coverage(self.problem.x0, self.config.fine_eps, state.starts),
+            coverage_x0=coverage(self.paper.training.x0, self.config.fine_eps, state.starts),
             visited_cells=len(state.visited), sigma=sigma, front=front,
+            sampled=self.paper.sampled,
         )  # fmt: skip
         state.history.append(report)
         state.certificate = None  # it was for the previous network
         with work.timed("writing"):
             digests = state.stage(self.dir)
         report.phases = dict(work.phases)
-        state.commit(self.dir, digests, dataclasses.asdict(self.config))
+        state.commit(self.dir, digests, self.record())
         self._log(report)
         print(report.summary(), flush=True)
 
@@ -203,21 +242,34 @@ class Run:
         return asked and self.state.certificate is None
 
     def certify(self) -> Certificate:
-        """The final network's certificate on the held-out starts, saved with the run; its rho
-        kept for the report."""
+        """The current network's certificate, the run's next look: fresh held-out starts of
+        X0, its bound at confidence 1 - delta / ``certificate.looks``; saved with the run,
+        its rho kept for the report."""
+        settings = self.config.certificate
         certificate, judgement = certify(
-            judging_form(self.state.policy), self.problem, self.config.certificate.samples,
-            confidence=self.config.certificate.confidence, executor=self.paper.executor,
+            judging_form(self.state.policy), self.problem, settings.samples,
+            confidence=settings.confidence, look=len(self.state.looks) + 1, looks=settings.looks,
+            iteration=self.state.iteration, executor=self.paper.executor,
         )  # fmt: skip
         with atomic_write(self.dir / CERTIFICATE_RHO) as fh:
             np.savez(fh, robustness=judgement.robustness)
         self.state.certificate = certificate
+        self.state.looks.append(certificate)
         self.save()
         return certificate
 
     def save(self) -> None:
         """Checkpoint the loop's state with the run's settings, all or nothing."""
-        self.state.save(self.dir, dataclasses.asdict(self.config))
+        self.state.save(self.dir, self.record())
+
+    def record(self) -> dict[str, Any]:
+        """What ``report.json`` holds beside the iterations: the run's settings, and the two
+        initial sets, the requirement's X0 and the one the loop sampled (X0 and its margin)."""
+        return {
+            "config": dataclasses.asdict(self.config),
+            "x0": _box(self.problem.x0),
+            "training_x0": {**_box(self.paper.training.x0), "name": self.paper.sampled},
+        }
 
     def saved_iteration(self) -> int | None:
         """The iteration of the last checkpoint on disk: what ``--resume`` goes on from."""
@@ -236,6 +288,10 @@ def _session(from_iteration: int, changed: dict[str, Any], config: Config) -> di
         "overrides": changed,
         "environment": environment(config.workers.torch_threads),
     }
+
+
+def _box(box: Box) -> dict[str, list[float]]:
+    return {"low": box.low.tolist(), "high": box.high.tolist()}
 
 
 def _tensorboard() -> list[str]:

@@ -30,7 +30,8 @@ class LoopState:
     :param starts: every initial state simulated (epsilon-net, falsifier), for X0's coverage.
     :param visited: the state-grid cells the expert's traces and the rollouts passed through.
     :param history: one report per finished iteration.
-    :param certificate: the final network's, once certified.
+    :param certificate: the current network's, once certified (its last look).
+    :param looks: every certificate of the run, in order (:meth:`trainers.run.Run.certify`).
     :param sessions: one record per process that ran the loop (the first, then each
         ``--resume``): the iteration it went on from, the settings it changed and its host
         and libraries (:func:`trainers.environment.environment`).
@@ -43,6 +44,7 @@ class LoopState:
     visited: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     history: list[IterationReport] = field(default_factory=list)
     certificate: Certificate | None = None
+    looks: list[Certificate] = field(default_factory=list)
     sessions: list[dict[str, Any]] = field(default_factory=list)
 
     @classmethod
@@ -56,9 +58,9 @@ class LoopState:
         """The last iteration's status, None before the first."""
         return self.history[-1].status if self.history else None
 
-    def save(self, directory: Path, config: dict[str, Any]) -> None:
+    def save(self, directory: Path, record: dict[str, Any]) -> None:
         """Checkpoint all or nothing: :meth:`stage` then :meth:`commit`."""
-        self.commit(directory, self.stage(directory), config)
+        self.commit(directory, self.stage(directory), record)
 
     def stage(self, directory: Path) -> dict[str, str]:
         """Write the dataset, the policy and the arrays beside their final names; their
@@ -72,10 +74,11 @@ class LoopState:
             digests["policy.pt"] = stage(directory, "policy.pt", write)
         return digests
 
-    def commit(self, directory: Path, digests: dict[str, str], config: dict[str, Any]) -> None:
-        """Stage the report (with ``config``), then commit it with the staged files in one
-        step (:func:`trainers.storage.commit`): ``checkpoint.json`` records their SHA-256."""
-        report = functools.partial(self._save_report, config=config)
+    def commit(self, directory: Path, digests: dict[str, str], record: dict[str, Any]) -> None:
+        """Stage the report (with ``record``: the run's ``config`` and what else does not
+        change between iterations), then commit it with the staged files in one step
+        (:func:`trainers.storage.commit`): ``checkpoint.json`` records their SHA-256."""
+        report = functools.partial(self._save_report, record=record)
         digests = {**digests, "report.json": stage(directory, "report.json", report)}
         commit(directory, digests, {"iteration": self.iteration, "status": self.status})
 
@@ -83,13 +86,14 @@ class LoopState:
         with atomic_write(path) as fh:
             np.savez(fh, starts=self.starts, visited=self.visited)
 
-    def _save_report(self, path: Path, config: dict[str, Any]) -> None:
+    def _save_report(self, path: Path, record: dict[str, Any]) -> None:
         write_json(
             path,
             {
-                "config": config,
+                **record,
                 "iterations": [dataclasses.asdict(r) for r in self.history],
                 "certificate": self.certificate.to_dict() if self.certificate else None,
+                "certificate_looks": [look.to_dict() for look in self.looks],
                 "sessions": self.sessions,
             },
         )
@@ -120,6 +124,7 @@ class LoopState:
             visited=visited,
             history=history,
             certificate=Certificate(**report["certificate"]) if report.get("certificate") else None,
+            looks=[Certificate(**look) for look in report.get("certificate_looks", [])],
             sessions=report.get("sessions", []),  # none recorded before sessions were
         )
         return state, report["config"]
