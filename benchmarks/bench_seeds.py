@@ -7,12 +7,19 @@ Run: ``python -m benchmarks.bench_seeds [--seeds 0 1 2 3 4] [--quick] [--output-
 otherwise); its final policy is then judged on ``FRESH_SAMPLES`` uniform starts of X0 drawn
 with ``FRESH_SEED``, a set that neither the run's falsifier, its validation nor its
 certificate used, beside the run's own certificate from
-``report.json``. With ``--output-dir``, a seed whose run there went to the end is judged, not
+``report.json`` (and how many looks the run's certificate took), and on ``SHELL_SAMPLES``
+starts of the shell between X0 and X0 inflated by the problem's default margin (seed
+``SHELL_SEED``): where networks trained on X0 alone kept violating regions whose edges
+reach into X0. With ``--output-dir``, a seed whose run there went to the end is judged, not
 run again. A second table gives each run's work and its cost (:mod:`benchmarks.work`).
 
 The table counts, per run, the iterations whose counter-examples the falsifier missed (found
 by the validation, or by the final search), and gives what the final search of the final
 network found.
+
+The margin's measurement (issue 45): ``--seeds 0 1 2 3 4 5 6 7 8 9 --output-dir B --baseline A
+--baseline-flags "--margin 0"``: the defaults against the loop on X0 alone, on the same
+fresh starts and the same shell.
 
 To try a lever: ``--trainer-flags "--neigh-budget 256" --output-dir B --baseline A``, where
 ``A`` holds the defaults' runs of the same seeds (an earlier ``--output-dir``); the two sets'
@@ -43,11 +50,12 @@ from benchmarks.common import (
     learner_layers,
     load_note,
     run_trainer,
+    shell_starts,
     write_section,
 )
 from cegil_gym.problems import Problem, make_problem
 from trainers.cegil_dagger import EXIT_CODES, config_from_flags
-from trainers.certificate import Certificate, certify
+from trainers.certificate import Certificate, certify, judge
 from trainers.config import Config, flat_settings
 from trainers.evaluate import load_controller
 from trainers.run import NO_COUNTER_EXAMPLE
@@ -55,6 +63,10 @@ from trainers.storage import write_json
 
 FRESH_SEED = 20261215
 """Seed of the judging starts: not the held-out certificate's (12345), nor a run's streams."""
+SHELL_SEED = 20261225
+"""Seed of the shell's starts (X0 inflated by the problem's default margin, minus X0)."""
+SHELL_SAMPLES = 100_000
+"""Starts of the shell that judge each final network, the same for every arm."""
 FRESH_SAMPLES = 1_000_000
 """Fresh uniform starts that judge each final network: ten times the certificate's, to see
 violating sets of ~1e-5 of X0 that a clean certificate of 100,000 can miss."""
@@ -104,7 +116,8 @@ def judge_run(run_dir: Path, samples: int, code: int | None = None) -> dict[str,
     report = json.loads((run_dir / "report.json").read_text())
     rows, config = report["iterations"], flat_settings(report["config"])
     torch.set_num_threads(config["torch_threads"])
-    fresh = fresh_verdict(run_dir, run_problem(config), samples)
+    problem = run_problem(config)
+    fresh = fresh_verdict(run_dir, problem, samples)
     return {
         "seed": config["seed"],
         "status": rows[-1]["status"],
@@ -113,6 +126,8 @@ def judge_run(run_dir: Path, samples: int, code: int | None = None) -> dict[str,
         "solves": sum(r["expert_solves"] for r in rows),
         "wall": iterations_wall(rows),
         "fresh": fresh,
+        "shell": shell_verdict(run_dir, problem, min(samples, SHELL_SAMPLES)),
+        "looks": len(report.get("certificate_looks", [])) or int(bool(report.get("certificate"))),
         "missed": missed_by_the_falsifier(rows),
         "final_search": final_search(rows),
         "certificate": report.get("certificate"),
@@ -139,6 +154,28 @@ def fresh_verdict(run_dir: Path, problem: Problem, samples: int) -> Certificate:
     fresh, _ = certify(load_controller(run_dir / "policy.pt"), problem, samples, seed=FRESH_SEED)
     write_json(path, fresh.to_dict())
     return fresh
+
+
+def default_margin(problem: Problem) -> float:
+    """The margin the problem's settings give its runs, whose shell judges every arm; 0.05
+    for a problem that sets none (so that its shell is still looked at)."""
+    return problem.settings.get("margin", 0.05)
+
+
+def shell_verdict(run_dir: Path, problem: Problem, samples: int) -> Certificate:
+    """The final network's verdict on ``samples`` starts of the shell between X0 and X0
+    inflated by :func:`default_margin` (:func:`~benchmarks.common.shell_starts`, seed
+    :data:`SHELL_SEED`): where the violations of networks trained on X0 alone came from.
+    Kept in the run directory, like :func:`fresh_verdict`."""
+    margin = default_margin(problem)
+    path = run_dir / f"shell_{SHELL_SEED}_{margin:g}_{samples}.json"
+    if path.exists():
+        return Certificate(**json.loads(path.read_text()))
+    starts = shell_starts(problem, margin, samples, SHELL_SEED)
+    rho = judge(load_controller(run_dir / "policy.pt"), problem, starts).robustness
+    verdict = Certificate.from_robustness(rho, 0.95, SHELL_SEED)
+    write_json(path, verdict.to_dict())
+    return verdict
 
 
 def missed_by_the_falsifier(rows: Sequence[Mapping[str, Any]]) -> dict[str, int]:
@@ -168,25 +205,29 @@ def table(rows: Sequence[dict[str, Any]]) -> str:
         "| seed | final status | exit | iterations | missed by the falsifier: found by the "
         "validation / final search | expert solves | wall of the iterations | final search "
         "of the final network: cex (min rho) | violations, "
-        f"{samples:,} fresh starts (min rho) | certificate: violations, bound (95%) |",
-        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        f"{samples:,} fresh starts (min rho) | violations, {rows[0]['shell'].samples:,} "
+        "starts of the shell (min rho) | certificate: looks; violations, bound |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         cert = r["certificate"]
         certified = (
             "-"
             if cert is None
-            else f"{cert['violations']} of {cert['samples']:,}, {cert['upper_bound']:.1e}"
+            else f"{r['looks']}; {cert['violations']} of {cert['samples']:,}, "
+            f"{cert['upper_bound']:.1e} ({100 * cert['confidence']:.4g}%)"
         )
         missed = r["missed"]
         lines.append(
             f"| {r['seed']} | {r['status']} | {r['code']} | {r['iterations']} | "
             f"{missed['validation']} / {missed['final search']} | "
             f"{r['solves']:,} | {r['wall'] / 60:.1f} min | {r['final_search']} | "
-            f"{r['fresh'].violations} ({r['fresh'].rho_min:+.3f}) | {certified} |"
+            f"{r['fresh'].violations} ({r['fresh'].rho_min:+.3f}) | "
+            f"{r['shell'].violations} ({r['shell'].rho_min:+.3f}) | {certified} |"
         )
     total = [sum(r["missed"][k] for r in rows) for k in ("validation", "final search")]
-    lines.append(f"| all | | | | {total[0]} / {total[1]} | | | | | |")
+    fresh, shell = (sum(r[k].violations for r in rows) for k in ("fresh", "shell"))
+    lines.append(f"| all | | | | {total[0]} / {total[1]} | | | | {fresh} | {shell} | |")
     return "\n".join(lines)
 
 
@@ -231,13 +272,15 @@ def comparison(rows: Sequence[dict[str, Any]], baseline: dict[int, dict[str, Any
     final network's violations of the fresh starts, modelled seconds and their ratio."""
     costs = work.unit_costs(r["report_iterations"] for r in [*baseline.values(), *rows])
     lines = [
-        "| seed | iterations, baseline / these | missed by the falsifier (found by the "
+        "| seed | iterations, baseline / these | expert solves, baseline / these | "
+        "certificate looks, baseline / these | missed by the falsifier (found by the "
         f"validation), baseline / these | violations of the {rows[0]['fresh'].samples:,} fresh "
-        "starts, baseline / these | modelled s, baseline | modelled s, these "
+        f"starts, baseline / these | violations of the {rows[0]['shell'].samples:,} starts of "
+        "the shell, baseline / these | modelled s, baseline | modelled s, these "
         "| these / baseline |",
-        "|---:|---:|---:|---:|---:|---:|---:|",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    totals, missed, fresh = [0.0, 0.0], [0, 0], [0, 0]
+    totals, missed, fresh, shell = [0.0, 0.0], [0, 0], [0, 0], [0, 0]
     for r in rows:
         pair = (baseline[r["seed"]], r)
         seconds = [
@@ -248,13 +291,18 @@ def comparison(rows: Sequence[dict[str, Any]], baseline: dict[int, dict[str, Any
         missed = [m + n for m, n in zip(missed, misses, strict=True)]
         violations = [x["fresh"].violations for x in pair]
         fresh = [m + n for m, n in zip(fresh, violations, strict=True)]
+        outside = [x["shell"].violations for x in pair]
+        shell = [m + n for m, n in zip(shell, outside, strict=True)]
         lines.append(
-            f"| {r['seed']} | {pair[0]['iterations']} / {r['iterations']} | {misses[0]} / "
-            f"{misses[1]} | {violations[0]} / {violations[1]} | {seconds[0]:.0f} | "
+            f"| {r['seed']} | {pair[0]['iterations']} / {r['iterations']} | "
+            f"{pair[0]['solves']:,} / {r['solves']:,} | {pair[0]['looks']} / {r['looks']} | "
+            f"{misses[0]} / {misses[1]} | {violations[0]} / {violations[1]} | "
+            f"{outside[0]} / {outside[1]} | {seconds[0]:.0f} | "
             f"{seconds[1]:.0f} | {seconds[1] / seconds[0]:.3f} |"
         )
     lines.append(
-        f"| all | - | {missed[0]} / {missed[1]} | {fresh[0]} / {fresh[1]} | {totals[0]:.0f} | "
+        f"| all | - | - | - | {missed[0]} / {missed[1]} | {fresh[0]} / {fresh[1]} | "
+        f"{shell[0]} / {shell[1]} | {totals[0]:.0f} | "
         f"{totals[1]:.0f} | {totals[1] / totals[0]:.3f} |"
     )
     return "\n".join(lines) + f"\n\nUnit costs over both sets: {work.describe_costs(costs)}."

@@ -13,13 +13,16 @@ import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from trainers.config import DEFAULT_NET_ARCH, HIDDEN_PRESETS
 from trainers.environment import cpu_name
 from trainers.quick import QUICK_TRAINER_FLAGS as QUICK_TRAINER_FLAGS  # the quick modes' run
+
+if TYPE_CHECKING:
+    from cegil_gym.problems import Problem
 
 BENCHMARKS_MD = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
 
@@ -109,6 +112,21 @@ def layers_label(widths: Sequence[int] | None) -> str:
     if len(set(widths)) == 1:
         return f"{len(widths)} x {widths[0]}"
     return " - ".join(map(str, widths))
+
+
+def shell_starts(problem: Problem, margin: float, samples: int, seed: int) -> np.ndarray:
+    """``samples`` uniform starts of the shell between X0 and X0 inflated by ``margin``
+    (:meth:`~cegil_gym.problems.Problem.with_margin`): uniform starts of the inflated set,
+    those inside X0 dropped, drawn from ``default_rng(seed)``."""
+    from trainers.certificate import uniform_starts
+
+    outer, x0 = problem.with_margin(margin).x0, problem.x0
+    rng = np.random.default_rng(seed)
+    kept: list[np.ndarray] = []
+    while sum(map(len, kept)) < samples:
+        draw = uniform_starts(outer, samples, rng)
+        kept.append(draw[~x0.contains(draw)])
+    return np.concatenate(kept)[:samples]
 
 
 def write_section(title: str, body: str, command: str) -> None:
