@@ -278,6 +278,20 @@ class Problem:
         return observations[..., : self.state_dim], observations[..., self.state_dim :]
 
 
+def margin_label(margin: float | Sequence[float]) -> str:
+    """How the iteration line and report.md name X0 inflated by ``margin``.
+
+    >>> margin_label(0.0), margin_label(0.05), margin_label([0.05, 0.1, 0.05, 0.05])
+    ('X0', 'X0 + 5%', 'X0 + [5, 10, 5, 5]%')
+    """
+    shares = np.atleast_1d(np.asarray(margin, dtype=np.float64)) * 100
+    if not shares.any():
+        return "X0"
+    if shares.size == 1:
+        return f"X0 + {shares[0]:g}%"
+    return f"X0 + [{', '.join(f'{v:g}' for v in shares)}]%"
+
+
 # -- the registry ----------------------------------------------------------------------------
 
 Factory = Callable[..., Problem]

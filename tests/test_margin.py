@@ -18,8 +18,12 @@ from cegil_gym.stl import parse
 from tests.conftest import TINY_RUN
 from tests.test_certificate import _second_iteration, _trained_run
 from trainers.cegil_dagger import EXIT_CODES, main
+from trainers.certificate import certify
+from trainers.evaluate import load_controller
+from trainers.evaluate import main as evaluate_main
 from trainers.iteration import CERTIFICATE, VALIDATION
 from trainers.run import CERTIFICATE_VIOLATED, NEW_DATA, NO_COUNTER_EXAMPLE
+from trainers.verify.__main__ import parse_x0
 
 
 def test_a_box_grows_on_its_free_sides_within_the_state_box() -> None:
@@ -135,3 +139,31 @@ def test_a_run_whose_certificate_finds_violations_does_not_end_no_counter_exampl
     assert report["certificate"] == looks[1]
     assert "look 2 of at most 2" in out and "Bonferroni: 95% for the run" in out
     assert out.splitlines()[-2].startswith(CERTIFICATE_VIOLATED)
+
+
+def test_the_tiny_run_samples_the_robot_s_margin_and_says_so(tiny_run, capsys) -> None:
+    """The flying robot's default margin (5%): report.json records both sets, each iteration
+    names the one it sampled, and ``trainers.evaluate --x0 margin`` judges that one."""
+    directory, _ = tiny_run
+    report = json.loads((directory / "report.json").read_text())
+    robot = make_problem("FlyingRobot-v0")
+    inflated = robot.with_margin(0.05).x0
+    assert report["config"]["margin"] == 0.05
+    assert report["x0"] == {"low": robot.x0.low.tolist(), "high": robot.x0.high.tolist()}
+    assert report["training_x0"]["high"] == inflated.high.tolist()
+    assert report["training_x0"]["name"] == "X0 + 5%"
+    assert {r["sampled"] for r in report["iterations"]} == {"X0 + 5%"}
+    code = evaluate_main([str(directory), "--x0", "margin", "--samples", "40", "--seed", "7"])
+    assert code in (0, 1)
+    out = capsys.readouterr().out
+    assert "of 40 uniform starts of X0 + 5% violate" in out and "corners of X0 + 5%: " in out
+    policy = load_controller(directory / "policy.pt")
+    by_hand, _ = certify(policy, robot.with_margin(0.05), 40, seed=7)
+    assert f"{by_hand.violations} of 40 uniform starts of X0 + 5%" in out
+
+
+def test_verify_names_the_margin_s_set() -> None:
+    robot = make_problem("FlyingRobot-v0")
+    box = parse_x0("margin", robot, 0.05)
+    assert box.low.tolist() == robot.with_margin(0.05).x0.low.tolist()
+    assert parse_x0("margin", robot).low.tolist() == robot.x0.low.tolist()  # no margin: X0

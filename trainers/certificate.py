@@ -194,6 +194,9 @@ class Certificate:
     :param iteration: the iteration whose network it certifies (None: not a run's).
     :param violating_starts: the violating starts, worst first (at most
         :data:`KEPT_VIOLATIONS`): the loop replays them as counter-examples.
+    :param drawn_from: the set the starts were drawn from: X0, or X0 and a margin
+        (``trainers.evaluate --x0 margin``), as :func:`~cegil_gym.problems.margin_label`
+        names it.
     """
 
     samples: int
@@ -208,6 +211,7 @@ class Certificate:
     looks: int = 1
     iteration: int | None = None
     violating_starts: list[list[float]] = field(default_factory=list)
+    drawn_from: str = "X0"
 
     @classmethod
     def from_robustness(
@@ -245,9 +249,10 @@ class Certificate:
             else ""
         )
         return (
-            f"{self.violations} of {self.samples:,} uniform starts of X0 violate Phi(p_bar) "
-            f"(seed {self.seed}): P(violation) <= {self.upper_bound:.2e} at "
-            f"{100 * self.confidence:.4g}% confidence, for a start drawn uniformly from X0 "
+            f"{self.violations} of {self.samples:,} uniform starts of {self.drawn_from} violate "
+            f"Phi(p_bar) (seed {self.seed}): P(violation) <= {self.upper_bound:.2e} at "
+            f"{100 * self.confidence:.4g}% confidence, for a start drawn uniformly from "
+            f"{self.drawn_from} "
             f"(not a guarantee for every start){looks}; rho min {self.rho_min:+.3f}, "
             f"1% {self.rho_q01:+.3f}, median {self.rho_median:+.3f}"
         )
@@ -270,11 +275,12 @@ def certify(
     looks: int = 1,
     iteration: int | None = None,
     seed: int | None = None,
+    drawn_from: str = "X0",
     executor: Executor = IN_PROCESS,
 ) -> tuple[Certificate, Judgement]:
     """The certificate of ``policy`` on ``samples`` held-out uniform starts of the problem's
-    X0, and their rho: look ``look`` of at most ``looks``, on starts of its own
-    (``seed``, by default :func:`look_seed`), its bound at confidence
+    X0 (named ``drawn_from``), and their rho: look ``look`` of at most ``looks``, on starts
+    of its own (``seed``, by default :func:`look_seed`), its bound at confidence
     1 - (1 - ``confidence``) / ``looks``."""
     seed = look_seed(look) if seed is None else seed
     starts = uniform_starts(problem.x0, samples, np.random.default_rng(seed))
@@ -283,6 +289,6 @@ def certify(
     worst = bad[np.argsort(judgement.robustness[bad], kind="stable")][:KEPT_VIOLATIONS]
     certificate = Certificate.from_robustness(
         judgement.robustness, 1 - (1 - confidence) / looks, seed, look=look, looks=looks,
-        iteration=iteration, violating_starts=starts[worst].tolist(),
+        iteration=iteration, violating_starts=starts[worst].tolist(), drawn_from=drawn_from,
     )  # fmt: skip
     return certificate, judgement

@@ -11,7 +11,8 @@ certificate (the Clopper-Pearson upper bound on the probability that a start dra
 from X0 violates Phi(p_bar); not a guarantee for every start), the corners' verdict and the
 worst start. Exit code 0 if no start violates, 1 otherwise. ``--policy`` judges another file
 of the run's policy: a ``.pt``, or an ``.onnx`` / ``.npz`` export of ``trainers.export``, so that
-the certificate is that of the deployed artefact itself.
+the certificate is that of the deployed artefact itself. ``--x0 margin`` judges X0 inflated by
+the run's ``--margin`` (the set its loop sampled) instead of the requirement's X0.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import numpy as np
 from cegil_gym.deploy import ExportedPolicy
 from cegil_gym.errors import CheckpointError
 from cegil_gym.executors import local
-from cegil_gym.problems import Box, make_problem
+from cegil_gym.problems import Box, make_problem, margin_label
 from cegil_gym.rollout import Policy
 from trainers.certificate import HELD_OUT_SEED, Judgement, certify, judge
 from trainers.config import CertificateSettings
@@ -79,6 +80,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--policy", type=Path, help="a .pt, .onnx or .npz policy (default: RUN_DIR/policy.pt)"
     )
     parser.add_argument(
+        "--x0", choices=("training", "margin"), default="training",
+        help="the starts' set: training, the requirement's X0 (default), or margin, X0 "
+        "inflated by the run's --margin, where its loop sampled",
+    )  # fmt: skip
+    parser.add_argument(
         "--n-jobs", type=int, default=usable_cores(),
         help="worker processes that simulate the batches, one thread each, as the trainer's "
         "validation (default: the cores this process may use)",
@@ -103,15 +109,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"need --samples >= 1 and 0 < --confidence < 1, got {samples}, {confidence}")
     set_torch_threads_to_usable_cores()
     problem = make_problem(config.problem, **config.problem_kwargs)
+    drawn_from = "X0"
+    if args.x0 == "margin":
+        problem, drawn_from = problem.with_margin(config.margin), margin_label(config.margin)
     seed = fresh_seed() if args.seed is None else args.seed
     certificate, uniform = certify(
-        policy, problem, samples, confidence=confidence, seed=seed, executor=local(args.n_jobs)
-    )
+        policy, problem, samples, confidence=confidence, seed=seed, drawn_from=drawn_from,
+        executor=local(args.n_jobs),
+    )  # fmt: skip
     at_corners = judge(policy, problem, corner_starts(problem.x0))
     print(f"certificate: {certificate.summary()}")
     print(f"uniform starts: {worst(uniform)}")
-    print(f"corners of X0: {at_corners.violations} of {len(at_corners.starts)} violate; "
-          f"{worst(at_corners)}")  # fmt: skip
+    print(f"corners of {drawn_from}: {at_corners.violations} of {len(at_corners.starts)} "
+          f"violate; {worst(at_corners)}")  # fmt: skip
     return 0 if certificate.violations == 0 and at_corners.violations == 0 else 1
 
 

@@ -19,7 +19,7 @@ import torch
 from stable_baselines3.common.base_class import BasePolicy
 
 from cegil_gym.executors import Executor
-from cegil_gym.problems import Problem
+from cegil_gym.problems import Problem, margin_label
 from cegil_gym.rollout import Policy, RolloutOptions, Settle, Trajectory, rollout
 from cegil_gym.stl.mining import similarity_from_fronts
 from trainers.certificate import judge, validate
@@ -62,20 +62,6 @@ def stream_seed(seed: int, k: int, stream: int) -> int:
     """One integer seed of the stream (seed, k, stream), for the APIs that take an int
     (``torch.manual_seed``, :func:`trainers.policies.fit_policy`)."""
     return int(np.random.SeedSequence((seed, k, stream)).generate_state(1, np.uint64)[0])
-
-
-def margin_label(margin: float | Sequence[float]) -> str:
-    """How the iteration line and report.md name X0 inflated by ``margin``.
-
-    >>> margin_label(0.0), margin_label(0.05), margin_label([0.05, 0.1, 0.05, 0.05])
-    ('X0', 'X0 + 5%', 'X0 + [5, 10, 5, 5]%')
-    """
-    shares = np.atleast_1d(np.asarray(margin, dtype=np.float64)) * 100
-    if not shares.any():
-        return "X0"
-    if shares.size == 1:
-        return f"X0 + {shares[0]:g}%"
-    return f"X0 + [{', '.join(f'{v:g}' for v in shares)}]%"
 
 
 class Helpers:

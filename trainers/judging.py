@@ -180,6 +180,7 @@ class RunJudgement:
     :param sigma: sigma(expert, network) over the whole parameter box.
     :param certificate: the run's certificate (computed here if it has none).
     :param robustness: rho of each of the certificate's held-out starts.
+    :param looks: every certificate the run took (``report.json``'s ``certificate_looks``).
     """
 
     config: Config
@@ -191,6 +192,7 @@ class RunJudgement:
     sigma: float
     certificate: Certificate
     robustness: np.ndarray
+    looks: list[Certificate]
 
 
 def judge_run(
@@ -233,6 +235,7 @@ def judge_run(
         sigma=similarity_from_fronts(reference.front, front),
         certificate=certificate,
         robustness=robustness,
+        looks=[Certificate(**look) for look in run.get("certificate_looks", [])],
     )
 
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from cegil_gym.errors import CheckpointError, InputError, SpecificationError
 from cegil_gym.executors import Executor, connect
-from cegil_gym.problems import Problem
+from cegil_gym.problems import Problem, margin_label
 from cegil_gym.specs import PSTLSpec
 from cegil_gym.stl.mining import ParetoFront, similarity_from_fronts
 from cegil_gym.stl.semantics import violated
@@ -320,6 +320,9 @@ def key_numbers(judged: RunJudgement, sigma_slice: float) -> dict[str, str]:
         "learner": f"{config.policy} ({config.algorithm}; eps {config.eps}, k_max {config.k_max}, "
         f"falsification {config.falsify.method}, budget {config.falsify.budget}, validation "
         f"{config.validation.starts:,} starts, final search {config.falsify.final_search:,})",
+        "sampled by the loop": f"{margin_label(config.margin)} (margin {config.margin}): the "
+        "epsilon-net, the falsifier, the validation and the final search; the certificate and "
+        "sigma judge X0",
         "sigma(C, N), whole box": f"{judged.sigma:.4f}",
         "what sigma means": "vol False(N) / vol False(C), the volume of the parameter "
         "valuations the learner N violates over the expert C's: 1 is the expert's, larger is "
@@ -334,8 +337,15 @@ def key_numbers(judged: RunJudgement, sigma_slice: float) -> dict[str, str]:
         f"held-out i.i.d. uniform starts of X0 (seed {certificate.seed}, the starts of "
         "`python -m trainers.evaluate`)",
         "certificate": f"P(violation) <= {certificate.upper_bound:.2e} at "
-        f"{100 * certificate.confidence:g}% confidence (Clopper-Pearson): the probability that "
-        "a start drawn uniformly from X0 violates Phi(p_bar), not a guarantee for every start",
+        f"{100 * certificate.confidence:.4g}% confidence (Clopper-Pearson): the probability that "
+        "a start drawn uniformly from X0 violates Phi(p_bar), not a guarantee for every start; "
+        f"look {certificate.look} of at most {certificate.looks}, each at 1 - delta / "
+        f"{certificate.looks} (Bonferroni: {100 * certificate.run_confidence:.3g}% for the run)",
+        "certificate looks": "; ".join(
+            f"iteration {look.iteration}: {look.violations} of {look.samples:,} (seed {look.seed})"
+            for look in judged.looks
+        )
+        or "-",
         "robustness min / 1% / median": f"{certificate.rho_min:+.4f} / "
         f"{certificate.rho_q01:+.4f} / {certificate.rho_median:+.4f}",
         "dataset": f"{last.dataset_size} samples",

@@ -8,7 +8,9 @@ directory of ``trainers.cegil_dagger`` (its ``policy.pt`` and problem; the resul
 its ``report.json`` as ``"verification"``, the partition's picture to ``verification.png``
 and report.md) or a ``.pt`` / ``.npz`` policy file with
 ``--problem`` (default ``FlyingRobot-v0``). ``--x0`` is ``training`` (the problem's X0, the
-default), a named set of the problem (``published`` for the ACC: ARCH-COMP's), or
+default), ``margin`` (X0 inflated by the run's ``--margin``, a policy file's problem's
+default: where the loop sampled), a named set of the problem (``published`` for the ACC:
+ARCH-COMP's), or
 ``LOW:HIGH,...`` per state (``V`` for a fixed one). ``--partition N`` splits each free side
 into N equal parts and stops there; ``--time-limit S`` (default 60) starts from X0 whole and
 bisects the unknown boxes until S seconds are up. ``--json`` prints one JSON object. Exit
@@ -45,8 +47,8 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m trainers.verify", description=__doc__)
     add_target_arguments(parser, ".pt or .npz")
     parser.add_argument(
-        "--x0", default="training", help="training, a named set of the problem (e.g. "
-        "published), or LOW:HIGH,... per state"
+        "--x0", default="training", help="training (X0), margin (X0 and the run's margin), "
+        "a named set of the problem (e.g. published), or LOW:HIGH,... per state"
     )  # fmt: skip
     limit = parser.add_mutually_exclusive_group()
     limit.add_argument("--partition", type=int, help="N equal parts per free side of X0")
@@ -59,13 +61,14 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def parse_x0(text: str, problem: Problem) -> Box:
-    """``--x0``: a set's name or ``LOW:HIGH,...`` per state, inside the state box.
+def parse_x0(text: str, problem: Problem, margin: float | list[float] = 0.0) -> Box:
+    """``--x0``: a set's name or ``LOW:HIGH,...`` per state, inside the state box; the set
+    ``margin`` is X0 inflated by ``margin`` (the run's ``--margin``).
 
     :raises ConfigurationError: naming the set, the state or the bound that is wrong.
     """
     extra = problem.reachability.x0_sets if problem.reachability else {}
-    named = {"training": problem.x0, **extra}
+    named = {"training": problem.x0, "margin": problem.with_margin(margin).x0, **extra}
     if text in named:
         return named[text]
     parts = text.split(",")
@@ -132,13 +135,13 @@ def _target(args: argparse.Namespace) -> tuple[Network, Policy, Problem, Box]:
 
     :raises InputError: naming what is wrong.
     """
-    _, problem, path = resolve_target(args)
+    config, problem, path = resolve_target(args)
     if problem.reachability is None:
         raise ConfigurationError(
             f"problem {problem.id!r} gives no reachability model (Problem.reachability), "
             "so it cannot be verified"
         )
-    x0 = parse_x0(args.x0, problem)
+    x0 = parse_x0(args.x0, problem, config.margin)
     network, policy = load_network(path)
     if network.obs_dim != problem.state_dim + problem.action_dim or network.act_dim != (
         problem.action_dim
