@@ -1,10 +1,17 @@
 """Solve times of the NMPC expert, closed-loop traces per minute (fatrop/IPOPT, SX/MX, with and
 without JIT), how often a cold solve fails at the states that imitation asks about, without
-and with the expert's ladder of retries, and how often fatrop's action is IPOPT's there.
+and with the expert's ladder of retries, how often fatrop's action is IPOPT's there, and how
+often the trainer's expert fails a cold solve on the training margin: from the corners and
+faces of X0 inflated by the trainer's ``--margin`` (the problem's default, 0.05 of each free
+side), the set the CEGIL loop samples.
 
 Run: ``python -m benchmarks.bench_expert``; writes the "Expert (NMPC)" section of BENCHMARKS.md.
-Targets on a 2-core machine: warm median <= 3 ms per step, one 15 s trace (38 steps) <= 0.2 s;
-no failed cold solve with the ladder.
+``python -m benchmarks.bench_expert --margin-only [--margin M] [--states N]`` runs only the
+check on the training margin (N states, default 1,000: the 2^4 corners of the inflated X0's
+free coordinates, the rest uniform on its faces; about a minute) and writes its own "Expert on
+the training margin" section; ``--quick`` (40 such states with ``--margin-only``) writes
+nothing. Targets on a 2-core machine: warm median <= 3 ms per step, one 15 s trace (38 steps)
+<= 0.2 s; no failed cold solve with the ladder, at the learners' states and on the margin.
 
 The learners whose rollouts give the failure benchmark its states are trained here by the
 trainer itself at small settings (about a minute), so the figures rebuild on a clean machine.
@@ -185,6 +192,33 @@ def cold_solves(expert: FlyingRobotMPC, observations: np.ndarray, n_jobs: int) -
         return ColdSolves.concat(parallel(delayed(solve_cold)(expert, c) for c in chunks))
 
 
+SOLVES_HEADER = (
+    "| states | solves | expert | failures | retried, rescued by | iterations median / p99 / "
+    "max | ms median / p99 / max (wall) | CPU ms median / p99 |",
+    "|---|---:|---|---:|---|---:|---:|---:|",
+)
+"""The header of a table of :func:`solves_row` rows."""
+
+
+def solves_row(states: str, expert: str, solves: ColdSolves, part: slice = slice(None)) -> str:
+    """One row of a cold-solve table (:data:`SOLVES_HEADER`): the solves of ``part`` of the
+    ``states`` set by the ``expert``; failures with their share, the retried solves and how
+    many each rung rescued, iterations and wall and CPU times (all attempts of a solve)."""
+    retried = solves.retried[part]
+    rescued = ", ".join(f"{k}: {v}" for k, v in solves.rescues(part).items())
+    count = len(solves.iterations[part])
+    failures = int(solves.failed[part].sum())
+    iters = np.percentile(solves.iterations[part], [50, 99, 100])
+    wall = np.percentile(solves.ms[0, part], [50, 99, 100])
+    cpu = np.percentile(solves.ms[1, part], [50, 99])
+    return (
+        f"| {states} | {count:,} | {expert} | {failures} ({failures / count:.2%}) | "
+        f"{int(retried.sum())}{f' ({rescued})' if rescued else ''} | "
+        f"{' / '.join(f'{i:.0f}' for i in iters)} | "
+        f"{' / '.join(f'{t:.1f}' for t in wall)} | {' / '.join(f'{t:.1f}' for t in cpu)} |"
+    )
+
+
 def learner_observations(flags: list[str], n: int, folder: Path, seed: int) -> np.ndarray:
     """``n`` observations of a learner's closed loops from uniform starts in X0.
 
@@ -236,11 +270,7 @@ def failure_tables(
     before = after.with_rows(rows, alone)
     ipopt = cold_solves(FlyingRobotMPC(on_failure="flag", solver="ipopt"), observations, n_jobs)
 
-    table = [
-        "| states | solves | expert | failures | retried, rescued by | iterations median / p99 / "
-        "max | ms median / p99 / max (wall) | CPU ms median / p99 |",
-        "|---|---:|---|---:|---|---:|---:|---:|",
-    ]
+    table = list(SOLVES_HEADER)
     bounds = np.cumsum([0, *(len(s) for s in states.values())])
     sets = {name: slice(a, b) for name, a, b in zip(states, bounds[:-1], bounds[1:], strict=True)}
     sets["all"] = slice(None)
@@ -248,19 +278,7 @@ def failure_tables(
     passes = {f"{solver}, no ladder": before, f"{solver}, ladder": after, "ipopt, ladder": ipopt}
     for name, part in sets.items():
         for label, solves in passes.items():
-            retried = solves.retried[part]
-            rescued = ", ".join(f"{k}: {v}" for k, v in solves.rescues(part).items())
-            count = len(solves.iterations[part])
-            failures = int(solves.failed[part].sum())
-            iters = np.percentile(solves.iterations[part], [50, 99, 100])
-            wall = np.percentile(solves.ms[0, part], [50, 99, 100])
-            cpu = np.percentile(solves.ms[1, part], [50, 99])
-            table.append(
-                f"| {name} | {count:,} | {label} | {failures} ({failures / count:.2%}) | "
-                f"{int(retried.sum())}{f' ({rescued})' if rescued else ''} | "
-                f"{' / '.join(f'{i:.0f}' for i in iters)} | "
-                f"{' / '.join(f'{t:.1f}' for t in wall)} | {' / '.join(f'{t:.1f}' for t in cpu)} |"
-            )
+            table.append(solves_row(name, label, solves, part))
             print(table[-1], flush=True)
 
     reference = FlyingRobotMPC(tol=1e-10, max_iter=3000, ladder=(), solver="ipopt")
@@ -309,6 +327,83 @@ def agreement_table(default: ColdSolves, ipopt: ColdSolves, sets: dict[str, slic
         )
         print(table[-1], flush=True)
     return "\n".join(table)
+
+
+MARGIN_SEED = 6
+"""Seed of the face draws of :func:`margin_states`."""
+
+
+def margin_states(n: int, margin: float, seed: int = MARGIN_SEED) -> np.ndarray:
+    """``n`` observations on the faces and corners of the flying robot's X0 inflated by
+    ``margin`` (:meth:`~cegil_gym.problems.Problem.with_margin`, the set the trainer's
+    ``--margin`` samples), each with a zero previous action, as a reset gives: first the 2^d
+    corners of its d free coordinates (:func:`trainers.falsify.corners` order), then points
+    drawn uniformly on its faces (one free coordinate at its low or high end, each face
+    equally likely, the others uniform), from ``default_rng(seed)``.
+
+    :raises ValueError: ``n`` smaller than the corners' count.
+    """
+    from benchmarks.bench_landscape import face_starts  # imports torch: not in the workers
+    from trainers.falsify import corners, from_unit
+
+    problem = make_problem("FlyingRobot-v0")
+    x0 = problem.with_margin(margin).x0
+    d = int((~x0.fixed).sum())
+    if n < 2**d:
+        raise ValueError(f"{n} states cannot hold the {2**d} corners of X0's {d} free sides")
+    u = np.concatenate([corners(d), face_starts(d, n - 2**d, np.random.default_rng(seed))])
+    return np.hstack([from_unit(x0, u), np.zeros((n, problem.action_dim))])
+
+
+def margin_check(n: int, margin: float, n_jobs: int) -> tuple[str, int]:
+    """Cold solves of :func:`margin_states` by the trainer's expert with its ladder, as
+    :func:`failure_tables` solves its states; (a paragraph that says what was solved, with
+    its one-row table, failures)."""
+    problem = make_problem("FlyingRobot-v0")
+    x0 = problem.with_margin(margin).x0
+    free = [name for name, fixed in zip(problem.state_names, x0.fixed, strict=True) if not fixed]
+    corner_count = 2 ** len(free)
+    observations = margin_states(n, margin)
+    solves = cold_solves(FlyingRobotMPC(on_failure="flag"), observations, n_jobs)
+    expert = f"{default_nlp_solver()}, ladder"
+    row = solves_row("faces and corners of the inflated X0", expert, solves)
+    print(row, flush=True)
+    failures = int(solves.failed.sum())
+    sides = ", ".join(
+        f"{name} {low:+.4g} .. {high:+.4g}"
+        for name, low, high in zip(problem.state_names, x0.low, x0.high, strict=True)
+        if name in free
+    )
+    fixed = ", ".join(
+        f"{name} = {low:g}"
+        for name, low, fixed_ in zip(problem.state_names, x0.low, x0.fixed, strict=True)
+        if fixed_
+    )
+    text = (
+        f"Cold solves on the training margin: {n:,} states of X0 inflated by {margin:g} of each "
+        f"free side (`problem.with_margin({margin:g}).x0`, the set that the trainer's "
+        f"`--margin {margin:g}` samples; {sides}; {fixed} fixed), previous action zero, as a "
+        f"reset gives: all {corner_count} corners of its {len(free)} free coordinates "
+        f"({', '.join(free)}), then {n - corner_count:,} drawn uniformly on its "
+        f"{2 * len(free)} faces (one free coordinate at its low or high end, each face equally "
+        f"likely, the others uniform; seed {MARGIN_SEED}). Each is solved cold "
+        f"(`episode_start=True`) by the trainer's expert ({trainer_expert()}) with its ladder "
+        f'(`FlyingRobotMPC(on_failure="flag")`) in {n_jobs} loky workers, so wall times '
+        "include sharing the cores; iterations and times of a solve count all its attempts. "
+        f"Target: 0 failures, {'met' if failures == 0 else 'not met'} "
+        f"({failures} of {n:,} failed).\n\n" + "\n".join([*SOLVES_HEADER, row])
+    )
+    return text, failures
+
+
+def margin_command(args: argparse.Namespace, default_margin: float) -> str:
+    """The command line that reproduces a run with ``args`` (flags at their default left out)."""
+    flags = ["--margin-only"] if args.margin_only else []
+    if args.margin != default_margin:
+        flags += ["--margin", f"{args.margin:g}"]
+    if args.states is not None:
+        flags += ["--states", str(args.states)]
+    return " ".join(["python -m benchmarks.bench_expert", *flags])
 
 
 def measure(expert_kwargs: dict, n_traces: int) -> VariantResult:
@@ -374,7 +469,36 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument(
         "--quick", action="store_true", help="fewer traces and states, no BENCHMARKS.md"
     )
+    default_margin = float(make_problem("FlyingRobot-v0").settings.get("margin", 0))
+    parser.add_argument(
+        "--margin-only",
+        action="store_true",
+        help='only the cold solves on the training margin; writes the "Expert on the training '
+        'margin" section',
+    )
+    parser.add_argument(
+        "--margin",
+        type=float,
+        default=default_margin,
+        help=f"the training margin of those states (default the problem's, {default_margin:g})",
+    )
+    parser.add_argument(
+        "--states",
+        type=int,
+        default=None,
+        help="states on the training margin (default 1,000; --quick: 40)",
+    )
     args = parser.parse_args(argv)
+    margin_n = args.states if args.states is not None else 40 if args.quick else 1_000
+    load_before = os.getloadavg()[0]
+    if args.margin_only:
+        text, _ = margin_check(margin_n, args.margin, n_jobs=2)
+        body = f"{text}\n\n{load_note(load_before)} (wall times grow with it, CPU times less)."
+        print(body)
+        if not args.quick:
+            command = margin_command(args, default_margin)
+            write_section("Expert on the training margin", body, command)
+        return
     n_traces = 3 if args.quick else 10
     n_states = 200 if args.quick else 20_000
     variants = {
@@ -386,7 +510,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         "fatrop, SX": {"solver": "fatrop", "expand": True, "jit": False},
         DEFAULT: {"solver": "fatrop", "expand": False, "jit": True},
     }
-    load_before = os.getloadavg()[0]
     table = [
         "| variant | build s | warm median ms | warm p95 ms | cold median ms | cold p95 ms "
         "| iters/solve in loop / cold | trace median s |",
@@ -420,6 +543,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     learners = QUICK_LEARNERS if args.quick else LEARNERS
     failures, candidates, agreement, remaining = failure_tables(n_states, learners, n_jobs=2)
+    margin_text, margin_failures = margin_check(margin_n, args.margin, n_jobs=2)
 
     body = (
         f"{n_traces} closed loops from seeded random starts in X0 through "
@@ -464,15 +588,17 @@ def main(argv: Sequence[str] | None = None) -> None:
         + candidates
         + "\n\nThe shifted plan is not a candidate: a cold solve has none (`episode_start` drops "
         "it). The IPOPT SX rows above with and without the ladder time the same solves: none of "
-        "those failed, so the ladder never ran there."
+        "those failed, so the ladder never ran there.\n\n"
+        + margin_text
         + f"\n\nWarm median <= 3 ms (wall): {', '.join(meets_solve) or 'none'}. "
         f"Trace <= 0.2 s: {', '.join(meets_trace) or 'none'}. "
-        f"Failed cold solves with the ladder: {remaining} (target 0). "
+        f"Failed cold solves with the ladder: {remaining} (target 0); on the training margin: "
+        f"{margin_failures} (target 0). "
         f"{load_note(load_before)} (wall times grow with it, CPU times less)."
     )
     print(body)
     if not args.quick:
-        write_section("Expert (NMPC)", body, "python -m benchmarks.bench_expert")
+        write_section("Expert (NMPC)", body, margin_command(args, default_margin))
 
 
 if __name__ == "__main__":

@@ -369,6 +369,43 @@ def test_expert_quick_mode_tables_the_failure_rate(capsys: pytest.CaptureFixture
     assert BENCHMARKS_MD.read_text() == before
 
 
+def test_expert_margin_quick_mode_solves_the_inflated_corners_and_faces(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``--margin-only --quick``: 40 cold solves on the training margin (~10 s), one table row,
+    nothing written; its states start with all 16 corners of X0 inflated by the problem's
+    margin, and every one lies on a face of that box, at a reset's zero previous action."""
+    problem = make_problem("FlyingRobot-v0")
+    margin = problem.settings["margin"]
+    inflated = problem.with_margin(margin).x0
+    free = ~inflated.fixed
+    states, previous = problem.split(bench_expert.margin_states(40, margin))
+    assert states.shape == (40, 6) and (previous == 0).all()
+    assert inflated.contains(states).all() and not problem.x0.contains(states).any()
+    assert (states[:, ~free] == inflated.low[~free]).all()  # x1 = x2 = 3.8
+    at_end = (states[:, free] == inflated.low[free]) | (states[:, free] == inflated.high[free])
+    assert (at_end.sum(axis=1) >= 1).all()  # on a face
+    assert at_end[:16].all() and len({tuple(s) for s in states[:16]}) == 16  # the 16 corners
+    assert (at_end[16:].sum(axis=1) == 1).all()  # the rest inside their face
+    with pytest.raises(ValueError, match="16 corners"):
+        bench_expert.margin_states(15, margin)
+
+    before = BENCHMARKS_MD.read_text()
+    bench_expert.main(["--margin-only", "--quick"])
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    header = lines.index(bench_expert.SOLVES_HEADER[0])  # the body's table, after the progress
+    assert lines[header + 1] == bench_expert.SOLVES_HEADER[1]
+    row = lines[header + 2]
+    assert row.startswith("| faces and corners of the inflated X0 | ") and row in lines[:header]
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    assert cells[1] == "40" and cells[2].endswith(", ladder") and len(cells) == 8
+    failures = int(cells[3].split()[0])
+    assert f"({failures} of 40 failed)" in out and "all 16 corners" in out
+    assert f"inflated by {margin:g} of each free side" in out and "Load average" in out
+    assert BENCHMARKS_MD.read_text() == before
+
+
 def test_seeds_quick_mode_judges_each_run_afresh(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
