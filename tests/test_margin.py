@@ -131,6 +131,8 @@ def test_a_run_whose_certificate_finds_violations_does_not_end_no_counter_exampl
     assert looks[0]["violations"] > 0 and looks[0]["seed"] == 12345
     after = next(r for r in rows if r["iteration"] == looks[0]["iteration"] + 1)
     assert after["source"] == CERTIFICATE and after["status"] == NEW_DATA
+    assert after["certificate_counter_examples"] == looks[0]["violations"]  # a replay
+    assert f"certificate's starts {looks[0]['violations']} cex | " in out
     assert "certificate look 1:" in out and "fixAndMerge" in out
     assert code != EXIT_CODES[NO_COUNTER_EXAMPLE] and NO_COUNTER_EXAMPLE + " (" not in out
     assert all(look["confidence"] == pytest.approx(0.975) for look in looks)

@@ -174,11 +174,11 @@ class Helpers:
 
     def _replay(self, controller: Policy, work: IterationWork) -> list[Trajectory]:
         """The traces of the starts a certificate found violating, worst first."""
-        replayed = judge(
+        work.replayed = judge(
             controller, self.problem, work.known, keep_counter_examples=True,
             executor=self.executor,
         )  # fmt: skip
-        return replayed.counter_examples
+        return work.replayed.counter_examples
 
     def _falsify(self, controller: Policy, work: IterationWork) -> list[Trajectory]:
         """``falsify(N)``: counter-example traces of the network, worst first."""

@@ -40,6 +40,8 @@ class IterationWork:
     visited: list[np.ndarray] = field(default_factory=list)
     """Cells of the state grid that the expert's traces and the rollouts passed through."""
     fit: FitReport | None = None
+    replayed: Judgement | None = None
+    """The replay of ``known``, the previous certificate look's violating starts."""
     falsified: FalsificationResult | None = None
     validated: Judgement | None = None
     final_searched: FalsificationResult | None = None
@@ -87,6 +89,8 @@ class IterationReport:
     final_search_simulations: int = 0
     final_search_counter_examples: int | None = None
     final_search_min_robustness: float | None = None
+    certificate_counter_examples: int | None = None
+    """Of the previous certificate look's violating starts replayed, those that still violate."""
     source: str | None = None
     """Which check found the counter-examples: the certificate (the previous look's violating
     starts), falsification, validation or final search."""
@@ -103,7 +107,7 @@ class IterationReport:
         """The report of ``work``, with the figures it does not hold (dataset size, coverage,
         visited cells, sigma and front) given; its phases are added once the iteration is
         written (:meth:`trainers.run.Run.learn`)."""
-        fit, falsified = work.fit, work.falsified
+        fit, falsified, replayed = work.fit, work.falsified, work.replayed
         validated, searched = work.validated, work.final_searched
         return cls(
             iteration=work.k,
@@ -123,6 +127,7 @@ class IterationReport:
             final_search_simulations=searched.simulations if searched else 0,
             final_search_counter_examples=len(searched.counter_examples) if searched else None,
             final_search_min_robustness=searched.min_robustness if searched else None,
+            certificate_counter_examples=replayed.violations if replayed else None,
             source=work.source,
             **figures,
         )
@@ -146,9 +151,14 @@ class IterationReport:
             else f"{self.final_search_counter_examples} cex in {self.final_search_simulations:,}"
         )
         times = ", ".join(f"{name} {seconds:.0f}" for name, seconds in self.phases.items())
+        replayed = (
+            ""
+            if self.certificate_counter_examples is None
+            else f"certificate's starts {self.certificate_counter_examples} cex | "
+        )
         return (
             f"iter {self.iteration} | data {self.dataset_size} | rmse train/val {rmse} | "
-            f"sims {self.simulations} | expert failures {self.expert_failures} | "
+            f"{replayed}sims {self.simulations} | expert failures {self.expert_failures} | "
             f"cex {self.counter_examples} | min rho {rho} | "
             f"validation {validated} | final search {searched} | "
             f"cex from {self.source or '-'} | "
