@@ -17,7 +17,7 @@ from cegil_gym.specs import PSTLParameter, PSTLSpec, state_norm_signals
 from cegil_gym.stl import parse
 from tests.conftest import TINY_RUN
 from tests.test_certificate import _second_iteration, _trained_run
-from trainers.cegil_dagger import EXIT_CODES, main
+from trainers.cegil_dagger import EXIT_CODES, config_from_flags, main
 from trainers.certificate import certify
 from trainers.evaluate import load_controller
 from trainers.evaluate import main as evaluate_main
@@ -169,3 +169,14 @@ def test_verify_names_the_margin_s_set() -> None:
     box = parse_x0("margin", robot, 0.05)
     assert box.low.tolist() == robot.with_margin(0.05).x0.low.tolist()
     assert parse_x0("margin", robot).low.tolist() == robot.x0.low.tolist()  # no margin: X0
+
+
+def test_a_toml_margin_gives_one_share_per_free_coordinate(tmp_path: Path) -> None:
+    toml = tmp_path / "run.toml"
+    toml.write_text("margin = [0.05, 0.1, 0.05, 0.0]\n[certificate]\nlooks = 2\n")
+    config = config_from_flags(["--config", str(toml)])
+    assert config.margin == [0.05, 0.1, 0.05, 0.0] and config.certificate.looks == 2
+    x0 = make_problem("FlyingRobot-v0").with_margin(config.margin).x0
+    assert x0.high == pytest.approx([3.8, 3.8, 2.75, 1.92, 1.76, 0.8])
+    assert config_from_flags(["--margin", "0"]).margin == 0  # the flag wins over the default
+    assert config_from_flags([]).margin == 0.05  # the flying robot's own default
