@@ -53,9 +53,9 @@ from benchmarks.common import (
     shell_starts,
     write_section,
 )
-from cegil_gym.problems import Problem, make_problem
+from cegil_gym.problems import Problem, make_problem, margin_label
 from trainers.cegil_dagger import EXIT_CODES, config_from_flags
-from trainers.certificate import Certificate, certify, judge
+from trainers.certificate import Certificate, certify, judge, worst_violators
 from trainers.config import Config, flat_settings
 from trainers.evaluate import load_controller
 from trainers.run import NO_COUNTER_EXAMPLE
@@ -67,6 +67,8 @@ SHELL_SEED = 20261225
 """Seed of the shell's starts (X0 inflated by the problem's default margin, minus X0)."""
 SHELL_SAMPLES = 100_000
 """Starts of the shell that judge each final network, the same for every arm."""
+COST_GOAL = 1.5
+"""The margin's goal: these runs' modelled cost at most this many times the baseline's."""
 FRESH_SAMPLES = 1_000_000
 """Fresh uniform starts that judge each final network: ten times the certificate's, to see
 violating sets of ~1e-5 of X0 that a clean certificate of 100,000 can miss."""
@@ -173,7 +175,10 @@ def shell_verdict(run_dir: Path, problem: Problem, samples: int) -> Certificate:
         return Certificate(**json.loads(path.read_text()))
     starts = shell_starts(problem, margin, samples, SHELL_SEED)
     rho = judge(load_controller(run_dir / "policy.pt"), problem, starts).robustness
-    verdict = Certificate.from_robustness(rho, 0.95, SHELL_SEED)
+    verdict = Certificate.from_robustness(
+        rho, 0.95, SHELL_SEED, violating_starts=worst_violators(starts, rho),
+        drawn_from=f"the shell of {margin_label(margin)}",
+    )  # fmt: skip
     write_json(path, verdict.to_dict())
     return verdict
 
@@ -305,7 +310,16 @@ def comparison(rows: Sequence[dict[str, Any]], baseline: dict[int, dict[str, Any
         f"{shell[0]} / {shell[1]} | {totals[0]:.0f} | "
         f"{totals[1]:.0f} | {totals[1] / totals[0]:.3f} |"
     )
-    return "\n".join(lines) + f"\n\nUnit costs over both sets: {work.describe_costs(costs)}."
+    ratio = totals[1] / totals[0]
+    goal = (
+        f"Goal (issue 45): 0 violations in these runs' {len(rows) * rows[0]['fresh'].samples:,} "
+        f"fresh starts of X0 at <= {COST_GOAL:g}x the baseline's modelled cost: "
+        f"{'met' if fresh[1] == 0 and ratio <= COST_GOAL else 'not met'} ({fresh[1]} "
+        f"violations against the baseline's {fresh[0]}, {ratio:.3f}x the cost)."
+    )
+    return (
+        "\n".join(lines) + f"\n\nUnit costs over both sets: {work.describe_costs(costs)}.\n\n{goal}"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -6,6 +6,7 @@ import dataclasses
 import importlib.util
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -414,7 +415,9 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     out = capsys.readouterr().out
     (run,) = tmp_path.iterdir()
     assert (run / f"fresh_{bench_seeds.FRESH_SEED}_64.json").exists()  # kept: judged once
+    assert (run / f"shell_{bench_seeds.SHELL_SEED}_0.05_64.json").exists()
     assert "64 fresh starts (min rho)" in out and "seeds ended" in out
+    assert "violations, 64 starts of the shell (min rho)" in out
     assert "| seed | iterations | expert solves | sample-epochs |" in out
     bench_seeds.main(["--quick", "--seeds", "0", "--output-dir", str(tmp_path)])
     assert len(list(tmp_path.iterdir())) == 1  # a finished run is judged, not run again
@@ -433,12 +436,24 @@ def test_seeds_quick_mode_judges_each_run_afresh(
     compared = capsys.readouterr().out
     assert "| seed | iterations, baseline / these |" in compared
     assert "violations of the 64 fresh starts, baseline / these" in compared
+    assert "violations of the 64 starts of the shell, baseline / these" in compared
+    assert "Goal (issue 45): 0 violations in these runs' 64 fresh starts of X0" in compared
     assert any(line.startswith("| all | - | ") for line in compared.splitlines())
     # A baseline seed missing there is run with the baseline's flags, then compared.
     bench_seeds.main(["--quick", "--seeds", "1", "--output-dir", str(tmp_path), *lever])
     assert len(list(tmp_path.glob("*__cegil__1__*"))) == 2
     assert bench_seeds.finished_run(tmp_path, 1, QUICK_TRAINER_FLAGS) is not None
     assert BENCHMARKS_MD.read_text() == before
+
+
+def test_shell_starts_lie_between_x0_and_its_margin() -> None:
+    problem = make_problem("FlyingRobot-v0")
+    starts = common.shell_starts(problem, 0.05, 5000, seed=3)
+    assert starts.shape == (5000, 6)
+    assert problem.with_margin(0.05).x0.contains(starts).all()
+    assert not problem.x0.contains(starts).any()
+    again = common.shell_starts(problem, 0.05, 5000, seed=3)
+    np.testing.assert_array_equal(starts, again)  # the same starts for every arm
 
 
 def _finished_run(tmp_path: Path, config: dict[str, object]) -> Path:
@@ -694,21 +709,129 @@ def test_falsification_goal_applies_where_uniform_needs_100_and_asks_for_both() 
     assert verdict.applies and not verdict.met and "FR 0.80 against 1.00" in verdict.text
 
 
-def test_landscape_locates_violations_and_samples_the_faces(tiny_run) -> None:
-    """bench_landscape on the tiny run's network: every violating start is described, its
-    neighbourhood's shares are shares, and the face starts lie on X0's faces."""
+@pytest.fixture
+def small_needles(monkeypatch: pytest.MonkeyPatch) -> None:
+    """bench_landscape's needles at a tenth of their cost: 3 starts a set, 32 around each."""
+    monkeypatch.setattr(bench_landscape, "DESCRIBED", 3)
+    monkeypatch.setattr(bench_landscape, "AROUND", 32)
+
+
+def _copied_run(tiny_run: tuple[Path, int], output: Path) -> Path:
+    """A copy of the tiny run in ``output``: the verdicts kept in a run directory go there."""
+    return Path(shutil.copytree(tiny_run[0], output / tiny_run[0].name))
+
+
+def test_landscape_locates_violations_inside_x0_and_in_the_shell(
+    tiny_run, tmp_path: Path, small_needles: None
+) -> None:
+    """bench_landscape on the tiny run's network: bench_seeds' verdicts (fresh and shell) are
+    kept in the run and read; every violating start they hold is located, inside X0 by its
+    distance to X0's face, in the shell past it and inside the inflated X0; the needles of a
+    shell start stay in the inflated X0; and a verdict made before verdicts kept their
+    violating starts is judged again to the same starts."""
     u = bench_landscape.face_starts(4, 4000, np.random.default_rng(0))
     on_face = (u == 0) | (u == 1)
     assert (on_face.sum(axis=1) == 1).all()  # one coordinate on a face, the rest inside
     assert np.allclose(np.bincount(on_face.argmax(axis=1)) / 4000, 0.25, atol=0.03)
-    land = bench_landscape.measure(tiny_run[0], 0, samples=256, faces=64)
-    assert land.samples == 256 and land.faces == 64 and 0 <= land.face_violations <= 64
-    assert len(land.violators) == len(land.rho) and (land.rho < 0).all()
-    assert land.needles.shape == (len(land.rho), len(bench_landscape.NEEDLE_SCALES))
+    run = _copied_run(tiny_run, tmp_path)
+    land = bench_landscape.measure(run, 0, samples=256, shell_samples=128, faces=64)
+    problem = bench_seeds.run_problem(json.loads((run / "report.json").read_text())["config"])
+    margin = bench_seeds.default_margin(problem)
+    fresh = bench_seeds.fresh_verdict(run, problem, 256)  # read back: kept by measure
+    shell = bench_seeds.shell_verdict(run, problem, 128)
+    assert (run / f"fresh_{bench_seeds.FRESH_SEED}_256.json").exists()
+    assert (run / f"shell_{bench_seeds.SHELL_SEED}_{margin:g}_128.json").exists()
+    assert (land.violations, land.shell_violations) == (fresh.violations, shell.violations)
+    assert land.samples == 256 and land.shell_samples == 128 and land.margin == margin
+    assert land.faces == 64 and 0 <= land.face_violations <= 64
+    # The tiny network violates in both sets, so both are located and described.
+    assert land.violations > 0 and land.shell_violations > 0
+    assert int((~land.in_shell).sum()) == fresh.violations
+    assert int(land.in_shell.sum()) == shell.violations
+    assert len(land.located) == len(land.rho) and (land.rho < 0).all()
+    inside, outside = land.located[~land.in_shell], land.located[land.in_shell]
+    assert ((inside >= 0) & (inside <= 1)).all() and (land.face_distance[~land.in_shell] >= 0).all()
+    assert ((outside < 0) | (outside > 1)).any(axis=1).all()
+    assert (land.face_distance[land.in_shell] < 0).all()  # past X0's face ...
+    assert (-land.face_distance[land.in_shell] <= margin + 1e-9).all()  # ... within the margin
+    assert (land.outer_distance >= -1e-12).all()
+    assert np.allclose(land.outer, [[-margin] * 4, [1 + margin] * 4])
+    assert np.array_equal(land.near_face, np.abs(land.face_distance) <= bench_landscape.NEAR_FACE)
+    # The described: the 3 lowest-rho of each set, X0's first.
+    sets = land.in_shell[land.described]
+    assert sets.tolist() == [False] * min(3, len(inside)) + [True] * min(3, len(outside))
+    assert land.rho[land.described[0]] == land.rho[~land.in_shell].min()
+    assert land.needles.shape == (len(land.described), len(bench_landscape.NEEDLE_SCALES))
     assert ((land.needles >= 0) & (land.needles <= 1)).all()
+    # A shell start's Gaussian starts are clipped to the inflated X0, an inside one's to X0.
+    outer = problem.with_margin(margin).x0
+    wide = outside[0] + 0.2 * np.random.default_rng(1).standard_normal((500, 4))
+    states = bench_landscape.states_in(outer, problem.x0, wide)
+    assert outer.contains(states).all() and not problem.x0.contains(states).all()
+    assert problem.x0.contains(bench_landscape.states_in(problem.x0, problem.x0, wide)).all()
+    assert np.allclose(
+        bench_landscape.states_in(outer, problem.x0, outside), _unclipped_states(problem, outside)
+    )
+    # Tables: a row per described start, one per network and the pooled one.
     rows = bench_landscape.table([land]).splitlines()
-    assert len(rows) == 2 + len(land.rho) and rows[0].count("|") == rows[1].count("|")
-    assert bench_landscape.rates([land]).splitlines()[-1].startswith("| all | ")
+    assert len(rows) == 2 + len(land.described) and rows[0].count("|") == rows[1].count("|")
+    assert any(row.startswith("| 0 | shell | ") for row in rows)
+    rates = bench_landscape.rates([land]).splitlines()
+    assert rates[-1].startswith(
+        f"| all | {land.violations} / 256 | {land.shell_violations} / 128 | "
+        f"{land.face_violations} / 64 | "
+    )
+    assert rates[-1].endswith(f" | {int(land.near_face.sum())} / {len(land.rho)} |")
+    where = bench_landscape.where([land]).splitlines()
+    assert where[-1].startswith(f"| all | {len(inside)} | ")
+    assert where[0].count("|") == where[1].count("|") == where[-1].count("|")
+    # Verdicts made before they kept their violating starts: their starts are judged again.
+    for path in [*run.glob("fresh_*.json"), *run.glob("shell_*.json")]:
+        kept = json.loads(path.read_text())
+        path.write_text(json.dumps({**kept, "violating_starts": []}))
+    again = bench_landscape.measure(run, 0, samples=256, shell_samples=128, faces=64)
+    assert np.array_equal(again.located, land.located) and np.array_equal(
+        again.in_shell, land.in_shell
+    )
+    assert np.allclose(again.rho, land.rho)
+
+
+def _unclipped_states(problem, unit: np.ndarray) -> np.ndarray:
+    """Points of X0's [0, 1]^d as states, unclipped: the inverse of ``to_unit`` over X0."""
+    free = ~problem.x0.fixed
+    states = np.tile(problem.x0.low, (len(unit), 1))
+    states[:, free] += unit * (problem.x0.high - problem.x0.low)[free]
+    return states
+
+
+def test_landscape_quick_mode_measures_both_arms(
+    tiny_run, tmp_path: Path, small_needles: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """bench_landscape --baseline: the defaults' run found in --output-dir, the baseline's
+    (--margin 0) missing and so run; each arm's rates, where its violations lie and its
+    summary, and no BENCHMARKS.md."""
+    defaults, baseline = tmp_path / "defaults", tmp_path / "margin0"
+    _copied_run(tiny_run, defaults)
+    before = BENCHMARKS_MD.read_text()
+    bench_landscape.main([
+        "--quick", "--seeds", "0", "--output-dir", str(defaults), "--baseline", str(baseline),
+        "--baseline-flags", "--margin 0", "--samples", "128", "--faces", "32",
+    ])  # fmt: skip
+    out = capsys.readouterr().out
+    assert len(list(defaults.iterdir())) == 1  # found finished, not run again
+    assert bench_seeds.finished_run(baseline, 0, [*QUICK_TRAINER_FLAGS, "--margin", "0"])
+    assert bench_seeds.finished_run(baseline, 0, QUICK_TRAINER_FLAGS) is None
+    for name in (f"The defaults (runs in {defaults})", f'The runs of "--margin 0" (in {baseline})'):
+        assert f"{name}: " in out and f"{name}, violations inside X0, in the shell" in out
+    assert "violations of the 128 fresh starts lie inside X0" in out
+    assert "of the 128 starts of the shell violate" in out
+    lines = out.splitlines()
+    pooled = [line for line in lines if line.startswith("| all | ")]
+    assert len(pooled) == 4  # each arm's rates and where tables
+    assert pooled[0].split("|")[2].strip().endswith("/ 128")
+    header = "| seed | inside X0: violating / fresh starts"
+    assert sum(line.startswith(header) for line in lines) == 2
+    assert BENCHMARKS_MD.read_text() == before
 
 
 def test_network_size_rows_say_which_sizes_hold(tiny_run) -> None:

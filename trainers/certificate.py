@@ -258,6 +258,12 @@ class Certificate:
         )
 
 
+def worst_violators(starts: np.ndarray, robustness: np.ndarray) -> list[list[float]]:
+    """The violating starts, lowest rho first, at most :data:`KEPT_VIOLATIONS` of them."""
+    bad = np.flatnonzero(violated(robustness))
+    return starts[bad[np.argsort(robustness[bad], kind="stable")][:KEPT_VIOLATIONS]].tolist()
+
+
 def look_seed(look: int) -> int:
     """The seed of look ``look``'s held-out starts: :data:`HELD_OUT_SEED` for the first (the
     same documented set for every learner), the next integers for later looks (fresh starts
@@ -285,10 +291,9 @@ def certify(
     seed = look_seed(look) if seed is None else seed
     starts = uniform_starts(problem.x0, samples, np.random.default_rng(seed))
     judgement = judge(policy, problem, starts, executor=executor)
-    bad = np.flatnonzero(violated(judgement.robustness))
-    worst = bad[np.argsort(judgement.robustness[bad], kind="stable")][:KEPT_VIOLATIONS]
     certificate = Certificate.from_robustness(
         judgement.robustness, 1 - (1 - confidence) / looks, seed, look=look, looks=looks,
-        iteration=iteration, violating_starts=starts[worst].tolist(), drawn_from=drawn_from,
+        iteration=iteration, violating_starts=worst_violators(starts, judgement.robustness),
+        drawn_from=drawn_from,
     )  # fmt: skip
     return certificate, judgement
