@@ -339,8 +339,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument(
         "--fresh", type=int, default=FRESH_SAMPLES, help="fresh uniform starts per final network"
     )
+    parser.add_argument(
+        "--problem", default=Config.problem,
+        help="the registered problem whose main job runs (its own section for another)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    defaults = QUICK_TRAINER_FLAGS if args.quick else []
+    defaults = [*(QUICK_TRAINER_FLAGS if args.quick else []), "--problem", args.problem]
     extra = shlex.split(args.trainer_flags)
     baseline_flags = [*defaults, *shlex.split(args.baseline_flags)]
     flags = [*defaults, *extra]
@@ -383,13 +387,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(summary)
     if not args.quick and not extra:
         write_section(
-            "Reliability across seeds",
-            f"The default main job on each seed. {summary} The certificate is the run's own, "
-            "on its held-out starts (seed 12345), written by the trainer to report.json. Wall: "
+            "Reliability across seeds"
+            + ("" if args.problem == Config.problem else f" ({args.problem})"),
+            f"The default main job of {args.problem} on each seed. {summary} The certificate "
+            "is the run's own last look, on its held-out starts (seed 12345 for a run's first "
+            "look, 12346 for its second, ...), written by the trainer to report.json. Wall: "
             "the sum of the run's iterations (report.json), without the start-up and the final "
             'certificate ("Main job" has those). '
             f"{load_note(load_before)}.\n\n{body}",
             "python -m benchmarks.bench_seeds"
+            + ("" if args.problem == Config.problem else f" --problem {args.problem}")
             + (
                 f" --seeds {' '.join(map(str, args.seeds))}"
                 if args.seeds != [0, 1, 2, 3, 4]
