@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ from trainers.certificate import certify
 from trainers.evaluate import load_controller
 from trainers.evaluate import main as evaluate_main
 from trainers.iteration import CERTIFICATE, VALIDATION
-from trainers.run import CERTIFICATE_VIOLATED, NEW_DATA, NO_COUNTER_EXAMPLE
+from trainers.run import CERTIFICATE_VIOLATED, NEW_DATA, NO_COUNTER_EXAMPLE, Run
 from trainers.verify.__main__ import parse_x0
 
 
@@ -180,3 +181,17 @@ def test_a_toml_margin_gives_one_share_per_free_coordinate(tmp_path: Path) -> No
     assert x0.high == pytest.approx([3.8, 3.8, 2.75, 1.92, 1.76, 0.8])
     assert config_from_flags(["--margin", "0"]).margin == 0  # the flag wins over the default
     assert config_from_flags([]).margin == 0.05  # the flying robot's own default
+
+
+def test_a_resumed_run_replays_its_last_look_s_violations(tiny_run, tmp_path: Path) -> None:
+    """A run stopped after a look that found violations (here: the tiny run's certificate, its
+    last iteration marked "No counter-example found.") goes on from them on --resume."""
+    directory = Path(shutil.copytree(tiny_run[0], tmp_path / "looked"))
+    run = Run.resume(directory, {})
+    run.state.history[-1].status = NO_COUNTER_EXAMPLE
+    run.save()
+    assert Run.resume(directory, {}).status == CERTIFICATE_VIOLATED
+    assert main(["--resume", str(directory), "--k-max", "3", "--no-progress"]) in (4, 6)
+    rows = json.loads((directory / "report.json").read_text())["iterations"]
+    assert rows[-1]["iteration"] == 3 and rows[-1]["source"] == CERTIFICATE
+    assert rows[-1]["certificate_counter_examples"] == run.state.certificate.violations

@@ -149,7 +149,8 @@ class Run:
     def goes_on(self) -> bool:
         """Whether the loop has an iteration to run: new data, or a certificate's violations
         with a look left to certify their fix, and k < k_max."""
-        looks_left = len(self.state.looks) < self.config.certificate.looks
+        # A run certified before certificates were looks has none recorded: it has ended.
+        looks_left = 0 < len(self.state.looks) < self.config.certificate.looks
         fixable = self.status == CERTIFICATE_VIOLATED and looks_left
         more = self.status == NEW_DATA or fixable
         return more and self.state.iteration < self.config.k_max
