@@ -10,7 +10,11 @@
 * Algorithm 3 is :func:`fix_and_merge`: ``gridFilter`` the counter-example traces minus
   ``Cover(D)``, ``selectNeigh``, ``simNominal`` from those states, ``gridFilter(D ∪ Fixed)``.
 
-At k_max the last network is checked the same way (:meth:`trainers.run.Run.learn`). The
+At k_max the last network is checked the same way (:meth:`trainers.run.Run.learn`). Beyond the
+paper too: every phase samples X0 inflated by the run's ``margin`` (``paper.training``), and a
+network that ends the loop is certified on held-out starts of X0; a certificate that finds
+violations sends their starts into the next iteration's ``falsify`` as its first
+counter-examples (:meth:`trainers.run.Run.learn`, the certificate's looks). The
 helpers ``simNominal``, ``gridFilter``, ``Cover``, ``falsify`` and ``Train`` are methods of
 :class:`trainers.helpers.Helpers` (``paper``), bound to the run's problem and settings; each
 records its work in the iteration's :class:`~trainers.iteration.IterationWork`.
