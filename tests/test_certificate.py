@@ -274,6 +274,7 @@ def test_certificate_in_the_report_and_evaluate_prints_the_same(tiny_run, capsys
     assert set(cert) == {
         "samples", "violations", "confidence", "upper_bound", "seed",
         "rho_min", "rho_q01", "rho_median", "look", "looks", "iteration", "violating_starts",
+        "drawn_from",
     }  # fmt: skip
     assert (cert["samples"], cert["seed"]) == (config["certificate"]["samples"], HELD_OUT_SEED)
     assert (cert["look"], cert["looks"], cert["iteration"]) == (1, 3, 2)
@@ -288,8 +289,9 @@ def test_certificate_in_the_report_and_evaluate_prints_the_same(tiny_run, capsys
 
     code = evaluate_main([str(directory), "--seed", str(HELD_OUT_SEED)])  # the replay
     out = capsys.readouterr().out
-    replayed = dataclasses.replace(Certificate(**cert), confidence=0.95, look=1, looks=1)
-    assert f"certificate: {replayed.summary()}".split(" at ")[0] in out  # the same counts
+    counts = f"certificate: {Certificate(**cert).summary()}".split(": P(violation)")[0]
+    assert counts in out  # the same starts and counts; its own bound, at 95%
+    assert f"{upper_bound(cert['violations'], cert['samples'], 0.95):.2e} at 95%" in out
     assert "corners of X0:" in out
     assert code == (0 if cert["violations"] == 0 and "corners of X0: 0 of" in out else 1)
     seeds = []
