@@ -26,7 +26,7 @@ import torch
 from benchmarks.bench_expert import run_trace, starts
 from benchmarks.common import load_note, median_time, write_section
 from cegil_gym.deploy import OPSET, Network
-from cegil_gym.experts import FlyingRobotMPC
+from cegil_gym.flying_robot.expert import FlyingRobotMPC
 from trainers import load_policy
 from trainers.export import check_actions, export_bytes, network_of
 from trainers.policies import act, make_policy

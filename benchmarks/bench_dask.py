@@ -19,15 +19,15 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from benchmarks.common import load_note, median_time, write_section
-from cegil_gym.case_studies import ROBOT_SETTINGS
 from cegil_gym.executors import IN_PROCESS, DaskExecutor, Executor, JoblibExecutor, connect
+from cegil_gym.flying_robot.problem import SETTINGS
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.rollout import RolloutOptions, Trajectory, rollout
 from trainers.grid import get_init_samples
 
 LOCAL_WORKERS = 2
 MACHINES = (1, 2, 4, 8, 16)
-NEIGH_BATCH = ROBOT_SETTINGS["neigh_budget"]
+NEIGH_BATCH = SETTINGS["neigh_budget"]
 """Traces of one fixAndMerge at the flying robot's default ``--neigh-budget``."""
 
 

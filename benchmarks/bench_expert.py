@@ -42,8 +42,9 @@ from joblib import Parallel, delayed
 
 from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, write_section
 from cegil_gym import EPISODE_STEPS
-from cegil_gym.experts import FATROP_LADDER, LADDER, Attempt, FlyingRobotMPC, Rung
+from cegil_gym.experts import FATROP_LADDER, LADDER, Attempt, Rung
 from cegil_gym.experts.nmpc import SUCCESS_STATUSES, default_ladder, default_nlp_solver
+from cegil_gym.flying_robot.expert import FlyingRobotMPC
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import rollout
 

@@ -45,7 +45,7 @@ from torch import nn
 
 import cegil_gym
 from cegil_gym.executors import local
-from cegil_gym.experts import FlyingRobotMPC
+from cegil_gym.flying_robot.expert import FlyingRobotMPC
 
 if TYPE_CHECKING:
     from trainers.config import Config
@@ -281,7 +281,7 @@ def section(
     return (
         f"imitation {info['imitation']} (gymnasium {info['gymnasium']}, stable-baselines3 "
         f"{info['stable_baselines3']}) in a separate venv with casadi and cegil-gym "
-        "(`--no-deps`); `cegil_gym.envs` imports the vector env lazily, so "
+        "(`--no-deps`); the vector envs are imported only by their registrations, so "
         '`gymnasium.make("FlyingRobot-v0")` and the NMPC run there unchanged. '
         "`SimpleDAggerTrainer` on one `FlyingRobot-v0` (imitation's `make_vec_env` with "
         "`RolloutInfoWrapper`), our NMPC as the expert (an SB3 `BasePolicy` adapter), stopped "

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from benchmarks.common import importable, load_note, median_time, write_section
-from cegil_gym.specs import FLYING_ROBOT_FORMULA
+from cegil_gym.flying_robot.requirement import FLYING_ROBOT_FORMULA
 from cegil_gym.stl import (
     Abs,
     Always,

@@ -3,7 +3,9 @@
 Importing the package registers the Gymnasium ids (Gymnasium 1.x has no plugin entry points)
 and the problems of :mod:`cegil_gym.problems`; ``gymnasium.make("cegil_gym:FlyingRobot-v0")``
 imports it on demand. Plants: the paper's flying robot (``FlyingRobot-v0``) and the ARCH-COMP
-adaptive cruise control (``AdaptiveCruise-v0``).
+adaptive cruise control (``AdaptiveCruise-v0``), one package each (:mod:`cegil_gym.flying_robot`,
+:mod:`cegil_gym.adaptive_cruise`) over what they share (:mod:`cegil_gym.envs`,
+:mod:`cegil_gym.experts`, :mod:`cegil_gym.specs`, :mod:`cegil_gym.problems`).
 """
 
 from gymnasium.envs.registration import register, registry
@@ -18,8 +20,8 @@ EPISODE_STEPS = 38
 if "FlyingRobot-v0" not in registry:
     register(
         id="FlyingRobot-v0",
-        entry_point="cegil_gym.envs.flying_robot:FlyingRobotEnv",
-        vector_entry_point="cegil_gym.envs.flying_robot_vector:FlyingRobotVectorEnv",
+        entry_point="cegil_gym.flying_robot.env:FlyingRobotEnv",
+        vector_entry_point="cegil_gym.flying_robot.vector:FlyingRobotVectorEnv",
         max_episode_steps=EPISODE_STEPS,
     )
 
@@ -29,11 +31,11 @@ ACC_EPISODE_STEPS = 50
 if "AdaptiveCruise-v0" not in registry:
     register(
         id="AdaptiveCruise-v0",
-        entry_point="cegil_gym.envs.adaptive_cruise:AdaptiveCruiseEnv",
-        vector_entry_point="cegil_gym.envs.adaptive_cruise_vector:AdaptiveCruiseVectorEnv",
+        entry_point="cegil_gym.adaptive_cruise.env:AdaptiveCruiseEnv",
+        vector_entry_point="cegil_gym.adaptive_cruise.vector:AdaptiveCruiseVectorEnv",
         max_episode_steps=ACC_EPISODE_STEPS,
     )
 
-for _id, _factory in (("FlyingRobot-v0", "flying_robot"), ("AdaptiveCruise-v0", "adaptive_cruise")):
+for _id, _package in (("FlyingRobot-v0", "flying_robot"), ("AdaptiveCruise-v0", "adaptive_cruise")):
     if _id not in list_problems():
-        register_problem(_id, f"cegil_gym.case_studies:{_factory}")
+        register_problem(_id, f"cegil_gym.{_package}.problem:{_package}")

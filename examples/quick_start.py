@@ -28,7 +28,7 @@ import gymnasium as gym
 import numpy as np
 
 import cegil_gym  # registers FlyingRobot-v0 and its problem
-from cegil_gym.experts import FlyingRobotMPC
+from cegil_gym.flying_robot.expert import FlyingRobotMPC
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import RolloutOptions, rollout
 from cegil_gym.wrappers import STLMonitor

@@ -15,9 +15,8 @@ from scipy.integrate import solve_ivp
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import cegil_gym
-from cegil_gym.envs import AdaptiveCruiseEnv, AdaptiveCruiseVectorEnv
-from cegil_gym.envs import adaptive_cruise_dynamics as acc
-from cegil_gym.envs.adaptive_cruise import (
+from cegil_gym.adaptive_cruise import dynamics as acc
+from cegil_gym.adaptive_cruise.env import (
     PLANT,
     PUBLISHED_X0_HIGH,
     PUBLISHED_X0_LOW,
@@ -25,10 +24,14 @@ from cegil_gym.envs.adaptive_cruise import (
     STATE_LOW,
     X0_HIGH,
     X0_LOW,
+    AdaptiveCruiseEnv,
 )
-from cegil_gym.experts import AdaptiveCruiseMPC, ExpertFailure
+from cegil_gym.adaptive_cruise.expert import AdaptiveCruiseMPC
+from cegil_gym.adaptive_cruise.requirement import acc_signals, adaptive_cruise_requirement
+from cegil_gym.adaptive_cruise.vector import AdaptiveCruiseVectorEnv
+from cegil_gym.experts import ExpertFailure
 from cegil_gym.peers import ACC_PEERS, PolarNetwork, acc_peer
-from cegil_gym.specs import PSTLParameter, PSTLSpec, acc_signals, adaptive_cruise_requirement
+from cegil_gym.specs import PSTLParameter, PSTLSpec
 from cegil_gym.stl import parse, robustness
 from cegil_gym.stl.mining import check_monotone, mine_front
 

@@ -686,7 +686,7 @@ def test_ctrl_c_in_the_tear_down_after_the_last_line_is_ignored(tiny_run, tmp_pa
 
 
 def test_the_flying_robot_replays_more_counter_examples_than_the_generic_default():
-    # Its falsifier finds hundreds of violating traces an iteration (case_studies.ROBOT_SETTINGS);
+    # Its falsifier finds hundreds of violating traces an iteration (flying_robot.problem.SETTINGS);
     # a flag still overrides the problem's setting, and other plants keep Config's default.
     assert configure({})[0].neigh_budget == 256
     assert configure({"neigh_budget": 32})[0].neigh_budget == 32

@@ -19,7 +19,8 @@ import pytest
 from scipy.stats import beta
 
 from cegil_gym.executors import IN_PROCESS, JoblibExecutor
-from cegil_gym.experts import Attempt, ExpertFailure, FlyingRobotMPC
+from cegil_gym.experts import Attempt, ExpertFailure
+from cegil_gym.flying_robot.expert import FlyingRobotMPC
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import RolloutOptions, rollout
 from cegil_gym.specs import PSTLParameter, PSTLSpec, state_norm_signals

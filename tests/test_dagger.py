@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from cegil_gym.executors import IN_PROCESS
-from cegil_gym.experts import Attempt, ExpertFailure, FlyingRobotMPC
+from cegil_gym.experts import Attempt, ExpertFailure
+from cegil_gym.flying_robot.expert import FlyingRobotMPC
 from cegil_gym.rollout import RolloutOptions, rollout
 from trainers.cegil_dagger import _parser, _settings
 from trainers.config import configure

@@ -21,10 +21,10 @@ import numpy as np
 import pytest
 
 from cegil_gym import executors
-from cegil_gym.case_studies import flying_robot
 from cegil_gym.errors import ClusterError
 from cegil_gym.executors import DaskExecutor, Executor, connect, local, local_workers
-from cegil_gym.experts import FlyingRobotMPC
+from cegil_gym.flying_robot.expert import FlyingRobotMPC
+from cegil_gym.flying_robot.problem import flying_robot
 from cegil_gym.problems import Problem, make_problem
 from cegil_gym.rollout import RolloutOptions, rollout
 from tests.conftest import TINY_RUN, assert_map_draws_lazily

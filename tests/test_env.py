@@ -14,8 +14,9 @@ from scipy.integrate import solve_ivp
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import cegil_gym
-from cegil_gym.envs import X0_HIGH, X0_LOW, FlyingRobotEnv, FlyingRobotVectorEnv
-from cegil_gym.envs.dynamics import TS, rhs_components
+from cegil_gym.flying_robot.dynamics import TS, rhs_components
+from cegil_gym.flying_robot.env import X0_HIGH, X0_LOW, FlyingRobotEnv
+from cegil_gym.flying_robot.vector import FlyingRobotVectorEnv
 from cegil_gym.problems import make_problem
 
 START = np.array([3.8, 3.8, 0.5, -0.3, 1.2, 0.1])

@@ -15,15 +15,13 @@ import numpy as np
 import pytest
 
 from cegil_gym import EPISODE_STEPS
-from cegil_gym.envs import dynamics as dyn
+from cegil_gym.adaptive_cruise.expert import AdaptiveCruiseMPC
 from cegil_gym.experts import (
     FATROP_LADDER,
     LADDER,
     NMPC,
-    AdaptiveCruiseMPC,
     Attempt,
     ExpertFailure,
-    FlyingRobotMPC,
     Rung,
     jit_available,
 )
@@ -32,8 +30,10 @@ from cegil_gym.experts.nmpc import (
     block_layout,
     stage_layout,
 )
+from cegil_gym.flying_robot import dynamics as dyn
+from cegil_gym.flying_robot.expert import FlyingRobotMPC
+from cegil_gym.flying_robot.requirement import flying_robot_requirement
 from cegil_gym.interrupts import interrupts_kept
-from cegil_gym.specs import flying_robot_requirement
 from cegil_gym.stl import robustness
 
 X0_LOW = np.array([3.8, 3.8, -2.5, -1.6, -1.6, -0.8])

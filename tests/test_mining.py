@@ -9,12 +9,8 @@ import warnings
 import numpy as np
 import pytest
 
-from cegil_gym.specs import (
-    PSTLParameter,
-    PSTLSpec,
-    flying_robot_requirement,
-    state_norm_signals,
-)
+from cegil_gym.flying_robot.requirement import flying_robot_requirement
+from cegil_gym.specs import PSTLParameter, PSTLSpec, state_norm_signals
 from cegil_gym.stl import parse, robustness
 from cegil_gym.stl.mining import (
     ParetoFront,

@@ -47,14 +47,14 @@ def test_unknown_ids_and_paths_name_what_is_missing() -> None:
         make_problem("Nope-v0")
     with pytest.raises(ValueError, match="cannot import 'no_such_module'"):
         make_problem("no_such_module:factory")
-    with pytest.raises(ValueError, match=r"cegil_gym\.case_studies has no 'nothing'"):
-        make_problem("cegil_gym.case_studies:nothing")
+    with pytest.raises(ValueError, match=r"cegil_gym\.flying_robot\.problem has no 'nothing'"):
+        make_problem("cegil_gym.flying_robot.problem:nothing")
     with pytest.raises(ValueError, match="already registered"):
-        register_problem("FlyingRobot-v0", "cegil_gym.case_studies:flying_robot")
+        register_problem("FlyingRobot-v0", "cegil_gym.flying_robot.problem:flying_robot")
 
 
 def test_a_factory_by_import_path_and_by_registration() -> None:
-    by_path = make_problem("cegil_gym.case_studies:adaptive_cruise")
+    by_path = make_problem("cegil_gym.adaptive_cruise.problem:adaptive_cruise")
     assert by_path.id == "AdaptiveCruise-v0"
     register_problem("TestCruise-v0", lambda: dataclasses.replace(by_path, id="TestCruise-v0"))
     assert make_problem("TestCruise-v0").id == "TestCruise-v0"
@@ -112,7 +112,7 @@ def test_check_problem_names_what_is_missing() -> None:
 
 def test_the_trainer_rejects_a_bad_problem_before_any_expert_time(tmp_path, capsys) -> None:
     with pytest.raises(SystemExit) as stop:
-        main(["--problem", "cegil_gym.case_studies:nothing", "--output-dir", str(tmp_path)])
+        main(["--problem", "cegil_gym.flying_robot.problem:nothing", "--output-dir", str(tmp_path)])
     assert stop.value.code == 2 and "has no 'nothing'" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
 

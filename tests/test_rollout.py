@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cegil_gym.envs import X0_HIGH, X0_LOW
 from cegil_gym.executors import IN_PROCESS, JoblibExecutor, connect, local
-from cegil_gym.experts import FlyingRobotMPC
+from cegil_gym.flying_robot.env import X0_HIGH, X0_LOW
+from cegil_gym.flying_robot.expert import FlyingRobotMPC
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import RolloutOptions, Settle, label, rollout, trace_robustness
 

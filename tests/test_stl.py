@@ -10,7 +10,7 @@ import rtamt
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cegil_gym.specs import FLYING_ROBOT_FORMULA
+from cegil_gym.flying_robot.requirement import FLYING_ROBOT_FORMULA
 from cegil_gym.stl import (
     Abs,
     Always,

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
 
-from cegil_gym.experts import FlyingRobotMPC
-from cegil_gym.specs import flying_robot_requirement
+from cegil_gym.flying_robot.expert import FlyingRobotMPC
+from cegil_gym.flying_robot.requirement import flying_robot_requirement
 from cegil_gym.stl import robustness
 from cegil_gym.wrappers import STLMonitor, VectorSTLMonitor
 

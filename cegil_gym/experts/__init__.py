@@ -1,7 +1,8 @@
-"""Expert controllers that CEGIL imitates."""
+"""What the NMPC experts share (:mod:`cegil_gym.experts.nmpc`): the base class, its failure
+ladder and its statistics. Each problem's expert lives in its package
+(:class:`cegil_gym.flying_robot.expert.FlyingRobotMPC`,
+:class:`cegil_gym.adaptive_cruise.expert.AdaptiveCruiseMPC`)."""
 
-from cegil_gym.experts.adaptive_cruise_mpc import AdaptiveCruiseMPC
-from cegil_gym.experts.mpc import FlyingRobotMPC
 from cegil_gym.experts.nmpc import (
     FATROP_LADDER,
     LADDER,
@@ -17,10 +18,8 @@ __all__ = [
     "FATROP_LADDER",
     "LADDER",
     "NMPC",
-    "AdaptiveCruiseMPC",
     "Attempt",
     "ExpertFailure",
-    "FlyingRobotMPC",
     "Rung",
     "SolveStats",
     "jit_available",

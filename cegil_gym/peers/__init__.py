@@ -20,9 +20,9 @@ from typing import Any, Literal
 
 import numpy as np
 
+from cegil_gym.adaptive_cruise.dynamics import T_GAP, V_SET
+from cegil_gym.adaptive_cruise.env import PLANT
 from cegil_gym.deploy import Network
-from cegil_gym.envs.adaptive_cruise import PLANT
-from cegil_gym.envs.adaptive_cruise_dynamics import T_GAP, V_SET
 from cegil_gym.errors import ConfigurationError
 
 ACTIVATIONS = {

@@ -13,7 +13,7 @@ spanned by the hard corner and each front point (the staircase of docs/design.md
 controllers"); :func:`false_volume` computes the exact volume of that union as a hypervolume
 (moocore), and :func:`similarity_from_fronts` is the paper's sigma (Definition 1).
 
->>> from cegil_gym.specs import flying_robot_requirement
+>>> from cegil_gym.flying_robot.requirement import flying_robot_requirement
 >>> spec = flying_robot_requirement()
 >>> y = 6.0 * np.exp(-np.arange(100) * 0.05)
 >>> front = mine_front(spec, {"y": y[None]}, dt=0.05, grid=5)

@@ -1,7 +1,8 @@
 """Parametric STL: a monotone formula, its parameters and how its signals come from states.
 
 A :class:`PSTLSpec` is what mining (:mod:`cegil_gym.stl.mining`) and the CEGIL loop need of a
-requirement; the plants' requirements are in :mod:`cegil_gym.specs`.
+requirement; each plant's requirement is in its problem's package (e.g.
+:mod:`cegil_gym.flying_robot.requirement`).
 """
 
 from __future__ import annotations

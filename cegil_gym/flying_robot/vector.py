@@ -8,9 +8,9 @@ from typing import Any
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from cegil_gym.envs.dynamics import TS, U_MAX, Dynamics, check_dynamics, simulate_period
-from cegil_gym.envs.flying_robot import PLANT
 from cegil_gym.envs.plant_vector import PlantVectorEnv
+from cegil_gym.flying_robot.dynamics import TS, U_MAX, Dynamics, check_dynamics, simulate_period
+from cegil_gym.flying_robot.env import PLANT
 
 
 class FlyingRobotVectorEnv(PlantVectorEnv):
@@ -18,7 +18,7 @@ class FlyingRobotVectorEnv(PlantVectorEnv):
 
     Made by ``gymnasium.make_vec("FlyingRobot-v0", num_envs=N,
     vectorization_mode="vector_entry_point")``. The dynamics, spaces, rewards and episode ends
-    are those of :class:`~cegil_gym.envs.flying_robot.FlyingRobotEnv`, and a trajectory equals
+    are those of :class:`~cegil_gym.flying_robot.env.FlyingRobotEnv`, and a trajectory equals
     the single env's to rounding (the same RK4 evaluated by NumPy instead of CasADi).
 
     Reset options (``initial_state`` (N, 6) or (6,), ``previous_action`` (N, 2) or (2,),
@@ -59,7 +59,7 @@ class FlyingRobotVectorEnv(PlantVectorEnv):
         if self.render_mode is None:
             return None
         if self._renderer is None:
-            from cegil_gym.envs.rendering import RobotRenderer
+            from cegil_gym.flying_robot.rendering import RobotRenderer
 
             self._renderer = RobotRenderer("rgb_array", self.metadata["render_fps"])
         return tuple(

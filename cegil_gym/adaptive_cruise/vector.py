@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from gymnasium.vector import AutoresetMode
 
-from cegil_gym.envs.adaptive_cruise import PLANT
-from cegil_gym.envs.adaptive_cruise_dynamics import TS, simulate_period
+from cegil_gym.adaptive_cruise.dynamics import TS, simulate_period
+from cegil_gym.adaptive_cruise.env import PLANT
 from cegil_gym.envs.plant_vector import PlantVectorEnv
 
 
@@ -14,7 +14,7 @@ class AdaptiveCruiseVectorEnv(PlantVectorEnv):
 
     Made by ``gymnasium.make_vec("AdaptiveCruise-v0", num_envs=N,
     vectorization_mode="vector_entry_point")``. The dynamics, spaces, rewards and episode ends
-    are those of :class:`~cegil_gym.envs.adaptive_cruise.AdaptiveCruiseEnv`, and a trajectory
+    are those of :class:`~cegil_gym.adaptive_cruise.env.AdaptiveCruiseEnv`, and a trajectory
     equals the single env's to rounding (the same RK4 evaluated by NumPy instead of CasADi).
 
     Reset options (``initial_state`` (N, 6) or (6,), ``previous_action`` (N, 1) or (1,),

@@ -7,7 +7,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from cegil_gym.envs.dynamics import (
+from cegil_gym.envs.plant import Plant, PlantEnv
+from cegil_gym.flying_robot.dynamics import (
     ACTION_DIM,
     N_SUBSTEPS,
     STATE_DIM,
@@ -17,7 +18,6 @@ from cegil_gym.envs.dynamics import (
     SinglePeriod,
     check_dynamics,
 )
-from cegil_gym.envs.plant import Plant, PlantEnv
 
 STATE_NAMES = ("x1", "x2", "theta", "x1dot", "x2dot", "thetadot")
 OBS_NAMES = (*STATE_NAMES, "a1_prev", "a2_prev")
@@ -139,7 +139,7 @@ class FlyingRobotEnv(PlantEnv):
             )
             return None
         if self._renderer is None:
-            from cegil_gym.envs.rendering import RobotRenderer
+            from cegil_gym.flying_robot.rendering import RobotRenderer
 
             self._renderer = RobotRenderer(self.render_mode, self.metadata["render_fps"])
         return self._renderer.draw(self.state, U_MAX * self.prev_action)

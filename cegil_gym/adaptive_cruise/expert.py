@@ -9,8 +9,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from cegil_gym.envs import adaptive_cruise_dynamics as acc
-from cegil_gym.envs.adaptive_cruise import OBS_NAMES, PLANT
+from cegil_gym.adaptive_cruise import dynamics as acc
+from cegil_gym.adaptive_cruise.env import OBS_NAMES, PLANT
 from cegil_gym.errors import ConfigurationError
 from cegil_gym.experts.nmpc import (
     LADDER,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cegil_gym.envs.adaptive_cruise_dynamics import (
+from cegil_gym.adaptive_cruise.dynamics import (
     A_EGO_MAX,
     A_EGO_MIN,
     D_DEFAULT,
@@ -78,7 +78,8 @@ class AdaptiveCruiseEnv(PlantEnv):
     Ts = 0.1 s and the plant is integrated with fixed-step RK4, 10 substeps per period
     (dt = 0.01 s). The ego car must keep the safe distance
     x_lead - x_ego >= D_default + T_gap v_ego (10 m and 1.4 s in the benchmark) for 5 s while
-    it tracks the set speed 30 m/s (:func:`cegil_gym.specs.adaptive_cruise_requirement`).
+    it tracks the set speed 30 m/s
+    (:func:`cegil_gym.adaptive_cruise.requirement.adaptive_cruise_requirement`).
 
     ## Action Space
 

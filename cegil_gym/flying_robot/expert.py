@@ -10,8 +10,6 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from cegil_gym.envs import dynamics as dyn
-from cegil_gym.envs.flying_robot import PLANT
 from cegil_gym.errors import ConfigurationError
 from cegil_gym.experts.nmpc import (
     NLP_SOLVERS,
@@ -28,6 +26,8 @@ from cegil_gym.experts.nmpc import (
     hold_trajectory,
     stage_layout,
 )
+from cegil_gym.flying_robot import dynamics as dyn
+from cegil_gym.flying_robot.env import PLANT
 
 OBS_NAMES: tuple[str, ...] = (
     "x1",
@@ -79,7 +79,8 @@ class FlyingRobotMPC(NMPC):
     :param horizon: prediction and control horizon N in steps of Ts.
     :param state_weights: weights w of the tracking cost sum (w_k x_k)^2 over the 6 states.
     :param rate_weight: weight r of the thrust-rate cost sum (r (u_i - u_{i-1}))^2.
-    :param dynamics: model variant, the same as the env's (see :mod:`cegil_gym.envs.dynamics`).
+    :param dynamics: model variant, the same as the env's (see
+        :mod:`cegil_gym.flying_robot.dynamics`).
     :param tol: IPOPT's convergence tolerance.
     :param max_iter: IPOPT's iteration limit per attempt.
     :param ladder: the retries of a failed solve, in order (``()``: none); None (the default):
