@@ -30,8 +30,8 @@ import torch
 
 from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, run_trainer, write_section
 from cegil_gym.adaptive_cruise.env import PUBLISHED_X0_HIGH, PUBLISHED_X0_LOW
+from cegil_gym.adaptive_cruise.peers import acc_peer
 from cegil_gym.executors import IN_PROCESS, JoblibExecutor
-from cegil_gym.peers import acc_peer
 from cegil_gym.problems import Box, Problem, make_problem
 from cegil_gym.rollout import Policy, RolloutOptions, rollout
 from cegil_gym.stl.mining import ParetoFront, mine_front, similarity_from_fronts

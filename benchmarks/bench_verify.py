@@ -9,11 +9,11 @@ paper`` (the paper's 6 x 256), and ``--problem FlyingRobot-v0 --seed 0`` (the ro
 
 Every controller goes through the same command as a user runs it, one subprocess each (its
 own JAX compilation, timed): the two ARCH-COMP networks as ``.npz`` files
-(:meth:`cegil_gym.peers.AdaptiveCruisePeer.network_form`), the learners' ``policy.pt``. On
-the published X0 (ARCH-COMP's) the adaptive refinement runs until all is proven or the time
-limit; on the training X0 every controller gets the same time limit. ``wall`` is the
-command's own (from the start of the analysis, JAX's compilation included); ``process`` adds
-Python's start and the imports.
+(:meth:`cegil_gym.adaptive_cruise.peers.AdaptiveCruisePeer.network_form`), the learners'
+``policy.pt``. On the published X0 (ARCH-COMP's) the adaptive refinement runs until all is
+proven or the time limit; on the training X0 every controller gets the same time limit.
+``wall`` is the command's own (from the start of the analysis, JAX's compilation included);
+``process`` adds Python's start and the imports.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from benchmarks.common import (
     run_trainer,
     write_section,
 )
-from cegil_gym.peers import acc_peer
+from cegil_gym.adaptive_cruise.peers import acc_peer
 
 PROBLEM_ID = "AdaptiveCruise-v0"
 

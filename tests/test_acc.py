@@ -27,10 +27,11 @@ from cegil_gym.adaptive_cruise.env import (
     AdaptiveCruiseEnv,
 )
 from cegil_gym.adaptive_cruise.expert import AdaptiveCruiseMPC
+from cegil_gym.adaptive_cruise.peers import ACC_PEERS, acc_peer
 from cegil_gym.adaptive_cruise.requirement import acc_signals, adaptive_cruise_requirement
 from cegil_gym.adaptive_cruise.vector import AdaptiveCruiseVectorEnv
 from cegil_gym.experts import ExpertFailure
-from cegil_gym.peers import ACC_PEERS, PolarNetwork, acc_peer
+from cegil_gym.peers import PolarNetwork
 from cegil_gym.specs import PSTLParameter, PSTLSpec
 from cegil_gym.stl import parse, robustness
 from cegil_gym.stl.mining import check_monotone, mine_front

@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 
 from cegil_gym import reach
+from cegil_gym.adaptive_cruise.peers import acc_peer
 from cegil_gym.deploy import ExportedPolicy, Network
-from cegil_gym.peers import acc_peer
 from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import RolloutOptions, rollout
 from cegil_gym.stl import parse, robustness

@@ -7,6 +7,8 @@
   Gymnasium env; :mod:`~cegil_gym.adaptive_cruise.vector`: its vectorised twin;
 * :mod:`~cegil_gym.adaptive_cruise.expert`: the NMPC expert;
 * :mod:`~cegil_gym.adaptive_cruise.requirement`: the benchmark's safety property as PSTL;
+* :mod:`~cegil_gym.adaptive_cruise.peers`: the benchmark's published networks (``data/``) as
+  policies;
 * :mod:`~cegil_gym.adaptive_cruise.problem`: the trainer's settings, the substep and
   published X0 of ``trainers.verify`` and the :class:`~cegil_gym.problems.Problem` factory.
 """

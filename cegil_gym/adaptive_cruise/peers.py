@@ -1,4 +1,5 @@
-"""Published controllers to compare against: the ARCH-COMP AINNCS ACC networks.
+"""Published controllers of AdaptiveCruise-v0 to compare against: the ARCH-COMP AINNCS ACC
+networks.
 
 ``data/`` holds the two networks of the ACC benchmark as JuliaReach/ClosedLoopReachability.jl
 distributes them (``models/ACC/``, MIT licence, ``data/LICENSE-ClosedLoopReachability.jl``):
@@ -12,10 +13,7 @@ and ``controller_tanh.polar`` (3 hidden layers of 20 tanh, Verisig's).
 
 from __future__ import annotations
 
-import itertools
-from dataclasses import dataclass
 from importlib import resources
-from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -24,65 +22,10 @@ from cegil_gym.adaptive_cruise.dynamics import T_GAP, V_SET
 from cegil_gym.adaptive_cruise.env import PLANT
 from cegil_gym.deploy import Network
 from cegil_gym.errors import ConfigurationError
-
-ACTIVATIONS = {
-    "ReLU": lambda z: np.maximum(z, 0.0),
-    "tanh": np.tanh,
-    "Affine": lambda z: z,
-}
-"""POLAR's activation names and what they compute."""
+from cegil_gym.peers import PolarNetwork
 
 ACC_PEERS = {"relu": "controller_5_20_relu.polar", "tanh": "controller_tanh.polar"}
 """The packaged ACC networks by short name."""
-
-
-@dataclass(frozen=True, eq=False)
-class PolarNetwork:
-    """A feed-forward network read from POLAR's text format, evaluated with NumPy.
-
-    :param weights: per layer, the (outputs, inputs) weight matrix.
-    :param biases: per layer, the (outputs,) biases.
-    :param activations: per layer, a key of :data:`ACTIVATIONS`.
-    :param offset: subtracted from the last layer's output.
-    :param scale: multiplies the output after the offset.
-    """
-
-    weights: tuple[np.ndarray, ...]
-    biases: tuple[np.ndarray, ...]
-    activations: tuple[str, ...]
-    offset: float
-    scale: float
-
-    @classmethod
-    def read(cls, path: str | Path) -> PolarNetwork:
-        """Parse a POLAR file: input count, output count, hidden layer count, the hidden
-        sizes, one activation per layer (output layer included), then per layer and neuron
-        its input weights and its bias, and last the output offset and scale."""
-        tokens = Path(path).read_text().split()
-        n_in, n_out, n_hidden = (int(t) for t in tokens[:3])
-        sizes = [n_in, *(int(t) for t in tokens[3 : 3 + n_hidden]), n_out]
-        activations = tuple(tokens[3 + n_hidden : 4 + 2 * n_hidden])
-        unknown = set(activations) - set(ACTIVATIONS)
-        if unknown:
-            raise ValueError(f"{path}: unknown activations {sorted(unknown)}")
-        numbers = np.array(tokens[4 + 2 * n_hidden :], dtype=float)
-        expected = sum((a + 1) * b for a, b in itertools.pairwise(sizes)) + 2
-        if numbers.size != expected:
-            raise ValueError(f"{path}: {numbers.size} numbers, the layer sizes need {expected}")
-        weights, biases, start = [], [], 0
-        for fan_in, fan_out in itertools.pairwise(sizes):
-            layer = numbers[start : start + (fan_in + 1) * fan_out].reshape(fan_out, fan_in + 1)
-            weights.append(layer[:, :-1])
-            biases.append(layer[:, -1])
-            start += layer.size
-        return cls(tuple(weights), tuple(biases), activations, numbers[-2], numbers[-1])
-
-    def __call__(self, inputs: np.ndarray) -> np.ndarray:
-        """Outputs (..., n_out) of inputs (..., n_in)."""
-        z = np.asarray(inputs, dtype=float)
-        for w, b, name in zip(self.weights, self.biases, self.activations, strict=True):
-            z = ACTIVATIONS[name](z @ w.T + b)
-        return (z - self.offset) * self.scale
 
 
 class AdaptiveCruisePeer:
