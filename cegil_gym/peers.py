@@ -3,7 +3,8 @@
 :class:`PolarNetwork` reads and evaluates a network as POLAR, JuliaReach and
 ClosedLoopReachability.jl distribute the ARCH-COMP AINNCS controllers; each problem wraps its
 own published networks as policies on its env (the ACC's:
-:mod:`cegil_gym.adaptive_cruise.peers`).
+:mod:`cegil_gym.adaptive_cruise.peers`; the quadrotor's network is
+:func:`cegil_gym.quadrotor.peers.published_network`).
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import numpy as np
 ACTIVATIONS = {
     "ReLU": lambda z: np.maximum(z, 0.0),
     "tanh": np.tanh,
+    # 1 / (1 + exp(-z)) written through tanh: no overflow warning for large |z|.
+    "sigmoid": lambda z: 0.5 * (1.0 + np.tanh(0.5 * z)),
     "Affine": lambda z: z,
 }
 """POLAR's activation names and what they compute."""
