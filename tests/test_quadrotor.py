@@ -19,12 +19,18 @@ from cegil_gym.peers import ACTIVATIONS
 from cegil_gym.quadrotor import dynamics as quad
 from cegil_gym.quadrotor.env import PLANT, U_MAX, X0_HIGH, X0_LOW, QuadRotorEnv
 from cegil_gym.quadrotor.peers import published_network
+from cegil_gym.quadrotor.requirement import quadrotor_requirement, quadrotor_signals
 from cegil_gym.quadrotor.vector import QuadRotorVectorEnv
+from cegil_gym.stl import parse, robustness
+from cegil_gym.stl.mining import check_monotone, mine_front
 
 HOVER = np.r_[0.0, 0.0, 1.0, np.zeros(9)]
 """At rest at the target altitude: with u = 0 the thrust balances gravity."""
 START = np.array([0.1, -0.2, 0.3, 0.2, -0.1, 0.3, 0.05, -0.1, 0.2, 0.1, -0.2, 0.05])
 NETWORK = published_network()
+SPEC = quadrotor_requirement()
+DT = quad.TS / quad.N_SUBSTEPS
+"""Sample period of the substep trace that the requirement is judged on."""
 
 
 def x0_corners() -> np.ndarray:
@@ -305,3 +311,70 @@ def test_published_network_inputs_stay_within_the_bounds() -> None:
     _, inputs = network_loops(x0_starts(1000, seed=0))
     assert np.all(np.abs(inputs).max(axis=(0, 1)) <= peak)
     assert np.all(peak < 0.8 * U_MAX)
+
+
+# --------------------------------------------------------------------------------------------
+# The requirement
+
+
+def rho(traces: np.ndarray, **valuation: float) -> np.ndarray:
+    """rho(Phi(p)) of each trace (B, T, 12) -> (B,), p_bar unless overridden."""
+    params = {**SPEC.default, **valuation}
+    return np.atleast_1d(robustness(SPEC.formula, SPEC.signals(traces), DT, params))
+
+
+@pytest.fixture(scope="module")
+def network_traces() -> np.ndarray:
+    """The published network's loops from X0's corners and 200 random starts."""
+    return network_loops(np.vstack([x0_corners(), x0_starts(200, seed=1)]))[0]
+
+
+def test_requirement_prints_and_parses_back() -> None:
+    assert str(SPEC.formula) == "always[tau, 5](abs(x3 - 1) <= s)"
+    assert parse(str(SPEC.formula)) == SPEC.formula
+    assert SPEC.default == {"tau": 5.0, "s": 0.06}
+    assert SPEC.directions == {"tau": 1, "s": 1}
+    assert str(SPEC.instantiate()) == "always[5, 5](abs(x3 - 1) <= 0.06)"
+
+
+def test_requirement_at_p_bar_is_the_benchmarks_band_at_5_s() -> None:
+    t = np.arange(501) * DT
+    states = np.zeros((2, 501, 12))
+    states[:, :, 2] = 1 - 0.9 * np.exp(-t)  # climbs to 1 m: |x3(5) - 1| = 0.0061
+    states[1, -1, 2] = 1.07  # out of the band at t = 5 only
+    np.testing.assert_allclose(rho(states), [0.06 - 0.9 * np.exp(-5.0), -0.01])
+    assert rho(states, tau=4.0)[0] == pytest.approx(0.06 - 0.9 * np.exp(-4.0))
+    with pytest.raises(ValueError, match="12 components"):
+        quadrotor_signals(np.zeros((5, 6)))
+
+
+def test_a_trace_cut_before_5_s_satisfies_it_vacuously() -> None:
+    """What the requirement module's docstring warns of: a terminated episode has no sample
+    in [tau, 5], so whoever judges one must count it as a violation."""
+    assert rho(np.zeros((1, 301, 12)))[0] == np.inf
+
+
+def test_published_network_reaches_the_band_at_5_s(network_traces) -> None:
+    """The benchmark's claim: from X0, 0.94 <= x3(5) <= 1.06 (measured: |x3(5) - 1| <= 0.014
+    over 10,064 starts; every loop in the 0.06 band from 2.9 s on)."""
+    assert rho(network_traces).min() > 0.045
+    assert rho(network_traces, tau=3.0).min() > 0.0
+    assert (rho(network_traces, s=0.01) < 0).any()  # a tighter band fails from some starts
+    assert (rho(network_traces, tau=2.0) < 0).any()  # and so does an earlier settling time
+    # not climbing at all: the quadrotor hovers where it started, 0.6 m or more below the band
+    hover = np.repeat(x0_starts(5, seed=2)[:, None], 501, axis=1)
+    assert (rho(hover) < -0.5).all()
+
+
+def test_mining_the_published_networks_front(network_traces) -> None:
+    traces = network_traces[::53]  # 5 of them
+    assert check_monotone(SPEC, traces, DT)
+    front = mine_front(SPEC, traces, DT, grid={"tau": np.array([0.0, 1.0, 2.0, 3.0, 4.0, 5.0])})
+    assert front.bisected == "s" and not front.unsatisfiable.any()
+    tau, s = front.points.T
+    assert np.all(np.diff(s[np.argsort(tau)]) <= 0)  # a later settling time, a tighter band
+    band_at_5 = np.abs(traces[:, -1, 2] - 1).max()
+    assert s[tau == 5.0][0] == pytest.approx(band_at_5, abs=front.tol)
+    band_from_0 = np.abs(traces[:, :, 2] - 1).max()
+    assert s[tau == 0.0][0] == pytest.approx(band_from_0, abs=front.tol)
+    assert not front.is_false([5.0, 0.06]) and front.is_false([0.0, 0.06])
