@@ -19,35 +19,26 @@ __version__ = "0.1.0"
 EPISODE_STEPS = 38
 """Control steps per episode: 15 s of the paper, t = 0 ... 15.2 s at Ts = 0.4 s."""
 
-if "FlyingRobot-v0" not in registry:
-    register(
-        id="FlyingRobot-v0",
-        entry_point="cegil_gym.flying_robot.env:FlyingRobotEnv",
-        vector_entry_point="cegil_gym.flying_robot.vector:FlyingRobotVectorEnv",
-        max_episode_steps=EPISODE_STEPS,
-    )
-
 ACC_EPISODE_STEPS = 50
 """Control steps per AdaptiveCruise-v0 episode: the benchmark's 5 s at Ts = 0.1 s."""
-
-if "AdaptiveCruise-v0" not in registry:
-    register(
-        id="AdaptiveCruise-v0",
-        entry_point="cegil_gym.adaptive_cruise.env:AdaptiveCruiseEnv",
-        vector_entry_point="cegil_gym.adaptive_cruise.vector:AdaptiveCruiseVectorEnv",
-        max_episode_steps=ACC_EPISODE_STEPS,
-    )
 
 QUAD_EPISODE_STEPS = 50
 """Control steps per QuadRotor-v0 episode: the benchmark's 5 s at Ts = 0.1 s."""
 
-if "QuadRotor-v0" not in registry:
-    register(
-        id="QuadRotor-v0",
-        entry_point="cegil_gym.quadrotor.env:QuadRotorEnv",
-        vector_entry_point="cegil_gym.quadrotor.vector:QuadRotorVectorEnv",
-        max_episode_steps=QUAD_EPISODE_STEPS,
-    )
+# id, package, class prefix of its env.py and vector.py (<prefix>Env, <prefix>VectorEnv), steps
+_PLANTS = (
+    ("FlyingRobot-v0", "flying_robot", "FlyingRobot", EPISODE_STEPS),
+    ("AdaptiveCruise-v0", "adaptive_cruise", "AdaptiveCruise", ACC_EPISODE_STEPS),
+    ("QuadRotor-v0", "quadrotor", "QuadRotor", QUAD_EPISODE_STEPS),
+)
+for _id, _package, _prefix, _steps in _PLANTS:
+    if _id not in registry:
+        register(
+            id=_id,
+            entry_point=f"cegil_gym.{_package}.env:{_prefix}Env",
+            vector_entry_point=f"cegil_gym.{_package}.vector:{_prefix}VectorEnv",
+            max_episode_steps=_steps,
+        )
 
 # QuadRotor-v0 has an env and a requirement but no expert yet, so no problem (issue 46).
 for _id, _package in (("FlyingRobot-v0", "flying_robot"), ("AdaptiveCruise-v0", "adaptive_cruise")):

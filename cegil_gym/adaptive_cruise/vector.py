@@ -6,10 +6,10 @@ from gymnasium.vector import AutoresetMode
 
 from cegil_gym.adaptive_cruise.dynamics import TS, simulate_period
 from cegil_gym.adaptive_cruise.env import PLANT
-from cegil_gym.envs.plant_vector import PlantVectorEnv
+from cegil_gym.envs.plant_vector import SimplePlantVectorEnv
 
 
-class AdaptiveCruiseVectorEnv(PlantVectorEnv):
+class AdaptiveCruiseVectorEnv(SimplePlantVectorEnv):
     """N independent AdaptiveCruise-v0 car pairs, batch dimension first, one NumPy RK4 for all.
 
     Made by ``gymnasium.make_vec("AdaptiveCruise-v0", num_envs=N,
@@ -25,14 +25,6 @@ class AdaptiveCruiseVectorEnv(PlantVectorEnv):
     """
 
     metadata = {"render_modes": [], "render_fps": 1 / TS, "autoreset_mode": AutoresetMode.NEXT_STEP}
-
-    def __init__(
-        self,
-        num_envs: int = 1,
-        max_episode_steps: int = 50,
-        render_mode: str | None = None,
-        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
-    ):
-        super().__init__(
-            PLANT, simulate_period, num_envs, max_episode_steps, render_mode, autoreset_mode
-        )
+    PLANT = PLANT
+    EPISODE_STEPS = 50
+    simulate = staticmethod(simulate_period)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
@@ -131,3 +131,29 @@ class PlantVectorEnv(VectorEnv):
             "_substates": stepped,
         }
         return self._obs(), reward, terminated, truncated, info
+
+
+class SimplePlantVectorEnv(PlantVectorEnv):
+    """The vectorised twin of a plant whose envs take no keyword arguments of their own (the
+    ACC's, the quadrotor's): a subclass sets ``metadata``, :attr:`PLANT`, :attr:`EPISODE_STEPS`
+    and :meth:`simulate` (``staticmethod(simulate_period)``), and writes the manual."""
+
+    PLANT: ClassVar[Plant]
+    """The plant's description."""
+    EPISODE_STEPS: ClassVar[int]
+    """The default ``max_episode_steps`` (the registration's, which ``make_vec`` passes)."""
+
+    @staticmethod
+    def simulate(state: np.ndarray, control: np.ndarray) -> np.ndarray:
+        """The batched period ``(x (N, n), u (N, m)) -> substates (N, k, n)``."""
+        raise NotImplementedError
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        max_episode_steps: int | None = None,
+        render_mode: str | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+    ):
+        steps = self.EPISODE_STEPS if max_episode_steps is None else max_episode_steps
+        super().__init__(self.PLANT, self.simulate, num_envs, steps, render_mode, autoreset_mode)

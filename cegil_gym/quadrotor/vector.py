@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from gymnasium.vector import AutoresetMode
 
-from cegil_gym.envs.plant_vector import PlantVectorEnv
+from cegil_gym.envs.plant_vector import SimplePlantVectorEnv
 from cegil_gym.quadrotor.dynamics import TS, simulate_period
 from cegil_gym.quadrotor.env import PLANT
 
 
-class QuadRotorVectorEnv(PlantVectorEnv):
+class QuadRotorVectorEnv(SimplePlantVectorEnv):
     """N independent QuadRotor-v0 quadrotors, batch dimension first, one NumPy RK4 for all.
 
     Made by ``gymnasium.make_vec("QuadRotor-v0", num_envs=N,
@@ -25,14 +25,6 @@ class QuadRotorVectorEnv(PlantVectorEnv):
     """
 
     metadata = {"render_modes": [], "render_fps": 1 / TS, "autoreset_mode": AutoresetMode.NEXT_STEP}
-
-    def __init__(
-        self,
-        num_envs: int = 1,
-        max_episode_steps: int = 50,
-        render_mode: str | None = None,
-        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
-    ):
-        super().__init__(
-            PLANT, simulate_period, num_envs, max_episode_steps, render_mode, autoreset_mode
-        )
+    PLANT = PLANT
+    EPISODE_STEPS = 50
+    simulate = staticmethod(simulate_period)
