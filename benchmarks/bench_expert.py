@@ -2,8 +2,9 @@
 without JIT), how often a cold solve fails at the states that imitation asks about, without
 and with the expert's ladder of retries, how often fatrop's action is IPOPT's there, and how
 often the trainer's expert fails a cold solve on the training margin: from the corners and
-faces of X0 inflated by the trainer's ``--margin`` (the problem's default, 0.05 of each free
-side), the set the CEGIL loop samples.
+faces of X0 inflated by a training margin (``--margin``: the problem's default, or 0.05 of each
+free side for a problem without one, :func:`benchmarks.bench_seeds.default_margin`), the set
+the CEGIL loop samples with that margin.
 
 Run: ``python -m benchmarks.bench_expert``; writes the "Expert (NMPC)" section of BENCHMARKS.md.
 ``python -m benchmarks.bench_expert --margin-only [--margin M] [--states N]`` runs only the
@@ -470,7 +471,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument(
         "--quick", action="store_true", help="fewer traces and states, no BENCHMARKS.md"
     )
-    default_margin = float(make_problem("FlyingRobot-v0").settings.get("margin", 0))
+    from benchmarks.bench_seeds import default_margin as shell_margin  # torch: not in workers
+
+    default_margin = shell_margin(make_problem("FlyingRobot-v0"))
     parser.add_argument(
         "--margin-only",
         action="store_true",

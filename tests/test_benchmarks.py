@@ -377,7 +377,7 @@ def test_expert_margin_quick_mode_solves_the_inflated_corners_and_faces(
     nothing written; its states start with all 16 corners of X0 inflated by the problem's
     margin, and every one lies on a face of that box, at a reset's zero previous action."""
     problem = make_problem("FlyingRobot-v0")
-    margin = problem.settings["margin"]
+    margin = bench_seeds.default_margin(problem)
     inflated = problem.with_margin(margin).x0
     free = ~inflated.fixed
     states, previous = problem.split(bench_expert.margin_states(40, margin))

@@ -144,10 +144,13 @@ def test_a_run_whose_certificate_finds_violations_does_not_end_no_counter_exampl
     assert out.splitlines()[-2].startswith(CERTIFICATE_VIOLATED)
 
 
-def test_the_tiny_run_samples_the_robot_s_margin_and_says_so(tiny_run, capsys) -> None:
-    """The flying robot's default margin (5%): report.json records both sets, each iteration
+def test_a_run_on_a_margin_records_both_sets_and_evaluate_judges_either(
+    tmp_path: Path, capsys
+) -> None:
+    """The tiny run with ``--margin 0.05``: report.json records both sets, each iteration
     names the one it sampled, and ``trainers.evaluate --x0 margin`` judges that one."""
-    directory, _ = tiny_run
+    assert main([*TINY_RUN, "--margin", "0.05", "--output-dir", str(tmp_path)]) in (0, 3, 4, 6)
+    (directory,) = tmp_path.iterdir()
     report = json.loads((directory / "report.json").read_text())
     robot = make_problem("FlyingRobot-v0")
     inflated = robot.with_margin(0.05).x0
@@ -156,6 +159,7 @@ def test_the_tiny_run_samples_the_robot_s_margin_and_says_so(tiny_run, capsys) -
     assert report["training_x0"]["high"] == inflated.high.tolist()
     assert report["training_x0"]["name"] == "X0 + 5%"
     assert {r["sampled"] for r in report["iterations"]} == {"X0 + 5%"}
+    capsys.readouterr()
     code = evaluate_main([str(directory), "--x0", "margin", "--samples", "40", "--seed", "7"])
     assert code in (0, 1)
     out = capsys.readouterr().out
@@ -179,8 +183,8 @@ def test_a_toml_margin_gives_one_share_per_free_coordinate(tmp_path: Path) -> No
     assert config.margin == [0.05, 0.1, 0.05, 0.0] and config.certificate.looks == 2
     x0 = make_problem("FlyingRobot-v0").with_margin(config.margin).x0
     assert x0.high == pytest.approx([3.8, 3.8, 2.75, 1.92, 1.76, 0.8])
-    assert config_from_flags(["--margin", "0"]).margin == 0  # the flag wins over the default
-    assert config_from_flags([]).margin == 0.05  # the flying robot's own default
+    assert config_from_flags(["--margin", "0.02"]).margin == 0.02
+    assert config_from_flags([]).margin == 0  # the flying robot's default: X0 itself
 
 
 def test_a_resumed_run_replays_its_last_look_s_violations(tiny_run, tmp_path: Path) -> None:

@@ -207,7 +207,7 @@ class Config:
         metadata={"help": "share of each free side of X0 by which the epsilon-net, the "
                   "falsifier, the validation and the final search reach past X0 on every side "
                   "(clipped to the state box), one or one per free coordinate of X0; the "
-                  "certificate still judges X0 (0: X0 itself; FlyingRobot-v0: 0.05)"},
+                  "certificate still judges X0 (0: X0 itself)"},
     )  # fmt: skip
     settle: int = field(
         default=0,

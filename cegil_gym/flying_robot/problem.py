@@ -14,15 +14,15 @@ from cegil_gym.flying_robot.expert import FlyingRobotMPC
 from cegil_gym.flying_robot.requirement import flying_robot_requirement
 from cegil_gym.problems import Box, Problem, Reachability
 
-SETTINGS = {"settle": 2, "neigh_budget": 256, "margin": 0.05}
+SETTINGS = {"settle": 2, "neigh_budget": 256}
 """The flying robot's expert traces end once the robot holds still (0.8 s within one 0.2 cell,
 :class:`cegil_gym.rollout.Settle`): the NMPC stabilises it near the origin, where every later
 state falls in cells already visited. The ACC gets whole episodes: its cars drive on, so a
 slow stretch is no equilibrium.
 
-The loop samples X0 inflated by 5% of each free side (``--margin``): the last violations of
-the robot's networks trained on X0 alone were the edges of violating regions just outside X0,
-where no phase of the loop trained or looked (docs/design.md, "The training margin").
+No training margin by default (``--margin 0``): at 5% of each free side, three of four seeds
+violated less often, but one did not converge within k_max (docs/design.md, "The training
+margin", BENCHMARKS "Reliability across seeds").
 
 selectNeigh replays up to 256 counter-example states an iteration, not 128: the falsifier's
 first iterations find hundreds of violating traces, and at 128 the run crept through a tail of
