@@ -808,20 +808,21 @@ def test_landscape_quick_mode_measures_both_arms(
     tiny_run, tmp_path: Path, small_needles: None, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """bench_landscape --baseline: the defaults' run found in --output-dir, the baseline's
-    (--margin 0) missing and so run; each arm's rates, where its violations lie and its
+    (--margin 0.05) missing and so run; each arm's rates, where its violations lie and its
     summary, and no BENCHMARKS.md."""
-    defaults, baseline = tmp_path / "defaults", tmp_path / "margin0"
+    defaults, baseline = tmp_path / "defaults", tmp_path / "margin5"
     _copied_run(tiny_run, defaults)
     before = BENCHMARKS_MD.read_text()
     bench_landscape.main([
         "--quick", "--seeds", "0", "--output-dir", str(defaults), "--baseline", str(baseline),
-        "--baseline-flags", "--margin 0", "--samples", "128", "--faces", "32",
+        "--baseline-flags", "--margin 0.05", "--samples", "128", "--faces", "32",
     ])  # fmt: skip
     out = capsys.readouterr().out
     assert len(list(defaults.iterdir())) == 1  # found finished, not run again
-    assert bench_seeds.finished_run(baseline, 0, [*QUICK_TRAINER_FLAGS, "--margin", "0"])
+    assert bench_seeds.finished_run(baseline, 0, [*QUICK_TRAINER_FLAGS, "--margin", "0.05"])
     assert bench_seeds.finished_run(baseline, 0, QUICK_TRAINER_FLAGS) is None
-    for name in (f"The defaults (runs in {defaults})", f'The runs of "--margin 0" (in {baseline})'):
+    arms = (f"The defaults (runs in {defaults})", f'The runs of "--margin 0.05" (in {baseline})')
+    for name in arms:
         assert f"{name}: " in out and f"{name}, violations inside X0, in the shell" in out
     assert "violations of the 128 fresh starts lie inside X0" in out
     assert "of the 128 starts of the shell violate" in out
