@@ -30,7 +30,7 @@ from gymnasium.vector import AutoresetMode
 
 from cegil_gym.executors import IN_PROCESS, Executor, InProcess
 from cegil_gym.problems import Problem, check_points
-from cegil_gym.stl import robustness
+from cegil_gym.stl import robustness, violated
 from cegil_gym.stl.mining import trace_signals
 
 
@@ -347,13 +347,44 @@ def label(
     return actions, solved
 
 
+def judged_states(trajectory: Trajectory, problem: Problem) -> np.ndarray:
+    """The trajectory's states, and after an episode that left the state box
+    (``terminated``), NaN up to the episode's end: the trace on which no formula can hold
+    because the plant left its box early.
+
+    On a trace cut at 1 s, ``always[5, 5] (...)`` has no sample in its window and holds
+    vacuously (+inf); with the NaN tail every formula that looks past the exit is NaN there,
+    a violation (:func:`cegil_gym.stl.violated`), and one that looks only before it keeps its
+    value.
+
+    :return: (T, n); T the episode's ``1 + episode_steps * substeps`` if it terminated.
+    """
+    if not trajectory.terminated:
+        return trajectory.states
+    substeps = round(problem.control_period / problem.dt)
+    length = 1 + problem.episode_steps * substeps
+    tail = np.full((max(0, length - len(trajectory.states)), problem.state_dim), np.nan)
+    return np.concatenate([trajectory.states, tail])
+
+
 def with_robustness(
     trajectories: Sequence[Trajectory],
     problem: Problem,
     params: Mapping[str, float] | None = None,
 ) -> list[Trajectory]:
-    """Copies of ``trajectories`` with ``robustness`` set, all traces in one batched call."""
+    """Copies of ``trajectories`` with ``robustness`` set, all traces in one batched call.
+
+    An episode that left the state box keeps its cut trace's rho where that already
+    violates (how far it did, for the searches to rank), and takes that of
+    :func:`judged_states` where the cut trace would satisfy: the plant's exit is never a
+    pass. (The flying robot leaves its box at a coordinate past 20, so ||x|| > 20 >= s_ov:
+    its cut traces violate at every valuation already, and its runs stay the same.)
+    """
     rho = trace_robustness([t.states for t in trajectories], problem, params)
+    vacuous = [i for i, t in enumerate(trajectories) if t.terminated and not violated(rho[i])]
+    if vacuous:
+        padded = [judged_states(trajectories[i], problem) for i in vacuous]
+        rho[vacuous] = trace_robustness(padded, problem, params)
     return [
         dataclasses.replace(t, robustness=float(r)) for t, r in zip(trajectories, rho, strict=True)
     ]

@@ -7,9 +7,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from cegil_gym.errors import ConfigurationError
 from cegil_gym.problems import Box
 from trainers.dataset import Dataset
-from trainers.grid import StateGrid, coverage, get_init_samples, visited_cells
+from trainers.grid import (
+    StateGrid,
+    coverage,
+    get_init_samples,
+    parse_init_samples,
+    visited_cells,
+)
 
 # The paper's X0 (Section V).
 X0 = Box(
@@ -215,3 +222,43 @@ def test_unsorted_cover_is_rejected() -> None:
     grid = StateGrid(UNIT_SQUARE, 0.25)
     with pytest.raises(ValueError, match="sorted unique"):
         grid.grid_filter(np.zeros((1, 2)), np.array([3, 0]))
+
+
+def test_both_neighbour_tests_agree() -> None:
+    # Few covered cells take the comparison, many the neighbour keys: the same mask either way.
+    grid = StateGrid(Box(np.zeros(3), np.full(3, 6.0)), 0.5)  # 6 x 6 x 6 unit cells
+    rng = np.random.default_rng(0)
+    states = rng.uniform(0, 6, (400, 3))
+    covered = grid.cover(states[:40])
+    candidates = grid.grid_filter(states[40:], covered)
+    cells = grid.cells(states[40:][candidates])
+    assert covered.size > 3**3 - 1  # so _touches looks the neighbour keys up
+    by_keys = grid._touches(cells, covered)
+    np.testing.assert_array_equal(grid._touches_covered(cells, covered), by_keys)
+    assert 0 < by_keys.sum() < len(by_keys)
+
+
+def test_select_neigh_in_twelve_dimensions() -> None:
+    # 3^12 - 1 neighbours a cell: the comparison path keeps this a fraction of a second.
+    grid = StateGrid(Box(np.full(12, -2.0), np.full(12, 2.0)), 0.25)
+    covered = grid.cover(np.zeros((1, 12)) + 0.1)
+    candidates = np.array([np.full(12, 0.6), np.full(12, 1.9), np.r_[0.55, np.full(11, 0.1)]])
+    np.testing.assert_array_equal(grid.select_neigh(candidates, covered, 3), [0, 2, 1])
+
+
+def test_sobol_init_samples_fill_x0_and_keep_fixed_coordinates() -> None:
+    x0 = Box(np.array([0.0, -1.0, 2.0]), np.array([1.0, 1.0, 2.0]))
+    samples = get_init_samples(x0, 0.3, "sobol:64", seed=5)
+    assert samples.shape == (64, 3)
+    assert x0.contains(samples).all() and (samples[:, 2] == 2.0).all()
+    # Balanced: each half of each free side holds exactly half of a power-of-two design.
+    assert (samples[:, 0] < 0.5).sum() == 32 and (samples[:, 1] < 0).sum() == 32
+    np.testing.assert_array_equal(samples, get_init_samples(x0, 0.3, "sobol:64", seed=5))
+    assert not np.array_equal(samples, get_init_samples(x0, 0.3, "sobol:64", seed=6))
+    assert get_init_samples(x0, 0.3, "sobol:10", seed=5).shape == (10, 3)
+
+
+@pytest.mark.parametrize("text", ["sobol", "sobol:0", "sobol:-3", "grid", "net:4", "sobol:1.5"])
+def test_bad_init_samples_are_named(text: str) -> None:
+    with pytest.raises(ConfigurationError, match="init_samples must be 'net'"):
+        parse_init_samples(text)

@@ -8,10 +8,39 @@ import pytest
 from cegil_gym.executors import IN_PROCESS, JoblibExecutor, connect, local
 from cegil_gym.flying_robot.env import X0_HIGH, X0_LOW
 from cegil_gym.flying_robot.expert import FlyingRobotMPC
-from cegil_gym.problems import make_problem
-from cegil_gym.rollout import RolloutOptions, Settle, label, rollout, trace_robustness
+from cegil_gym.problems import Box, Problem, make_problem
+from cegil_gym.quadrotor.env import PLANT as QUAD
+from cegil_gym.quadrotor.requirement import quadrotor_requirement
+from cegil_gym.rollout import (
+    RolloutOptions,
+    Settle,
+    judged_states,
+    label,
+    rollout,
+    trace_robustness,
+)
+from cegil_gym.stl import violated
+
+
+class FullRoll:
+    """Full roll torque: the quadrotor rolls past the state box's 1 rad within a second."""
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        return np.tile(np.float32([0.0, 1.0, 0.0]), (len(obs), 1)), state
+
 
 ROBOT = make_problem("FlyingRobot-v0")
+QUADROTOR = Problem(
+    id="QuadRotor-v0",
+    env_id="QuadRotor-v0",
+    x0=Box(QUAD.x0_low, QUAD.x0_high),
+    state_box=Box(QUAD.state_low, QUAD.state_high),
+    spec=quadrotor_requirement(),
+    expert=FullRoll,
+    dt=0.01,
+    control_period=0.1,
+    state_names=QUAD.state_names,
+)
 
 
 class Linear:
@@ -37,7 +66,7 @@ def test_batched_equals_single(starts):
         np.testing.assert_allclose(b.states, s.states, rtol=0, atol=1e-12)
         np.testing.assert_allclose(b.observations, s.observations, rtol=0, atol=1e-12)
         np.testing.assert_array_equal(b.actions, s.actions)
-        assert b.robustness == pytest.approx(s.robustness, abs=1e-12)
+        assert b.robustness == pytest.approx(s.robustness, abs=1e-12, nan_ok=True)
         np.testing.assert_allclose(b.times, np.arange(len(b.states)) * ROBOT.dt)
 
 
@@ -50,6 +79,21 @@ def test_terminated_episodes_are_cut_where_they_leave_the_box():
         (t,) = rollout(flee, ROBOT, fast, RolloutOptions(batched=path))
         assert t.terminated and t.steps < 38
         assert np.abs(t.states[-1]).max() > 20 and np.abs(t.states[:-8]).max() <= 20
+
+
+def test_an_episode_that_leaves_the_box_violates():
+    # QuadRotor-v0's G[5, 5] would hold vacuously on the cut trace: NaN from the exit on.
+    quad = QUADROTOR
+    (t,) = rollout(FullRoll(), quad, np.zeros((1, 12)), RolloutOptions(robustness=True))
+    assert t.terminated and t.steps < 50
+    assert trace_robustness([t.states], quad)[0] == np.inf  # vacuous on the cut trace
+    assert np.isnan(t.robustness) and violated(t.robustness)
+    judged = judged_states(t, quad)
+    assert judged.shape == (501, 12) and np.isnan(judged[len(t.states) :]).all()
+    still = Linear()
+    still.gain = np.zeros((8, 2))
+    (kept,) = rollout(still, ROBOT, np.array([[3.8, 3.8, 0, 0, 0, 0]]))
+    assert not kept.terminated and judged_states(kept, ROBOT) is kept.states
 
 
 def test_observations_and_actions_line_up(starts):

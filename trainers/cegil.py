@@ -60,9 +60,10 @@ def get_new_data(state: LoopState, paper: Helpers, work: IterationWork) -> tuple
 
 def epsilon_net_data(paper: Helpers, work: IterationWork, filtered: bool = True) -> Dataset:
     """``gridFilter(simNominal(getInitSamples(X0, eps)))``: the expert's traces from the
-    epsilon-net of X0 (inflated by the run's ``margin``), one sample per cell (all of them if
-    not ``filtered``)."""
-    init_samples = get_init_samples(paper.training.x0, paper.config.eps)
+    epsilon-net of X0 (or the run's ``init_samples`` design; X0 inflated by its ``margin``),
+    one sample per cell (all of them if not ``filtered``)."""
+    config = paper.config
+    init_samples = get_init_samples(paper.training.x0, config.eps, config.init_samples, config.seed)
     work.starts.append(init_samples)
     data = paper.to_dataset(paper.sim_nominal(init_samples, work))
     return paper.grid_filter(data) if filtered else data

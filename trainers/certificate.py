@@ -261,7 +261,8 @@ class Certificate:
 def worst_violators(starts: np.ndarray, robustness: np.ndarray) -> list[list[float]]:
     """The violating starts, lowest rho first, at most :data:`KEPT_VIOLATIONS` of them."""
     bad = np.flatnonzero(violated(robustness))
-    return starts[bad[np.argsort(robustness[bad], kind="stable")][:KEPT_VIOLATIONS]].tolist()
+    order = np.argsort(worst_first(robustness[bad]), kind="stable")
+    return starts[bad[order][:KEPT_VIOLATIONS]].tolist()
 
 
 def look_seed(look: int) -> int:

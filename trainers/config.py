@@ -21,6 +21,7 @@ from cegil_gym.executors import local_workers
 from cegil_gym.problems import Problem, list_problems, make_problem
 from trainers.environment import usable_cores
 from trainers.falsify import DEFAULT_METHOD, METHODS
+from trainers.grid import NET, parse_init_samples
 
 Schedule = Literal["constant", "cosine"]
 SCHEDULES: tuple[str, ...] = get_args(Schedule)
@@ -196,6 +197,12 @@ class Config:
         default=0.3,
         metadata={"help": "half side of the epsilon-net cells over X0, one or one per state"},
     )
+    init_samples: str = field(
+        default=NET,
+        metadata={"help": "getInitSamples' design: net (the epsilon-net of eps, a product over "
+                  "X0's free coordinates) or sobol:N (N scrambled Sobol starts, seeded by the "
+                  "run's seed)"},
+    )  # fmt: skip
     state_eps: Eps = field(
         default=0.1, metadata={"help": "half side of the state-space grid cells (gridFilter)"}
     )
@@ -350,6 +357,7 @@ def _check_flat(flat: Mapping[str, Any]) -> None:
     for name in ("eps", "state_eps", "fine_eps", "lr", "warm_lr"):
         if not np.all(np.asarray(flat[name]) > 0):
             raise ConfigurationError(f"{name} must be > 0, got {flat[name]}")
+    parse_init_samples(flat["init_samples"])
     if not np.all(np.asarray(flat["margin"]) >= 0):
         raise ConfigurationError(f"margin must be >= 0, got {flat['margin']}")
     for name in ("seed", "validation", "final_search", "certificate", "settle"):

@@ -1,7 +1,9 @@
 """Grids over boxes and the dataset type of the CEGIL loop (paper, Sections III-B and IV).
 
 * Boxes (:class:`cegil_gym.problems.Box`): the initial set X0 or the state box B_r.
-* :func:`get_init_samples` is ``getInitSamples`` (Algorithm 2): an epsilon-net of X0.
+* :func:`get_init_samples` is ``getInitSamples`` (Algorithm 2): an epsilon-net of X0, or
+  (``--init-samples sobol:N``) a scrambled Sobol design of N starts, whose size does not grow
+  as a product over X0's free coordinates.
 * :class:`StateGrid` partitions a box into cells and implements ``gridFilter``, ``Cover`` and
   ``selectNeigh`` (Algorithms 2 and 3).
 * :func:`coverage` and :func:`visited_cells` are the two coverage numbers the trainer reports.
@@ -20,9 +22,11 @@ unique keys: sparse, so a 6-D grid never allocates its cells.
 from __future__ import annotations
 
 import math
+import warnings
 from itertools import product
 
 import numpy as np
+from scipy.stats import qmc
 
 from cegil_gym.errors import ConfigurationError
 from cegil_gym.problems import Box, check_points
@@ -152,8 +156,16 @@ class StateGrid:
         return candidates[order[:budget]]
 
     def _touches(self, cells: np.ndarray, covered: np.ndarray) -> np.ndarray:
-        """Boolean mask (N,): which cells have a covered cell among their 3^d - 1 neighbours."""
+        """Boolean mask (N,): which cells have a covered cell among their 3^d - 1 neighbours.
+
+        Two ways to the same mask, the cheaper taken: look up each cell's 3^f - 1 neighbour
+        keys in the cover (f the dimensions of more than one cell), or compare each cell with
+        every covered cell. In 12 dimensions a cell has 531,440 neighbours, far more than a
+        dataset covers cells, so the comparison wins there; in 4 the lookup does.
+        """
         free = np.flatnonzero(self.shape > 1)
+        if covered.size < 3**free.size - 1:
+            return self._touches_covered(cells, covered)
         offsets = np.zeros((3**free.size - 1, self.box.dim), dtype=np.int64)
         offsets[:, free] = [o for o in product((-1, 0, 1), repeat=free.size) if any(o)]
         offset_keys = offsets @ self._strides
@@ -171,21 +183,88 @@ class StateGrid:
             touches[start : start + step] = hit.any(axis=1)
         return touches
 
+    def _touches_covered(self, cells: np.ndarray, covered: np.ndarray) -> np.ndarray:
+        """:meth:`_touches` by comparison: a cell touches a covered cell at inf-norm distance
+        one in cell indices (the candidates are uncovered, so never at distance zero)."""
+        covered_cells = np.stack(np.unravel_index(covered, tuple(self.shape)), axis=-1)
+        touches = np.zeros(len(cells), dtype=bool)
+        step = max(1, _NEIGHBOUR_CHUNK // max(1, len(covered_cells)))
+        for start in range(0, len(cells), step):
+            chunk = cells[start : start + step]
+            distance = np.abs(chunk[:, None, :] - covered_cells[None, :, :]).max(axis=-1)
+            touches[start : start + step] = (distance == 1).any(axis=1)
+        return touches
 
-def get_init_samples(x0: Box, eps: float | np.ndarray) -> np.ndarray:
-    """``getInitSamples``: an epsilon-net of X0, the centres of the cells of a grid over X0.
 
-    Every point of X0 lies within ``eps`` (inf-norm) of a sample; fixed dimensions keep their
-    value. See the module docstring for how a side that is not a multiple of ``2 eps`` is split.
+NET = "net"
+"""The paper's initial design: the epsilon-net of ``eps``."""
+SOBOL = "sobol"
+"""A scrambled Sobol design of a given size (``sobol:N``)."""
+
+
+def parse_init_samples(text: str) -> tuple[str, int]:
+    """``--init-samples``: ``"net"`` -> ("net", 0), ``"sobol:N"`` -> ("sobol", N), N >= 1.
+
+    :raises ConfigurationError: any other text, naming what was expected.
+    """
+    design, _, size = text.partition(":")
+    if design == NET and not size:
+        return NET, 0
+    if design == SOBOL and size.isdigit() and int(size) >= 1:
+        return SOBOL, int(size)
+    raise ConfigurationError(
+        f"init_samples must be 'net' (the epsilon-net of eps) or 'sobol:N' with N >= 1 "
+        f"starts, got {text!r}"
+    )
+
+
+def get_init_samples(
+    x0: Box, eps: float | np.ndarray, design: str = NET, seed: int = 0
+) -> np.ndarray:
+    """``getInitSamples``: the starts of the first nominal traces.
+
+    ``"net"`` is the paper's epsilon-net, the centres of the cells of a grid over X0: every
+    point of X0 lies within ``eps`` (inf-norm) of a sample (see the module docstring for how a
+    side that is not a multiple of ``2 eps`` is split); its size is the product of the cells
+    per free coordinate, 3^6 = 729 starts for 3 per side of 6. ``"sobol:N"`` is N points of a
+    scrambled Sobol sequence over X0's free coordinates (:func:`sobol_samples`), a size chosen
+    for the budget, not by the dimension. Fixed dimensions keep their value in both.
 
     :param x0: the initial set.
-    :param eps: half the cell side, a positive scalar or one value per dimension.
-    :return: samples, shape (N, d), N the product of the per-dimension cell counts, the last
-        dimension varying fastest.
+    :param eps: half the cell side of the net, a positive scalar or one value per dimension.
+    :param design: ``"net"`` or ``"sobol:N"`` (:func:`parse_init_samples`).
+    :param seed: the Sobol design's scrambling seed (the net has none).
+    :return: samples, shape (N, d); the net's last dimension varies fastest.
     """
+    kind, size = parse_init_samples(design)
+    if kind == SOBOL:
+        return sobol_samples(x0, size, seed)
     grid = StateGrid(x0, eps)
     cells = np.indices(grid.shape).reshape(x0.dim, -1).T
     return grid.cell_centres(cells)
+
+
+def sobol_samples(x0: Box, n: int, seed: int) -> np.ndarray:
+    """``n`` points of a scrambled Sobol sequence (Owen scrambling, ``scipy.stats.qmc``) over
+    X0's free coordinates, fixed ones at their value.
+
+    A low-discrepancy design fills every projection of the box evenly at any ``n``; its
+    balance is exact when ``n`` is a power of two (scipy warns otherwise: the points are still
+    the sequence's first ``n``, so no warning is shown).
+
+    :raises ConfigurationError: ``n < 1``.
+    """
+    if n < 1:
+        raise ConfigurationError(f"a Sobol design needs n >= 1 starts, got {n}")
+    free = np.flatnonzero(~x0.fixed)
+    samples = np.tile(x0.low, (n, 1))
+    if free.size:
+        sampler = qmc.Sobol(d=free.size, scramble=True, seed=seed)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "The balance properties", UserWarning)
+            unit = sampler.random(n)
+        samples[:, free] = qmc.scale(unit, x0.low[free], x0.high[free])
+    return samples
 
 
 def coverage(x0: Box, eps_fine: float | np.ndarray, start_states: np.ndarray) -> float:

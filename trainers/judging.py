@@ -24,7 +24,7 @@ import numpy as np
 
 from cegil_gym.executors import Executor, local
 from cegil_gym.problems import Box, Problem, make_problem
-from cegil_gym.rollout import Policy, RolloutOptions, rollout
+from cegil_gym.rollout import Policy, RolloutOptions, judged_states, rollout
 from cegil_gym.stl.mining import ParetoFront, check_monotone, mine_front, similarity_from_fronts
 from trainers.certificate import Certificate, certify, uniform_starts
 from trainers.config import Config
@@ -75,8 +75,10 @@ def judging_starts(x0: Box, samples: int, seed: int = JUDGING_SEED) -> np.ndarra
 
 def closed_loop_states(policy: Policy, problem: Problem, starts: np.ndarray) -> list[np.ndarray]:
     """States (T_i, n) of a learner's closed loop from each start, batched (the expert's
-    reference traces go through :func:`expert_reference`, one episode at a time)."""
-    return [t.states for t in rollout(policy, problem, starts)]
+    reference traces go through :func:`expert_reference`, one episode at a time); an episode
+    that left the state box ends in NaN (:func:`~cegil_gym.rollout.judged_states`), so that
+    no valuation holds on it."""
+    return [judged_states(t, problem) for t in rollout(policy, problem, starts)]
 
 
 def expert_reference(

@@ -417,6 +417,10 @@ def violated(rho: ArrayLike) -> bool | np.ndarray:
     return bool(verdict) if verdict.ndim == 0 else verdict
 
 
-def worst_first(rho: float) -> float:
-    """Sort key of a trace's robustness, lowest first, a NaN (a violation) before all."""
-    return -np.inf if np.isnan(rho) else rho
+def worst_first(rho: ArrayLike) -> float | np.ndarray:
+    """Sort key of robustness, lowest first, a NaN (a violation) before all: -inf for NaN.
+
+    :return: a float for one rho, an array for an array (e.g. to ``np.argsort``).
+    """
+    key = np.where(np.isnan(rho), -np.inf, rho)
+    return float(key) if key.ndim == 0 else key

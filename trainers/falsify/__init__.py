@@ -120,7 +120,9 @@ class _Objective:
         self.counter_examples.extend(t for t, v in zip(trajectories, bad, strict=True) if v)
         self.bar.update(len(rho))
         self.bar.set_postfix(cex=len(self.counter_examples), min_rho=f"{min(self.rho):.3g}")
-        return rho
+        # A NaN rho (a violation: a non-finite signal, or an episode that left the state
+        # box) is the searches' best lead, not a value their comparisons skip.
+        return worst_first(rho)
 
     def result(self) -> FalsificationResult:
         cex = sorted(self.counter_examples, key=lambda t: worst_first(t.robustness))
@@ -151,7 +153,7 @@ def _global_nelder_mead(f: _Objective, rng: np.random.Generator, batch_size: int
             return
         f(phase1[start : start + batch_size])
     # Nelder-Mead from the best points in turn, several at a time (lockstep_width).
-    seeds = to_unit(f.x0, np.array(f.starts))[np.argsort(f.rho)]
+    seeds = to_unit(f.x0, np.array(f.starts))[np.argsort(worst_first(np.array(f.rho)))]
     _lockstep(f, iter(seeds), lockstep_width(f.budget - f.used))
 
 
@@ -304,7 +306,8 @@ def _cross_entropy(f: _Objective, rng: np.random.Generator, batch_size: int) -> 
     tried = np.zeros((0, d))  # every start so far in [0, 1]^d, extended by each new batch
     while not f.done:
         tried = np.concatenate([tried, to_unit(f.x0, np.array(f.starts[len(tried) :]))])
-        elite = np.argsort(f.rho, kind="stable")[: max(SMALLEST_ELITE, int(ELITE * f.used))]
+        elite = np.argsort(worst_first(np.array(f.rho)), kind="stable")
+        elite = elite[: max(SMALLEST_ELITE, int(ELITE * f.used))]
         scale = np.clip(tried[elite].std(axis=0), *KERNEL_SCALE)
         centres = tried[rng.choice(elite, batch_size - uniform)]
         kernels = _reflect(centres + scale * rng.standard_normal(centres.shape))
