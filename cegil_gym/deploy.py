@@ -38,18 +38,29 @@ supports since 1.11 (2022)."""
 ONNX_IR_VERSION = 8
 """The IR version that goes with opset 17 (onnx's own default would be newer, and runtimes
 older than the onnx package refuse a model with a newer IR)."""
+
+
+def _sigmoid(h: np.ndarray) -> np.ndarray:
+    """1 / (1 + exp(-h)) as (1 + tanh(h / 2)) / 2: no overflow for large |h|, and in float32
+    the halvings are exact, so it errs by tanh's rounding and one addition's
+    (:func:`cegil_gym.reach.network_bounds` bounds both)."""
+    return 0.5 * (1.0 + np.tanh(0.5 * h))
+
+
 ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "relu": lambda h: np.maximum(h, 0.0),
     "tanh": np.tanh,
+    "sigmoid": _sigmoid,
 }
-"""Hidden activations a :class:`Network` may use, by name."""
+"""Hidden activations a :class:`Network` may use, by name (sigmoid for published networks
+such as ARCH-COMP's quadrotor controller; the learner's are ReLU)."""
 BLOCK_ROWS = 512
 """Rows of a batch that :meth:`Network.forward` multiplies at a time. A block's 256-wide
 activations (512 KB of float32) stay in a core's 1 MB L2 cache, where a whole 4,096-row batch
 does not (docs/design.md, "Why the defaults are what they are"). OpenBLAS rounds a product's
 rows differently with its row count, so this fixes a batch's float32 actions as much as the
 batch did (within 1e-6 of one row at a time)."""
-_ONNX_OPS = {"relu": "Relu", "tanh": "Tanh"}
+_ONNX_OPS = {"relu": "Relu", "tanh": "Tanh", "sigmoid": "Sigmoid"}
 
 
 @dataclass(frozen=True, eq=False)
@@ -209,8 +220,8 @@ class Network:
 
         Input ``obs`` float32 (batch, obs_dim), output ``action`` float32 (batch, act_dim)
         in the env's action units, the batch dimension dynamic. Operators: Sub and Div (the
-        scaling layer), Gemm, Relu or Tanh, then Tanh, Mul and Add (the squash onto the box)
-        or Max and Min (the clip of an unsquashed output).
+        scaling layer), Gemm, Relu, Tanh or Sigmoid, then Tanh, Mul and Add (the squash onto
+        the box) or Max and Min (the clip of an unsquashed output).
         """
         import onnx
 

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import itertools
 import pickle
+import warnings
 from contextlib import redirect_stdout
 from pathlib import Path
 
@@ -15,7 +17,7 @@ import pytest
 import torch
 
 import cegil_gym  # noqa: F401  (registers the envs)
-from cegil_gym.deploy import BLOCK_ROWS, OPSET, ExportedPolicy, Network
+from cegil_gym.deploy import ACTIVATIONS, BLOCK_ROWS, OPSET, ExportedPolicy, Network
 from cegil_gym.errors import CheckpointError
 from cegil_gym.problems import make_problem
 from trainers import environment, evaluate, export
@@ -151,6 +153,54 @@ def test_an_onnx_policy_pickles_as_its_model() -> None:
     obs = rng.uniform(-1, 1, (5, 3)).astype(np.float32)
     np.testing.assert_array_equal(pickle.loads(pickle.dumps(policy)).forward(obs),
                                   policy.forward(obs))  # fmt: skip
+
+
+REFERENCE = {
+    "relu": lambda z: np.maximum(z, 0.0),
+    "tanh": np.tanh,
+    "sigmoid": lambda z: 1.0 / (1.0 + np.exp(-z)),
+}
+"""Each hidden activation in float64, the textbook way."""
+
+
+@pytest.mark.parametrize("squash", [True, False])
+@pytest.mark.parametrize("activation", sorted(ACTIVATIONS))
+def test_every_activation_acts_alike_in_numpy_onnx_and_a_saved_file(
+    activation: str, squash: bool
+) -> None:
+    """Each hidden activation: NumPy's float32 forward is the float64 network's to float32
+    rounding, ONNX Runtime's graph (with the activation's standard operator) and a reloaded
+    ``.npz`` act the same."""
+    rng = np.random.default_rng(4)
+    sizes = (5, 16, 16, 2)
+    weights = tuple(rng.normal(0, 2 / np.sqrt(a), (a, b)) for a, b in itertools.pairwise(sizes))
+    biases = tuple(rng.normal(0, 1, b) for b in sizes[1:])
+    network = Network(
+        rng.normal(0, 1, 5), rng.uniform(0.5, 2, 5), weights, biases, (activation,) * 2,
+        squash, np.array([-1.0, -2.0]), np.array([1.0, 0.5]),
+    )  # fmt: skip
+    obs = rng.uniform(-4, 4, (300, 5)).astype(np.float32)
+    h = (obs.astype(float) - network.mean) / network.std
+    for w, b in zip(network.weights[:-1], network.biases[:-1], strict=True):
+        h = REFERENCE[activation](h @ w.astype(float) + b)
+    z = h @ network.weights[-1].astype(float) + network.biases[-1]
+    low, high = network.low.astype(float), network.high.astype(float)
+    expected = (low + high) / 2 + (high - low) / 2 * np.tanh(z) if squash else z.clip(low, high)
+    actions = network.forward(obs)
+    assert actions.dtype == np.float32
+    np.testing.assert_allclose(actions, expected, atol=1e-5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # exp(800) would overflow: sigmoid goes through tanh
+        far = ACTIVATIONS[activation](np.array([-800.0, 800.0], np.float32))
+    ends = {"relu": [0.0, 800.0], "tanh": [-1.0, 1.0], "sigmoid": [0.0, 1.0]}[activation]
+    assert far.dtype == np.float32 and far.tolist() == ends
+    model = network.to_onnx()
+    ops = {node.op_type for node in onnx.load_from_string(model).graph.node}
+    assert {"relu": "Relu", "tanh": "Tanh", "sigmoid": "Sigmoid"}[activation] in ops
+    np.testing.assert_allclose(ExportedPolicy.from_onnx(model).forward(obs), actions, atol=1e-5)
+    loaded = Network.load(io.BytesIO(network.to_npz()))
+    assert loaded.activations == (activation,) * 2
+    np.testing.assert_array_equal(loaded.forward(obs), actions)
 
 
 def verdicts(printed: str) -> list[str]:
