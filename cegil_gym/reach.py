@@ -87,7 +87,7 @@ def network_function(network: Network) -> Callable[[Any], Any]:
     mean, scale = _f64(network.mean), 1.0 / _f64(network.std)
     layers = [(_f64(w).T, _f64(b)) for w, b in zip(network.weights, network.biases, strict=True)]
     low, high = _f64(network.low), _f64(network.high)
-    activations = {"relu": lambda z: jnp.maximum(z, 0.0), "tanh": jnp.tanh}
+    activations = {"relu": lambda z: jnp.maximum(z, 0.0), "tanh": jnp.tanh, "sigmoid": _sigmoid}
 
     def forward(obs: Any) -> Any:
         h = (obs - mean) * scale
@@ -138,6 +138,27 @@ def _tanh_relaxation(low: Any, high: Any) -> Relaxation:
     return _chord_relaxation(jnp.tanh, [s, -s], low, high)
 
 
+def _sigmoid(z: Any) -> Any:
+    """1 / (1 + exp(-z)), as :class:`~cegil_gym.deploy.Network` computes it."""
+    return 0.5 * (1.0 + jnp.tanh(0.5 * z))
+
+
+def _sigmoid_relaxation(low: Any, high: Any) -> Relaxation:
+    """sigmoid(z) = (1 + tanh(z / 2)) / 2: tanh's relaxation on [l / 2, u / 2], mapped. An
+    affine map keeps chords and the extremes of the gap to them, so this is the chord
+    relaxation of sigmoid itself (stationary where sigmoid (1 - sigmoid) = alpha)."""
+    al, bl, au, bu = _tanh_relaxation(low / 2, high / 2)
+    return al / 4, 0.5 + bl / 2, au / 4, 0.5 + bu / 2
+
+
+RELAXATIONS: dict[str, Callable[[Any, Any], Relaxation]] = {
+    "relu": _relu_relaxation,
+    "tanh": _tanh_relaxation,
+    "sigmoid": _sigmoid_relaxation,
+}
+"""Each hidden activation of :data:`cegil_gym.deploy.ACTIVATIONS`'s relaxation."""
+
+
 BACKWARD_WIDTH = 64
 """Widest hidden layer whose neurons' bounds come from CROWN's backward pass (an identity
 matrix back through every layer below); wider layers take the forward pass's (linbp's
@@ -166,7 +187,7 @@ def network_bounds(network: Network) -> Callable[[Any, Any], tuple[Any, ...]]:
     weights, biases = list(raw_weights), list(raw_biases)
     weights[0] = weights[0] * scale[None, :]
     biases[0] = biases[0] - weights[0] @ _f64(network.mean)
-    hidden = [_relu_relaxation if a == "relu" else _tanh_relaxation for a in network.activations]
+    hidden = [RELAXATIONS[a] for a in network.activations]
     low, high = _f64(network.low), _f64(network.high)
     center, half = (low + high) / 2, (high - low) / 2
 
@@ -235,8 +256,11 @@ def network_bounds(network: Network) -> Callable[[Any, Any], tuple[Any, ...]]:
         of n products errs by at most gamma_{n+1} (|W| |h| + |b|), u = 2^-24; an error e
         of the input grows to at most |W| e; ReLU is exact and 1-Lipschitz (and passes no
         error where z + e <= 0), tanh 1-Lipschitz and within 8u (NumPy's float32 tanh: 4
-        ulp); the observation is rounded to float32 first). A worst case: on the paper's
-        6 x 256 shape it exceeds the action range, on 2 x 32 it is about 1e-4 (tests)."""
+        ulp), sigmoid 1/4-Lipschitz and within 5u (it is (1 + tanh(z / 2)) / 2, the
+        halvings exact: tanh's 8u and the addition's u, halved; measured on 1.2e7 points,
+        NumPy 2.4's float32 tanh within 1.4 ulp and the sigmoid within 1.0u); the
+        observation is rounded to float32 first). A worst case: on the paper's 6 x 256 shape
+        it exceeds the action range, on 2 x 32 it is about 1e-4 (tests)."""
         radius = jnp.abs(g).sum(-1)
         centred = (jnp.abs(c - mean) + radius) / std  # |(obs - mean) / std|
         e = UNIT * ((jnp.abs(c) + radius) + (jnp.abs(c - mean) + radius)) / std + UNIT * centred
@@ -247,9 +271,12 @@ def network_bounds(network: Network) -> Callable[[Any, Any], tuple[Any, ...]]:
             e = jnp.abs(w) @ e + gamma * (jnp.abs(w) @ (h + e) + jnp.abs(b))
             z_low, z_high = pre[k]
             if k < len(hidden):
-                if network.activations[k] == "relu":
+                activation = network.activations[k]
+                if activation == "relu":
                     h = jnp.maximum(z_high, 0.0)
                     e = jnp.where(z_high + e > 0, e, 0.0)
+                elif activation == "sigmoid":  # |h| = h: positive, increasing
+                    h, e = _sigmoid(z_high), e / 4 + 5 * UNIT
                 else:
                     h, e = jnp.maximum(jnp.tanh(-z_low), jnp.tanh(z_high)), e + 8 * UNIT
         if network.squash:

@@ -60,8 +60,11 @@ def random_network(
 
 @pytest.mark.parametrize(
     ("hidden", "activation", "squash"),
-    [((20, 20), "relu", False), ((20, 20, 20), "tanh", False), ((80, 80), "relu", True)],
-)
+    [
+        ((20, 20), "relu", False), ((20, 20, 20), "tanh", False), ((80, 80), "relu", True),
+        ((20, 20, 20), "sigmoid", False), ((80, 80), "sigmoid", True),
+    ],
+)  # fmt: skip
 def test_network_bounds_hold_every_point_of_the_zonotope(hidden, activation, squash):
     """CROWN's affine bounds hold at 20,000 points of a random zonotope, for backward (20
     wide) and forward (80 wide) neuron bounds, clipped and squashed outputs."""
@@ -77,7 +80,34 @@ def test_network_bounds_hold_every_point_of_the_zonotope(hidden, activation, squ
     assert np.isfinite([la, ua]).all() and np.isfinite([lb, ub]).all()
 
 
-@pytest.mark.parametrize("shape", ["paper", "arch-relu", "tanh-squash"])
+@pytest.mark.parametrize("activation", sorted(reach.RELAXATIONS))
+def test_each_relaxation_encloses_its_activation_on_random_intervals(activation):
+    """alpha_l z + beta_l <= f(z) <= alpha_u z + beta_u at 2,001 points of each of 3,000
+    random intervals (narrow and wide, centred anywhere from saturation to 0, some of width
+    0), against the textbook formula in float64; and both bounds touch f (up to the grid's
+    spacing): the intercepts are the gap's extremes, not estimates."""
+    rng = np.random.default_rng(46)
+    centre = rng.normal(0, 1, 3000) * rng.choice([0.1, 2.0, 10.0, 40.0], 3000)
+    width = rng.exponential(1, 3000) * rng.choice([1e-3, 0.5, 5.0, 50.0], 3000)
+    width[:100] = 0.0
+    low, high = centre - width / 2, centre + width / 2
+    al, bl, au, bu = (np.asarray(r) for r in reach.RELAXATIONS[activation](low, high))
+    z = low + np.linspace(0, 1, 2001)[:, None] * (high - low)
+    reference = {"relu": lambda v: np.maximum(v, 0.0), "tanh": np.tanh,
+                 "sigmoid": lambda v: 1 / (1 + np.exp(-v))}  # fmt: skip
+    with np.errstate(over="ignore"):  # exp(-v) = inf far left: sigmoid 0, as it should
+        f = reference[activation](z)
+    below, above = f - (al * z + bl), (au * z + bu) - f
+    assert (below >= -1e-12).all() and (above >= -1e-12).all()
+    # jnp.tanh's float64 is monotone to an ulp: a chord deep in saturation (|z| > 15) can
+    # slope by -1e-12, where 1 - tanh(z) is a few ulps (measured); the bounds still hold
+    assert (al >= -1e-9).all() and (au >= -1e-9).all()
+    slope = {"relu": 1.0, "tanh": 1.0, "sigmoid": 0.25}[activation]  # the grid misses by this
+    assert (below.min(0) <= slope * width / 2000 + 1e-12).all()
+    assert (above.min(0) <= slope * width / 2000 + 1e-12).all()
+
+
+@pytest.mark.parametrize("shape", ["paper", "arch-relu", "tanh-squash", "sigmoid-clip"])
 def test_the_float32_error_bound_holds(shape, problem):
     """The deployed float32 forward (observations rounded to float32 too) is within the
     bound network_bounds gives of the exact arithmetic, over a box of the ACC's observation
@@ -86,8 +116,12 @@ def test_the_float32_error_bound_holds(shape, problem):
     if shape == "arch-relu":
         network = acc_peer("relu").network_form()
     else:
-        random = random_network(rng, (256,) * 6 if shape == "paper" else (20, 20), "relu"
-                                if shape == "paper" else "tanh", True)  # fmt: skip
+        hidden, activation, squash = {
+            "paper": ((256,) * 6, "relu", True),
+            "tanh-squash": ((20, 20), "tanh", True),
+            "sigmoid-clip": ((20, 20), "sigmoid", False),
+        }[shape]
+        random = random_network(rng, hidden, activation, squash)
         network = dataclasses.replace(
             random,
             mean=np.array([156.0, 23.5, -1.8, 73.6, 28.2, 0.1, 0.2]),
