@@ -3,8 +3,9 @@
 :class:`PolarNetwork` reads and evaluates a network as POLAR, JuliaReach and
 ClosedLoopReachability.jl distribute the ARCH-COMP AINNCS controllers; each problem wraps its
 own published networks as policies on its env (the ACC's:
-:mod:`cegil_gym.adaptive_cruise.peers`; the quadrotor's network is
-:func:`cegil_gym.quadrotor.peers.published_network`).
+:mod:`cegil_gym.adaptive_cruise.peers`; the quadrotor's: :mod:`cegil_gym.quadrotor.peers`),
+and :meth:`PolarNetwork.network_form` turns one into the deployed
+:class:`~cegil_gym.deploy.Network` that ``trainers.verify`` and ``trainers.evaluate`` take.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cegil_gym.deploy import Network
+
 ACTIVATIONS = {
     "ReLU": lambda z: np.maximum(z, 0.0),
     "tanh": np.tanh,
@@ -23,6 +26,8 @@ ACTIVATIONS = {
     "Affine": lambda z: z,
 }
 """POLAR's activation names and what they compute."""
+NETWORK_ACTIVATIONS = {"ReLU": "relu", "tanh": "tanh", "sigmoid": "sigmoid"}
+"""POLAR's hidden activations that a :class:`~cegil_gym.deploy.Network` runs, by its names."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -72,3 +77,48 @@ class PolarNetwork:
         for w, b, name in zip(self.weights, self.biases, self.activations, strict=True):
             z = ACTIVATIONS[name](z @ w.T + b)
         return (z - self.offset) * self.scale
+
+    def network_form(
+        self,
+        inputs: np.ndarray,
+        shift: np.ndarray,
+        control_low: np.ndarray,
+        control_high: np.ndarray,
+    ) -> Network:
+        """This network as a policy's :class:`~cegil_gym.deploy.Network` on an env's
+        observation (float32, as the learner is deployed): its inputs ``inputs @ obs +
+        shift`` fold into the first layer; its output's offset and scale and the map of the
+        plant's input box onto the normalised [-1, 1] into the last; and the clip to [-1, 1]
+        is the Network's. So ``trainers.verify`` and ``trainers.evaluate`` take a peer as a
+        ``.npz`` file, like the learner's export.
+
+        :param inputs: (n_in, obs_dim): the network's inputs as a linear map of the observation.
+        :param shift: (n_in,): their constant part.
+        :param control_low: the plant's input box, (n_out,), in the network's output units.
+        :param control_high: its upper corner.
+        :raises ValueError: hidden layers a Network cannot run (:data:`NETWORK_ACTIVATIONS`),
+            an output layer that is not affine, or inputs of the wrong shape.
+        """
+        hidden = self.activations[:-1]
+        if self.activations[-1] != "Affine" or not set(hidden) <= set(NETWORK_ACTIVATIONS):
+            raise ValueError(f"cannot express activations {self.activations} as a Network")
+        inputs, shift = np.asarray(inputs, dtype=float), np.asarray(shift, dtype=float)
+        n_in = self.weights[0].shape[1]
+        if inputs.ndim != 2 or inputs.shape[0] != n_in or shift.shape != (n_in,):
+            raise ValueError(
+                f"the network reads {n_in} inputs; got a map {inputs.shape} and shift {shift.shape}"
+            )
+        weights = [(self.weights[0] @ inputs).T, *(w.T for w in self.weights[1:])]
+        biases = [self.biases[0] + self.weights[0] @ shift, *self.biases[1:]]
+        # action = (scale (z - offset) - mid) / half, z the last layer's output.
+        mid = (np.asarray(control_low) + control_high) / 2
+        half = (np.asarray(control_high) - control_low) / 2
+        weights[-1] = weights[-1] * (self.scale / half)
+        biases[-1] = (self.scale * (biases[-1] - self.offset) - mid) / half
+        ones = np.ones(len(biases[-1]))
+        obs_dim = inputs.shape[1]
+        return Network(
+            mean=np.zeros(obs_dim), std=np.ones(obs_dim), weights=tuple(weights),
+            biases=tuple(biases), activations=tuple(NETWORK_ACTIVATIONS[a] for a in hidden),
+            squash=False, low=-ones, high=ones,
+        )  # fmt: skip

@@ -67,37 +67,19 @@ class AdaptiveCruisePeer:
 
     def network_form(self) -> Network:
         """The same policy as a :class:`~cegil_gym.deploy.Network` on the observation (7,)
-        (float32, as the learner is deployed): the inputs' affine map folds into the first
-        layer, the output's offset, scale and normalisation into the last, and the clip is
-        the Network's. So ``trainers.verify`` and ``trainers.evaluate`` take it as a
-        ``.npz`` file, like the learner's export.
+        (:meth:`~cegil_gym.peers.PolarNetwork.network_form`: the inputs' affine map folds
+        into the first layer, the output's map onto the action into the last), for
+        ``trainers.verify`` and ``trainers.evaluate`` as a ``.npz`` file.
 
-        :raises ValueError: a network whose hidden layers are not ReLU or tanh, or whose
-            output layer is not affine.
+        :raises ValueError: a network whose layers a Network cannot run.
         """
-        names = {"ReLU": "relu", "tanh": "tanh"}
-        net = self.network
-        hidden = net.activations[:-1]
-        if net.activations[-1] != "Affine" or not set(hidden) <= set(names):
-            raise ValueError(f"cannot express activations {net.activations} as a Network")
         # inputs = M obs + k: (v_set, T_gap, v_ego, x_lead - x_ego, v_lead - v_ego).
         m = np.zeros((5, 7))
         m[2, 4] = 1.0
         m[3, 0], m[3, 3] = 1.0, -1.0
         m[4, 1], m[4, 4] = 1.0, -1.0
         k = np.array([self.v_set, self.t_gap, 0.0, 0.0, 0.0])
-        weights = [(net.weights[0] @ m).T, *(w.T for w in net.weights[1:])]
-        biases = [net.biases[0] + net.weights[0] @ k, *net.biases[1:]]
-        # action = (scale (z - offset) - mid) / half, z the last layer's output.
-        mid = (PLANT.control_low + PLANT.control_high) / 2
-        half = (PLANT.control_high - PLANT.control_low) / 2
-        weights[-1] = weights[-1] * (net.scale / half)
-        biases[-1] = (net.scale * (biases[-1] - net.offset) - mid) / half
-        ones = np.ones(1)
-        return Network(
-            mean=np.zeros(7), std=np.ones(7), weights=tuple(weights), biases=tuple(biases),
-            activations=tuple(names[a] for a in hidden), squash=False, low=-ones, high=ones,
-        )  # fmt: skip
+        return self.network.network_form(m, k, PLANT.control_low, PLANT.control_high)
 
 
 def acc_peer(name: Literal["relu", "tanh"] = "relu") -> AdaptiveCruisePeer:
