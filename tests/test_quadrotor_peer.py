@@ -128,3 +128,87 @@ def test_a_saved_npz_loads_and_predicts_the_same(tmp_path: Path) -> None:
     np.testing.assert_array_equal(loaded.predict(obs)[0], network.forward(obs))
     assert (np.abs(loaded.predict(obs)[0] - PEER.predict(obs)[0]).max(0) < FLOAT32).all()
     assert Network.load(path).activations == ("sigmoid",) * 3
+
+
+# --------------------------------------------------------------------------------------------
+# Reachability of the peer's closed loop (cegil_gym.reach, the [verify] extra)
+
+SIDE = 0.05
+"""Side of the boxes of X0 the tubes start from: 1/16 of X0's 0.8 m (and m/s)."""
+STEPS = 5
+"""Control periods of the tubes: 0.5 s, where they are still tight; the worst-case float32
+rounding widens them from 1 s on (docs/design.md, "Verification")."""
+
+
+@pytest.fixture(scope="module")
+def reach_module():
+    pytest.importorskip("jax", reason="the [verify] extra (jax) is not installed")
+    pytest.importorskip("immrax", reason="the [verify] extra (immrax) is not installed")
+    from cegil_gym import reach
+
+    return reach
+
+
+def quadrotor_substep():
+    """One RK4 substep of QuadRotor-v0 as its env applies a held action in [-1, 1]."""
+    from cegil_gym.quadrotor.dynamics import jax_substep
+
+    rk4 = jax_substep()
+    return lambda state, action: rk4(state, PLANT.control(action))
+
+
+def test_the_float32_error_bound_holds_for_the_peer_on_x0(reach_module) -> None:
+    """network_bounds' bound of the float32 forward's distance from its exact arithmetic
+    holds at 20,000 points of X0. A worst case: half the torques' range, against 2e-4
+    measured (docs/design.md, "Verification")."""
+    import jax
+    import jax.numpy as jnp
+
+    network = PEER.network_form()
+    c, g = np.zeros(15), np.zeros((15, 6))
+    g[np.arange(6), np.arange(6)] = 0.4
+    *_, error = reach_module.network_bounds(network)(c, g)
+    obs = c + np.random.default_rng(3).uniform(-1, 1, (20_000, 6)) @ g.T
+    exact = np.asarray(jax.vmap(reach_module.network_function(network))(jnp.asarray(obs)))
+    deviation = np.abs(network.forward(obs) - exact).max(0)
+    assert (deviation <= np.asarray(error)).all()
+    assert (np.asarray(error) < [2e-3, 0.6, 0.6]).all()
+
+
+def test_simulated_loops_stay_inside_the_peers_tubes(reach_module) -> None:
+    """The tubes of the peer's Network on two boxes of X0 (side :data:`SIDE`, at X0's centre
+    and at its upper corner) over :data:`STEPS` periods hold every substate of 1,000 env loops
+    from each box (its 64 corners among them), and the bounds of the predicate x3 - 1 hold
+    its values; at 0.5 s the altitude's tube is still tight. One call for both boxes, so JAX
+    compiles once (the test takes about 40 s here, most of it compiling)."""
+    network = PEER.network_form()
+    free = np.r_[np.ones(6, bool), np.zeros(9, bool)]
+    centres = np.outer([0.0, 0.4 - SIDE / 2], free)
+    lows, highs = centres - free * SIDE / 2, centres + free * SIDE / 2
+    run = reach_module.make_reach(
+        network, quadrotor_substep(), 10, [lambda x: x[2] - 1.0], PLANT.state_low,
+        PLANT.state_high, free, STEPS,
+    )  # fmt: skip
+    tubes = run(lows, highs)
+    assert tubes.inside.all() and tubes.low.shape == (2, 1 + 10 * STEPS, 12)
+    rng = np.random.default_rng(46)
+    corners = np.array(list(itertools.product((0, 1), repeat=6)), dtype=bool)
+    policy = ExportedPolicy.from_network(network)
+    for box, (low, high) in enumerate(zip(lows[:, :12], highs[:, :12], strict=True)):
+        starts = rng.uniform(low, high, (1000, 12))
+        starts[:64, :6] = np.where(corners, high[:6], low[:6])
+        venv = QuadRotorVectorEnv(num_envs=len(starts))
+        obs, info = venv.reset(options={"initial_state": starts})
+        states = [info["substates"]]
+        for _ in range(STEPS):
+            obs, *_, info = venv.step(policy.predict(obs)[0])
+            states.append(info["substates"])
+        states = np.concatenate(states, axis=1)  # (B, 1 + 10 STEPS, 12)
+        tol = 1e-9 * (1 + np.abs(states))
+        assert (states >= tubes.low[box] - tol).all() and (states <= tubes.high[box] + tol).all()
+        x3 = states[..., 2] - 1.0
+        assert (x3 >= tubes.predicate_low[box, :, 0] - 1e-9).all()
+        assert (x3 <= tubes.predicate_high[box, :, 0] + 1e-9).all()
+        spread = np.ptp(states[:, -1, 2])
+        width = tubes.high[box, -1, 2] - tubes.low[box, -1, 2]
+        assert width < 1.5 * spread  # measured: 1.19 and 1.37 times the loops' spread
