@@ -4,15 +4,19 @@ Network form and their closed loops (issue 46, item 5)."""
 from __future__ import annotations
 
 import itertools
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cegil_gym.deploy import ExportedPolicy, Network
+from cegil_gym.problems import Box, Problem, Reachability
 from cegil_gym.quadrotor.env import PLANT, U_MAX
 from cegil_gym.quadrotor.peers import QuadRotorPeer, published_network, quadrotor_peer
 from cegil_gym.quadrotor.vector import QuadRotorVectorEnv
+from cegil_gym.specs import PSTLParameter, PSTLSpec
+from cegil_gym.stl import parse
 
 PEER = quadrotor_peer()
 FLOAT32 = np.array([2e-6, 5e-4, 5e-4])
@@ -212,3 +216,42 @@ def test_simulated_loops_stay_inside_the_peers_tubes(reach_module) -> None:
         spread = np.ptp(states[:, -1, 2])
         width = tubes.high[box, -1, 2] - tubes.low[box, -1, 2]
         assert width < 1.5 * spread  # measured: 1.19 and 1.37 times the loops' spread
+
+
+def quadrotor_problem() -> Problem:
+    """QuadRotor-v0 as a Problem for ``trainers.verify`` alone (the real one, with its
+    expert, is ``cegil_gym/quadrotor/problem.py``'s): the peer as a stand-in expert, the
+    benchmark's band widened to 1.8 m over the first 0.5 s so that 5 periods of tubes judge
+    it (``abs``, as in the benchmark's formula)."""
+    from cegil_gym.quadrotor.requirement import quadrotor_signals
+
+    spec = PSTLSpec(
+        formula=parse("always[0, 0.5](abs(x3 - 1) <= s)"),
+        parameters=(PSTLParameter("s", default=1.8, low=0.0, high=2.0, direction=1),),
+        signals=quadrotor_signals,
+    )
+    return Problem(
+        id="QuadRotorPeerCheck", env_id="QuadRotor-v0", x0=Box(PLANT.x0_low, PLANT.x0_high),
+        state_box=Box(PLANT.state_low, PLANT.state_high), spec=spec,
+        expert=lambda **_: quadrotor_peer(), dt=0.01, control_period=0.1,
+        state_names=PLANT.state_names, settings={"eps": [0.4] * 12},
+        reachability=Reachability(substep=quadrotor_substep(), steps=STEPS),
+    )  # fmt: skip
+
+
+@pytest.mark.slow  # about 50 s, most of it JAX compiling a 32-box call
+def test_the_verify_command_proves_the_peers_npz_on_a_box(
+    reach_module, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``python -m trainers.verify peer.npz --problem ...`` takes the sigmoid Network and
+    the abs in the requirement, and proves a box of X0 of side :data:`SIDE`."""
+    from trainers.verify.__main__ import main
+
+    path = tmp_path / "quad_peer.npz"
+    path.write_bytes(PEER.network_form().to_npz())
+    box = ",".join([f"0:{SIDE}"] * 6 + ["0"] * 6)
+    problem = "tests.test_quadrotor_peer:quadrotor_problem"
+    code = main([str(path), "--problem", problem, "--x0", box, "--partition", "1", "--json"])
+    result = json.loads(capsys.readouterr().out)
+    assert code == 0 and result["counts"] == {"proven": 1, "falsified": 0, "unknown": 0}
+    assert result["steps"] == STEPS and result["min_proven_margin"] > 0

@@ -26,6 +26,7 @@ from cegil_gym.deploy import ExportedPolicy, Network
 from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import RolloutOptions, rollout
 from cegil_gym.stl import parse, robustness
+from cegil_gym.stl.syntax import Predicate
 from trainers import verify as verify_module
 from trainers.policies import judging_form, make_policy, save_policy
 from trainers.state import read_report
@@ -34,6 +35,7 @@ from trainers.verify import (
     bound_formula,
     rho_lower_bound,
     verify,
+    without_abs,
 )
 from trainers.verify.__main__ import load_network, main, record
 from trainers.verify.picture import add_section
@@ -157,6 +159,29 @@ def test_the_formula_bound_is_below_every_trace_inside_the_bounds():
         rhos.append(robustness(formula, {"x": xs, "y": ys}, 0.1))
     assert (lower <= np.min(rhos, axis=0) + 1e-12).all()
     assert np.median(np.min(rhos, axis=0) - lower) < 1.0  # a bound, not -inf
+
+
+@pytest.mark.parametrize(
+    "text",
+    ["abs(x - 1) <= y", "y >= abs(x - 1)", "abs(x) > y + 1", "y < abs(2 * x)",
+     "abs(x) <= abs(y - 0.5)", "not (abs(x - y) < 0.5)"],
+)  # fmt: skip
+def test_a_side_abs_splits_into_predicates_of_the_same_rho(text):
+    """abs(e) on either side of either comparison becomes two predicates without it whose
+    and (abs on rho's negative side) or or has the same rho; bound_formula leaves no Abs."""
+    formula = parse(f"always[0, 1]({text})")
+    bounded, leaves, polarity = bound_formula(formula)
+    assert all("abs" not in str(p) for p in leaves) and len(leaves) in (2, 4)
+    rng = np.random.default_rng(0)
+    signals = {"x": rng.normal(0, 2, (64, 11)), "y": rng.normal(0, 2, (64, 11))}
+    rewritten = formula
+    if isinstance(formula.arg, Predicate):
+        rewritten = dataclasses.replace(formula, arg=without_abs(formula.arg))
+    np.testing.assert_allclose(robustness(rewritten, signals, 0.1),
+                               robustness(formula, signals, 0.1), rtol=0, atol=1e-12)  # fmt: skip
+    values = np.stack([reach.predicate_function(p, lambda v: v)(signals) for p in leaves], -1)
+    lower = rho_lower_bound(bounded, polarity, values, values, 0.1)
+    np.testing.assert_allclose(lower, robustness(formula, signals, 0.1), rtol=0, atol=1e-12)
 
 
 @pytest.fixture(scope="module")

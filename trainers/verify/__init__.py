@@ -36,7 +36,7 @@ from cegil_gym.problems import Box, Problem
 from cegil_gym.rollout import Policy, RolloutOptions, rollout
 from cegil_gym.stl import violated
 from cegil_gym.stl.semantics import robustness
-from cegil_gym.stl.syntax import Const, Formula, Implies, Not, Predicate, Var
+from cegil_gym.stl.syntax import Abs, And, Const, Formula, Implies, Neg, Not, Or, Predicate, Var
 
 VERDICTS = ("proven", "falsified", "unknown")
 CHUNK = 32
@@ -168,12 +168,15 @@ def bound_formula(formula: Formula) -> tuple[Formula, list[Predicate], list[int]
     rho is non-decreasing in a predicate's value of polarity +1 and non-increasing in one of
     -1 (every operator of the semantics is min, max or negation of its arguments), so the
     formula's rho with ``bound_j`` the predicate's lower bound (+1) or upper bound (-1) at
-    each sample is a lower bound of rho over every trace inside those bounds.
+    each sample is a lower bound of rho over every trace inside those bounds. A predicate
+    with a side ``abs(e)`` is first split into two without it (:func:`without_abs`).
     """
     leaves: list[Predicate] = []
     polarity: list[int] = []
 
     def visit(node: Formula, sign: int) -> Formula:
+        if isinstance(node, Predicate) and (split := without_abs(node)) is not node:
+            return visit(split, sign)
         if isinstance(node, Predicate):
             leaves.append(node)
             polarity.append(sign)
@@ -190,6 +193,26 @@ def bound_formula(formula: Formula) -> tuple[Formula, list[Predicate], list[int]
         return dataclasses.replace(node, **changes)
 
     return visit(formula, 1), leaves, polarity
+
+
+def without_abs(predicate: Predicate) -> Formula:
+    """A predicate with a side ``abs(e)`` as the formula of the same rho without it, or the
+    predicate itself: ``r - |e| = min(r - e, r + e)`` and ``|e| - r = max(e - r, -e - r)``,
+    so ``abs(e) <= r`` is ``e <= r and -e <= r`` and ``abs(e) >= r`` is ``e >= r or
+    -e >= r`` (one side at a time; :func:`bound_formula` visits the halves again). immrax has
+    no inclusion of abs (QuadRotor-v0's ``abs(x3 - 1) <= s``): an abs inside a larger
+    expression stays, and immrax raises ``NotImplementedError`` on it.
+    """
+    smaller = predicate.op in ("<", "<=")  # rho = right - left
+    for side in ("left", "right"):
+        expr = getattr(predicate, side)
+        if isinstance(expr, Abs):
+            halves = [
+                dataclasses.replace(predicate, **{side: arg}) for arg in (expr.arg, Neg(expr.arg))
+            ]
+            # |e| on rho's negative side (left of <=, right of >=): the minimum
+            return And(*halves) if smaller == (side == "left") else Or(*halves)
+    return predicate
 
 
 def rho_lower_bound(
