@@ -26,6 +26,7 @@ from cegil_gym.deploy import ExportedPolicy, Network
 from cegil_gym.problems import Box, make_problem
 from cegil_gym.rollout import RolloutOptions, rollout
 from cegil_gym.stl import parse, robustness
+from cegil_gym.stl.syntax import Predicate
 from trainers import verify as verify_module
 from trainers.policies import judging_form, make_policy, save_policy
 from trainers.state import read_report
@@ -34,6 +35,7 @@ from trainers.verify import (
     bound_formula,
     rho_lower_bound,
     verify,
+    without_abs,
 )
 from trainers.verify.__main__ import load_network, main, record
 from trainers.verify.picture import add_section
@@ -60,8 +62,11 @@ def random_network(
 
 @pytest.mark.parametrize(
     ("hidden", "activation", "squash"),
-    [((20, 20), "relu", False), ((20, 20, 20), "tanh", False), ((80, 80), "relu", True)],
-)
+    [
+        ((20, 20), "relu", False), ((20, 20, 20), "tanh", False), ((80, 80), "relu", True),
+        ((20, 20, 20), "sigmoid", False), ((80, 80), "sigmoid", True),
+    ],
+)  # fmt: skip
 def test_network_bounds_hold_every_point_of_the_zonotope(hidden, activation, squash):
     """CROWN's affine bounds hold at 20,000 points of a random zonotope, for backward (20
     wide) and forward (80 wide) neuron bounds, clipped and squashed outputs."""
@@ -77,7 +82,34 @@ def test_network_bounds_hold_every_point_of_the_zonotope(hidden, activation, squ
     assert np.isfinite([la, ua]).all() and np.isfinite([lb, ub]).all()
 
 
-@pytest.mark.parametrize("shape", ["paper", "arch-relu", "tanh-squash"])
+@pytest.mark.parametrize("activation", sorted(reach.RELAXATIONS))
+def test_each_relaxation_encloses_its_activation_on_random_intervals(activation):
+    """alpha_l z + beta_l <= f(z) <= alpha_u z + beta_u at 2,001 points of each of 3,000
+    random intervals (narrow and wide, centred anywhere from saturation to 0, some of width
+    0), against the textbook formula in float64; and both bounds touch f (up to the grid's
+    spacing): the intercepts are the gap's extremes, not estimates."""
+    rng = np.random.default_rng(46)
+    centre = rng.normal(0, 1, 3000) * rng.choice([0.1, 2.0, 10.0, 40.0], 3000)
+    width = rng.exponential(1, 3000) * rng.choice([1e-3, 0.5, 5.0, 50.0], 3000)
+    width[:100] = 0.0
+    low, high = centre - width / 2, centre + width / 2
+    al, bl, au, bu = (np.asarray(r) for r in reach.RELAXATIONS[activation](low, high))
+    z = low + np.linspace(0, 1, 2001)[:, None] * (high - low)
+    reference = {"relu": lambda v: np.maximum(v, 0.0), "tanh": np.tanh,
+                 "sigmoid": lambda v: 1 / (1 + np.exp(-v))}  # fmt: skip
+    with np.errstate(over="ignore"):  # exp(-v) = inf far left: sigmoid 0, as it should
+        f = reference[activation](z)
+    below, above = f - (al * z + bl), (au * z + bu) - f
+    assert (below >= -1e-12).all() and (above >= -1e-12).all()
+    # jnp.tanh's float64 is monotone to an ulp: a chord deep in saturation (|z| > 15) can
+    # slope by -1e-12, where 1 - tanh(z) is a few ulps (measured); the bounds still hold
+    assert (al >= -1e-9).all() and (au >= -1e-9).all()
+    slope = {"relu": 1.0, "tanh": 1.0, "sigmoid": 0.25}[activation]  # the grid misses by this
+    assert (below.min(0) <= slope * width / 2000 + 1e-12).all()
+    assert (above.min(0) <= slope * width / 2000 + 1e-12).all()
+
+
+@pytest.mark.parametrize("shape", ["paper", "arch-relu", "tanh-squash", "sigmoid-clip"])
 def test_the_float32_error_bound_holds(shape, problem):
     """The deployed float32 forward (observations rounded to float32 too) is within the
     bound network_bounds gives of the exact arithmetic, over a box of the ACC's observation
@@ -86,8 +118,12 @@ def test_the_float32_error_bound_holds(shape, problem):
     if shape == "arch-relu":
         network = acc_peer("relu").network_form()
     else:
-        random = random_network(rng, (256,) * 6 if shape == "paper" else (20, 20), "relu"
-                                if shape == "paper" else "tanh", True)  # fmt: skip
+        hidden, activation, squash = {
+            "paper": ((256,) * 6, "relu", True),
+            "tanh-squash": ((20, 20), "tanh", True),
+            "sigmoid-clip": ((20, 20), "sigmoid", False),
+        }[shape]
+        random = random_network(rng, hidden, activation, squash)
         network = dataclasses.replace(
             random,
             mean=np.array([156.0, 23.5, -1.8, 73.6, 28.2, 0.1, 0.2]),
@@ -123,6 +159,29 @@ def test_the_formula_bound_is_below_every_trace_inside_the_bounds():
         rhos.append(robustness(formula, {"x": xs, "y": ys}, 0.1))
     assert (lower <= np.min(rhos, axis=0) + 1e-12).all()
     assert np.median(np.min(rhos, axis=0) - lower) < 1.0  # a bound, not -inf
+
+
+@pytest.mark.parametrize(
+    "text",
+    ["abs(x - 1) <= y", "y >= abs(x - 1)", "abs(x) > y + 1", "y < abs(2 * x)",
+     "abs(x) <= abs(y - 0.5)", "not (abs(x - y) < 0.5)"],
+)  # fmt: skip
+def test_a_side_abs_splits_into_predicates_of_the_same_rho(text):
+    """abs(e) on either side of either comparison becomes two predicates without it whose
+    and (abs on rho's negative side) or or has the same rho; bound_formula leaves no Abs."""
+    formula = parse(f"always[0, 1]({text})")
+    bounded, leaves, polarity = bound_formula(formula)
+    assert all("abs" not in str(p) for p in leaves) and len(leaves) in (2, 4)
+    rng = np.random.default_rng(0)
+    signals = {"x": rng.normal(0, 2, (64, 11)), "y": rng.normal(0, 2, (64, 11))}
+    rewritten = formula
+    if isinstance(formula.arg, Predicate):
+        rewritten = dataclasses.replace(formula, arg=without_abs(formula.arg))
+    np.testing.assert_allclose(robustness(rewritten, signals, 0.1),
+                               robustness(formula, signals, 0.1), rtol=0, atol=1e-12)  # fmt: skip
+    values = np.stack([reach.predicate_function(p, lambda v: v)(signals) for p in leaves], -1)
+    lower = rho_lower_bound(bounded, polarity, values, values, 0.1)
+    np.testing.assert_allclose(lower, robustness(formula, signals, 0.1), rtol=0, atol=1e-12)
 
 
 @pytest.fixture(scope="module")
