@@ -3,8 +3,8 @@
 Importing the package registers the Gymnasium ids (Gymnasium 1.x has no plugin entry points)
 and the problems of :mod:`cegil_gym.problems`; ``gymnasium.make("cegil_gym:FlyingRobot-v0")``
 imports it on demand. Plants: the paper's flying robot (``FlyingRobot-v0``), the ARCH-COMP
-adaptive cruise control (``AdaptiveCruise-v0``) and the ARCH-COMP quadrotor (``QuadRotor-v0``,
-an env and a requirement so far, not yet a problem), one package each
+adaptive cruise control (``AdaptiveCruise-v0``) and the ARCH-COMP quadrotor (``QuadRotor-v0``),
+each an env and a problem, one package each
 (:mod:`cegil_gym.flying_robot`, :mod:`cegil_gym.adaptive_cruise`, :mod:`cegil_gym.quadrotor`)
 over what they share (:mod:`cegil_gym.envs`,
 :mod:`cegil_gym.experts`, :mod:`cegil_gym.specs`, :mod:`cegil_gym.problems`).
@@ -40,7 +40,6 @@ for _id, _package, _prefix, _steps in _PLANTS:
             max_episode_steps=_steps,
         )
 
-# QuadRotor-v0 has an env and a requirement but no expert yet, so no problem (issue 46).
-for _id, _package in (("FlyingRobot-v0", "flying_robot"), ("AdaptiveCruise-v0", "adaptive_cruise")):
+for _id, _package, *_ in _PLANTS:
     if _id not in list_problems():
         register_problem(_id, f"cegil_gym.{_package}.problem:{_package}")
