@@ -7,11 +7,15 @@ free side for a problem without one, :func:`benchmarks.bench_seeds.default_margi
 the CEGIL loop samples with that margin.
 
 Run: ``python -m benchmarks.bench_expert``; writes the "Expert (NMPC)" section of BENCHMARKS.md.
-``python -m benchmarks.bench_expert --margin-only [--margin M] [--states N]`` runs only the
-check on the training margin (N states, default 1,000: the 2^4 corners of the inflated X0's
-free coordinates, the rest uniform on its faces; about a minute) and writes its own "Expert on
-the training margin" section; ``--quick`` (40 such states with ``--margin-only``) writes
-nothing. Targets on a 2-core machine: warm median <= 3 ms per step, one 15 s trace (38 steps)
+``python -m benchmarks.bench_expert --margin-only [--margin M] [--states N] [--problem ID]``
+runs only the check on the training margin (N states, default 1,000: the 2^d corners of the
+inflated X0's d free coordinates, 2^4 for the flying robot, the rest uniform on its faces;
+about a minute) and writes its own "Expert on the training margin" section, with the problem's
+id in its title for a problem other than the flying robot; such a problem has no "Expert
+(NMPC)" section, so that section also gives its expert's warm solve time along closed loops.
+``--quick`` (40 such states with ``--margin-only``, or the corners and 16 more where they are
+more) writes nothing. Targets on a 2-core
+machine: warm median <= 3 ms per step, one 15 s trace (38 steps)
 <= 0.2 s; no failed cold solve with the ladder, at the learners' states and on the margin.
 
 The learners whose rollouts give the failure benchmark its states are trained here by the
@@ -44,7 +48,7 @@ from joblib import Parallel, delayed
 from benchmarks.common import QUICK_TRAINER_FLAGS, load_note, write_section
 from cegil_gym import EPISODE_STEPS
 from cegil_gym.experts import FATROP_LADDER, LADDER, Attempt, Rung
-from cegil_gym.experts.nmpc import SUCCESS_STATUSES, default_ladder, default_nlp_solver
+from cegil_gym.experts.nmpc import NMPC, SUCCESS_STATUSES, default_ladder, default_nlp_solver
 from cegil_gym.flying_robot.expert import FlyingRobotMPC
 from cegil_gym.problems import make_problem
 from cegil_gym.rollout import rollout
@@ -168,10 +172,10 @@ class ColdSolves:
         return ColdSolves(actions, ms, iterations, attempts)
 
 
-def solve_cold(expert: FlyingRobotMPC, observations: np.ndarray) -> ColdSolves:
+def solve_cold(expert: NMPC, observations: np.ndarray) -> ColdSolves:
     """Each observation solved without a warm start (``episode_start``), in turn."""
     n, iterations, attempts = len(observations), [], []
-    actions = np.empty((n, 2))
+    actions = np.empty((n, expert._solvers.layout.inputs.shape[1]))
     stats = expert.stats
     start = (stats.solves, stats.retried, Counter(stats.rescues))
     for row, obs in enumerate(observations):
@@ -187,7 +191,7 @@ def solve_cold(expert: FlyingRobotMPC, observations: np.ndarray) -> ColdSolves:
     return solves
 
 
-def cold_solves(expert: FlyingRobotMPC, observations: np.ndarray, n_jobs: int) -> ColdSolves:
+def cold_solves(expert: NMPC, observations: np.ndarray, n_jobs: int) -> ColdSolves:
     """:func:`solve_cold` over ``n_jobs`` loky workers, in chunks, in order."""
     chunks = np.array_split(observations, 8 * n_jobs)
     with Parallel(n_jobs=n_jobs) as parallel:
@@ -331,24 +335,29 @@ def agreement_table(default: ColdSolves, ipopt: ColdSolves, sets: dict[str, slic
     return "\n".join(table)
 
 
+ROBOT = "FlyingRobot-v0"
+"""The problem of the full benchmark, and of ``--margin-only`` unless ``--problem`` says."""
 MARGIN_SEED = 6
 """Seed of the face draws of :func:`margin_states`."""
 
 
-def margin_states(n: int, margin: float, seed: int = MARGIN_SEED) -> np.ndarray:
-    """``n`` observations on the faces and corners of the flying robot's X0 inflated by
+def margin_states(
+    n: int, margin: float, seed: int = MARGIN_SEED, problem_id: str = ROBOT
+) -> np.ndarray:
+    """``n`` observations on the faces and corners of the problem's X0 inflated by
     ``margin`` (:meth:`~cegil_gym.problems.Problem.with_margin`, the set the trainer's
     ``--margin`` samples), each with a zero previous action, as a reset gives: first the 2^d
     corners of its d free coordinates (:func:`trainers.falsify.corners` order), then points
     drawn uniformly on its faces (one free coordinate at its low or high end, each face
     equally likely, the others uniform), from ``default_rng(seed)``.
 
+    :param problem_id: the registered problem whose X0 is inflated.
     :raises ValueError: ``n`` smaller than the corners' count.
     """
     from benchmarks.bench_landscape import face_starts  # imports torch: not in the workers
     from trainers.falsify import corners, from_unit
 
-    problem = make_problem("FlyingRobot-v0")
+    problem = make_problem(problem_id)
     x0 = problem.with_margin(margin).x0
     d = int((~x0.fixed).sum())
     if n < 2**d:
@@ -357,17 +366,18 @@ def margin_states(n: int, margin: float, seed: int = MARGIN_SEED) -> np.ndarray:
     return np.hstack([from_unit(x0, u), np.zeros((n, problem.action_dim))])
 
 
-def margin_check(n: int, margin: float, n_jobs: int) -> tuple[str, int]:
+def margin_check(n: int, margin: float, n_jobs: int, problem_id: str = ROBOT) -> tuple[str, int]:
     """Cold solves of :func:`margin_states` by the trainer's expert with its ladder, as
     :func:`failure_tables` solves its states; (a paragraph that says what was solved, with
     its one-row table, failures)."""
-    problem = make_problem("FlyingRobot-v0")
+    problem = make_problem(problem_id)
     x0 = problem.with_margin(margin).x0
     free = [name for name, fixed in zip(problem.state_names, x0.fixed, strict=True) if not fixed]
     corner_count = 2 ** len(free)
-    observations = margin_states(n, margin)
-    solves = cold_solves(FlyingRobotMPC(on_failure="flag"), observations, n_jobs)
-    expert = f"{default_nlp_solver()}, ladder"
+    observations = margin_states(n, margin, problem_id=problem_id)
+    trainer = problem.expert(**problem.env_kwargs, on_failure="flag")
+    solves = cold_solves(trainer, observations, n_jobs)
+    expert = f"{trainer.solver}, ladder"
     row = solves_row("faces and corners of the inflated X0", expert, solves)
     print(row, flush=True)
     failures = int(solves.failed.sum())
@@ -389,9 +399,10 @@ def margin_check(n: int, margin: float, n_jobs: int) -> tuple[str, int]:
         f"({', '.join(free)}), then {n - corner_count:,} drawn uniformly on its "
         f"{2 * len(free)} faces (one free coordinate at its low or high end, each face equally "
         f"likely, the others uniform; seed {MARGIN_SEED}). Each is solved cold "
-        f"(`episode_start=True`) by the trainer's expert ({trainer_expert()}) with its ladder "
-        f'(`FlyingRobotMPC(on_failure="flag")`) in {n_jobs} loky workers, so wall times '
-        "include sharing the cores; iterations and times of a solve count all its attempts. "
+        f"(`episode_start=True`) by the trainer's expert ({trainer_expert(trainer)}) with its "
+        f'ladder (`{type(trainer).__name__}(on_failure="flag")`) in {n_jobs} loky workers, so '
+        "wall times include sharing the cores; iterations and times of a solve count all its "
+        "attempts. "
         f"Target: 0 failures, {'met' if failures == 0 else 'not met'} "
         f"({failures} of {n:,} failed).\n\n" + "\n".join([*SOLVES_HEADER, row])
     )
@@ -401,6 +412,8 @@ def margin_check(n: int, margin: float, n_jobs: int) -> tuple[str, int]:
 def margin_command(args: argparse.Namespace, default_margin: float) -> str:
     """The command line that reproduces a run with ``args`` (flags at their default left out)."""
     flags = ["--margin-only"] if args.margin_only else []
+    if args.problem != ROBOT:
+        flags += ["--problem", args.problem]
     if args.margin != default_margin:
         flags += ["--margin", f"{args.margin:g}"]
     if args.states is not None:
@@ -459,11 +472,50 @@ def traces_per_minute(expert: FlyingRobotMPC, n_jobs: int, n_traces: int) -> flo
 DEFAULT = "fatrop, MX + JIT (the default where gcc is)"
 
 
-def trainer_expert() -> str:
-    """What the trainer's expert (``FlyingRobotMPC()``) runs on this machine."""
-    config = FlyingRobotMPC()._config
-    compiled = "MX + JIT" if config["jit"] else "SX, interpreted: no gcc"
-    return f"{config['solver']}, {compiled}, max_iter {config['max_iter']}"
+def trainer_expert(expert: NMPC | None = None) -> str:
+    """What the trainer's expert (default ``FlyingRobotMPC()``) runs on this machine."""
+    expert = FlyingRobotMPC() if expert is None else expert
+    config = expert._config
+    expand = config.get("expand", True)  # an expert without the option builds SX
+    form = "SX" if expand or (expand is None and not config["jit"]) else "MX"
+    compiled = f"{form} + JIT" if config["jit"] else f"{form}, interpreted: no gcc"
+    return f"{expert.solver}, {compiled}, max_iter {config['max_iter']}"
+
+
+WARM_TRACES = 5
+"""Closed loops of :func:`warm_steps` (``--quick``: 2)."""
+
+
+def warm_steps(problem_id: str, n_traces: int, seed: int = 0) -> str:
+    """A sentence on the trainer's expert's warm solves along ``n_traces`` closed loops from
+    uniform starts of X0 through the env: every step but each loop's first (cold) one."""
+    problem = make_problem(problem_id)
+    expert = problem.make_expert()
+    env = gym.make(problem.env_id, **problem.env_kwargs)
+    rng = np.random.default_rng(seed)
+    warm_ms, warm_cpu_ms, iterations, steps = [], [], 0, 0
+    for x0 in rng.uniform(problem.x0.low, problem.x0.high, (n_traces, problem.state_dim)):
+        obs, _ = env.reset(options={"initial_state": x0})
+        for step in range(problem.episode_steps):
+            before = expert.stats.iterations
+            action, _ = expert.predict(obs, episode_start=step == 0)
+            if step > 0:
+                warm_ms.append(1e3 * expert.stats.solve_times[-1])
+                warm_cpu_ms.append(1e3 * expert.stats.solve_cpu_times[-1])
+                iterations += expert.stats.iterations - before
+                steps += 1
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+    assert expert.stats.warm_solves == steps, "warm start not taken in the env"
+    return (
+        f"Warm solves of the trainer's expert ({trainer_expert(expert)}): {steps:,} steps of "
+        f"{n_traces} closed loops from uniform starts of X0 (seed {seed}) through "
+        f'`gymnasium.make("{problem.env_id}")`, each loop\'s first, cold, step left out: median '
+        f"{np.median(warm_ms):.2f} ms per step (p95 {np.percentile(warm_ms, 95):.2f}) wall, "
+        f"{np.median(warm_cpu_ms):.2f} ms CPU (p95 {np.percentile(warm_cpu_ms, 95):.2f}), "
+        f"{iterations / steps:.1f} IPOPT iterations a solve."
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -473,7 +525,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     from benchmarks.bench_seeds import default_margin as shell_margin  # torch: not in workers
 
-    default_margin = shell_margin(make_problem("FlyingRobot-v0"))
+    parser.add_argument(
+        "--problem",
+        default=ROBOT,
+        help=f"the problem of --margin-only (default {ROBOT}; the full benchmark is the robot's)",
+    )
     parser.add_argument(
         "--margin-only",
         action="store_true",
@@ -483,25 +539,39 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument(
         "--margin",
         type=float,
-        default=default_margin,
-        help=f"the training margin of those states (default the problem's, {default_margin:g})",
+        default=None,
+        help="the training margin of those states (default the problem's, or 0.05: "
+        "benchmarks.bench_seeds.default_margin)",
     )
     parser.add_argument(
         "--states",
         type=int,
         default=None,
-        help="states on the training margin (default 1,000; --quick: 40)",
+        help="states on the training margin (default 1,000; --quick: 40, or the 2^d corners "
+        "and 16 more where they are more)",
     )
     args = parser.parse_args(argv)
-    margin_n = args.states if args.states is not None else 40 if args.quick else 1_000
+    if args.problem != ROBOT and not args.margin_only:
+        parser.error(f"--problem {args.problem} needs --margin-only")
+    problem = make_problem(args.problem)
+    default_margin = shell_margin(problem)
+    if args.margin is None:
+        args.margin = default_margin
+    corner_count = 2 ** int((~problem.with_margin(args.margin).x0.fixed).sum())
+    quick_n = max(40, corner_count + 16)
+    margin_n = args.states if args.states is not None else quick_n if args.quick else 1_000
     load_before = os.getloadavg()[0]
     if args.margin_only:
-        text, _ = margin_check(margin_n, args.margin, n_jobs=2)
+        text, _ = margin_check(margin_n, args.margin, n_jobs=2, problem_id=args.problem)
+        if args.problem != ROBOT:  # the robot's warm solves are the "Expert (NMPC)" section's
+            text += "\n\n" + warm_steps(args.problem, 2 if args.quick else WARM_TRACES)
         body = f"{text}\n\n{load_note(load_before)} (wall times grow with it, CPU times less)."
         print(body)
         if not args.quick:
             command = margin_command(args, default_margin)
-            write_section("Expert on the training margin", body, command)
+            title = "Expert on the training margin"
+            write_section(title if args.problem == ROBOT else f"{title} ({args.problem})", body,
+                          command)  # fmt: skip
         return
     n_traces = 3 if args.quick else 10
     n_states = 200 if args.quick else 20_000

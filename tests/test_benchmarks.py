@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import importlib.util
 import json
@@ -405,6 +406,23 @@ def test_expert_margin_quick_mode_solves_the_inflated_corners_and_faces(
     assert f"({failures} of 40 failed)" in out and "all 16 corners" in out
     assert f"inflated by {margin:g} of each free side" in out and "Load average" in out
     assert BENCHMARKS_MD.read_text() == before
+
+
+def test_expert_margin_quick_mode_on_the_quadrotor(capsys: pytest.CaptureFixture[str]) -> None:
+    """``--margin-only --quick --problem QuadRotor-v0``: X0's 64 corners and 16 face states
+    solved cold, then the warm solves of two closed loops (~15 s), nothing written; the
+    command that the section would name keeps the problem."""
+    before = BENCHMARKS_MD.read_text()
+    bench_expert.main(["--margin-only", "--quick", "--problem", "QuadRotor-v0", "--margin", "0"])
+    out = capsys.readouterr().out
+    assert "all 64 corners of its 6 free coordinates (x1, x2, x3, x4, x5, x6)" in out
+    assert "of 80 failed)" in out and 'QuadRotorMPC(on_failure="flag")' in out
+    assert "Warm solves of the trainer's expert (ipopt, " in out and " ms per step " in out
+    assert BENCHMARKS_MD.read_text() == before
+    args = argparse.Namespace(margin_only=True, problem="QuadRotor-v0", margin=0.0, states=None)
+    assert bench_expert.margin_command(args, 0.05) == (
+        "python -m benchmarks.bench_expert --margin-only --problem QuadRotor-v0 --margin 0"
+    )
 
 
 def test_seeds_quick_mode_judges_each_run_afresh(
