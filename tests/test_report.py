@@ -26,7 +26,7 @@ from trainers.judging import (
     learner_front,
 )
 from trainers.policies import make_policy
-from trainers.report import PICTURES, main
+from trainers.report import PICTURES, main, plot_robustness
 from trainers.run import Run
 from trainers.storage import CHECKPOINT
 
@@ -180,3 +180,10 @@ def test_fronts_legend_stays_readable_after_many_iterations(run_dir: Path, tmp_p
     spec = make_problem("FlyingRobot-v0").spec
     plot_fronts(tmp_path / "fronts.png", spec, front, front, 1.0, history)
     assert (tmp_path / "fronts.png").read_bytes().startswith(PNG_SIGNATURE)
+
+
+def test_the_robustness_histogram_draws_the_finite_and_counts_the_rest(tmp_path: Path) -> None:
+    # NaN: an episode that left the state box; +inf: a window that saw no sample.
+    plot_robustness(tmp_path / "rho.png", np.array([np.nan, 1.0, -2.0, np.inf, 0.5]))
+    plot_robustness(tmp_path / "none.png", np.array([np.nan, np.nan]))
+    assert (tmp_path / "rho.png").stat().st_size > 0 and (tmp_path / "none.png").exists()

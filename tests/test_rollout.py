@@ -8,9 +8,7 @@ import pytest
 from cegil_gym.executors import IN_PROCESS, JoblibExecutor, connect, local
 from cegil_gym.flying_robot.env import X0_HIGH, X0_LOW
 from cegil_gym.flying_robot.expert import FlyingRobotMPC
-from cegil_gym.problems import Box, Problem, make_problem
-from cegil_gym.quadrotor.env import PLANT as QUAD
-from cegil_gym.quadrotor.requirement import quadrotor_requirement
+from cegil_gym.problems import make_problem
 from cegil_gym.rollout import (
     RolloutOptions,
     Settle,
@@ -30,17 +28,7 @@ class FullRoll:
 
 
 ROBOT = make_problem("FlyingRobot-v0")
-QUADROTOR = Problem(
-    id="QuadRotor-v0",
-    env_id="QuadRotor-v0",
-    x0=Box(QUAD.x0_low, QUAD.x0_high),
-    state_box=Box(QUAD.state_low, QUAD.state_high),
-    spec=quadrotor_requirement(),
-    expert=FullRoll,
-    dt=0.01,
-    control_period=0.1,
-    state_names=QUAD.state_names,
-)
+QUADROTOR = make_problem("QuadRotor-v0")
 
 
 class Linear:

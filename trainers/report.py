@@ -234,16 +234,21 @@ def plot_rmse(path: Path, iterations: Sequence[IterationReport]) -> None:
 
 
 def plot_robustness(path: Path, robustness: np.ndarray) -> None:
-    """Histogram of rho(Phi(p_bar)) of the learner, violations (rho < 0) left of the line."""
+    """Histogram of rho(Phi(p_bar)) of the learner, violations (rho < 0) left of the line.
+
+    Only finite rho have a bin; the title counts the others (NaN: a non-finite signal or an
+    episode that left the state box; +-inf: a formula whose window saw no sample)."""
     fig = _figure()
     ax = fig.add_subplot()
-    ax.hist(robustness, bins=40, color="tab:blue")
+    finite = np.isfinite(robustness)
+    ax.hist(robustness[finite], bins=40, color="tab:blue")
     ax.axvline(0.0, color="tab:red", lw=1.5)
     violations = int(violated(robustness).sum())
+    unbinned = "" if finite.all() else f", {int((~finite).sum())} not finite (not drawn)"
     ax.set(
         xlabel="rho(Phi(p_bar)) at t = 0",
         ylabel="starts",
-        title=f"learner: {violations} violations out of {len(robustness)} starts",
+        title=f"learner: {violations} violations out of {len(robustness)} starts{unbinned}",
     )
     fig.savefig(path, dpi=120)
 
