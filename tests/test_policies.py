@@ -18,6 +18,7 @@ from trainers.policies import (
     class_path,
     fit_policy,
     make_policy,
+    outgrown,
     rmse,
     save_policy,
     split_indices,
@@ -254,3 +255,14 @@ def test_the_fitted_weights_do_not_depend_on_torch_s_threads() -> None:
         quick_fit(policy, (obs, actions), epochs=3, num_threads=threads)
         fits.append(torch.cat([p.detach().flatten() for p in policy.parameters()]))
     assert torch.equal(*fits)
+
+
+def test_data_that_outgrew_the_scaling_layer_is_told() -> None:
+    obs, actions = target_data()
+    narrow = obs.copy()
+    narrow[:, 5] *= 1e-3  # an input that barely moved in the first data, as level attitude
+    policy = build("imitation")
+    quick_fit(policy, (narrow, actions), epochs=1)
+    assert not outgrown(policy, narrow) and not outgrown(policy, narrow * 5)
+    assert outgrown(policy, obs)  # input 5 now spreads 1,000 times wider
+    assert not outgrown(build("ppo"), obs)  # no scaling layer, nothing to outgrow

@@ -35,7 +35,7 @@ from trainers.iteration import (
     IterationWork,
 )
 from trainers.judging import ExpertReference, expert_reference, learner_front
-from trainers.policies import fit_policy, judging_form, make_policy
+from trainers.policies import fit_policy, judging_form, make_policy, outgrown
 
 # Each random stream of a run is seeded (seed, k, STREAM), with a distinct non-zero stream word:
 # no two runs, iterations or streams share a generator (``seed + k`` made seed 0's iteration 3
@@ -221,12 +221,13 @@ class Helpers:
         """``Train(D)``: fit a network to D by RMSE (validation split, early stopping).
 
         With ``warm_start`` (the default) a copy of ``policy``, the previous network, goes on
-        training with the ``warm_fit`` settings; otherwise, or before the first, a new network
-        with the ``fit`` settings.
+        training with the ``warm_fit`` settings; otherwise, before the first, or when D has
+        :func:`~trainers.policies.outgrown` its input scaling, a new network with the ``fit``
+        settings.
         Why these defaults: docs/design.md, "Why the defaults are what they are".
         """
         torch.manual_seed(stream_seed(self.config.seed, work.k, INIT_STREAM))
-        warm = self.config.warm_start and policy is not None
+        warm = self.config.warm_start and policy is not None and not outgrown(policy, data.obs)
         c = self.config
         learner = (
             copy.deepcopy(policy)

@@ -176,6 +176,28 @@ def _fit_scaling_layer(policy: BasePolicy, obs: torch.Tensor) -> None:
     policy.normalizer.fit(obs)
 
 
+OUTGROWN = 10.0
+"""How many times its scaling layer's std the data may spread along an input before a
+network is not worth going on training (:func:`outgrown`)."""
+
+
+def outgrown(policy: BasePolicy, obs: np.ndarray) -> bool:
+    """Whether ``obs`` spread along some input more than :data:`OUTGROWN` times the std that
+    ``policy``'s scaling layer was fitted with (policies without one: never).
+
+    Such inputs reach the first layer at tens of stds or more: the previous network has
+    nothing to say there, and a warm fit from it cannot fix that. QuadRotor-v0's first data
+    has level attitude (X0's roll and pitch are 0, std ~1e-2 rad); the falsifier's traces tilt
+    and yaw by 10 to 100 times that, and the warm fits went from RMSE 0.01 to 0.43 where a
+    fresh fit of the same data reached 0.004.
+    """
+    normalizer = getattr(policy, "normalizer", None)
+    if not isinstance(normalizer, Standardize):
+        return False
+    spread = np.asarray(obs, dtype=np.float64).std(axis=0)
+    return bool((spread > OUTGROWN * normalizer.std.cpu().numpy()).any())
+
+
 def _sync_td3_targets(policy: BasePolicy) -> None:
     # TD3 fine-tuning starts from actor_target; a stale target would undo the imitation.
     policy.actor_target.load_state_dict(policy.actor.state_dict())
