@@ -33,7 +33,8 @@ from cegil_gym.adaptive_cruise.env import PUBLISHED_X0_HIGH, PUBLISHED_X0_LOW
 from cegil_gym.adaptive_cruise.peers import acc_peer
 from cegil_gym.executors import IN_PROCESS, JoblibExecutor
 from cegil_gym.problems import Box, Problem, make_problem
-from cegil_gym.rollout import Policy, RolloutOptions, rollout
+from cegil_gym.rollout import Policy, RolloutOptions, judged_states, rollout
+from cegil_gym.stl import violated
 from cegil_gym.stl.mining import ParetoFront, mine_front, similarity_from_fronts
 from trainers.certificate import HELD_OUT_SEED, uniform_starts
 from trainers.config import flat_settings
@@ -43,22 +44,28 @@ PROBLEM_ID = "AdaptiveCruise-v0"
 
 
 def judge(policy: Policy, problem: Problem, starts: np.ndarray, expert: bool) -> dict[str, Any]:
-    """rho of each closed loop and the Pareto front of the traces (the expert one at a time)."""
+    """rho of each closed loop and the Pareto front of the traces (the expert one at a time),
+    an episode that left the state box judged on its NaN-padded trace (``judged_states``)."""
     options = RolloutOptions(batched=not expert, robustness=True, catch=problem.expert_failures)
     executor = JoblibExecutor(2) if expert else IN_PROCESS
     traces = rollout(policy, problem, starts, options, executor=executor)
     rho = np.array([t.robustness for t in traces])
-    front = mine_front(problem.spec, [t.states for t in traces], problem.dt)
+    front = mine_front(problem.spec, [judged_states(t, problem) for t in traces], problem.dt)
     failures = sum(t.failure is not None for t in traces)
     return {"rho": rho, "front": front, "failures": failures}
 
 
 def row(name: str, result: dict[str, Any], expert_front: ParetoFront) -> str:
+    """One controller's table row: violations (rho < 0 or NaN), min and median rho, sigma.
+
+    A NaN rho (an episode that left the state box, judged past its exit) counts as a
+    violation and is left out of the min and median, which it has no place in.
+    """
     rho = result["rho"]
     sigma = similarity_from_fronts(expert_front, result["front"])
     return (
-        f"| {name} | {int((rho < 0).sum())} of {len(rho):,} | {rho.min():+.2f} | "
-        f"{np.median(rho):+.2f} | {sigma:.3f} |"
+        f"| {name} | {int(violated(rho).sum())} of {len(rho):,} | {np.nanmin(rho):+.2f} | "
+        f"{np.nanmedian(rho):+.2f} | {sigma:.3f} |"
     )
 
 
