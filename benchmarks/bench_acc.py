@@ -43,20 +43,46 @@ from trainers.policies import load_policy
 PROBLEM_ID = "AdaptiveCruise-v0"
 
 
-def judge(policy: Policy, problem: Problem, starts: np.ndarray, expert: bool) -> dict[str, Any]:
+def judge(
+    policy: Policy,
+    problem: Problem,
+    starts: np.ndarray,
+    expert: bool,
+    mined: int | None = None,
+    chunk: int | None = None,
+) -> dict[str, Any]:
     """rho of each closed loop and the Pareto front of the traces (the expert one at a time),
-    an episode that left the state box judged on its NaN-padded trace (``judged_states``)."""
+    an episode that left the state box judged on its NaN-padded trace (``judged_states``).
+
+    :param mined: mine the front from the traces of the first ``mined`` starts only (None:
+        all), the starts the expert ran from where it runs on fewer.
+    :param chunk: simulate at most this many starts at a time (None: all at once), so that
+        memory holds one chunk's traces and the mined ones, not every trace.
+    :return: ``rho`` (N,), ``front``, ``failures`` (traces the expert cut short) and
+        ``terminated`` (episodes that left the state box).
+    """
     options = RolloutOptions(batched=not expert, robustness=True, catch=problem.expert_failures)
     executor = JoblibExecutor(2) if expert else IN_PROCESS
-    traces = rollout(policy, problem, starts, options, executor=executor)
-    rho = np.array([t.robustness for t in traces])
-    front = mine_front(problem.spec, [judged_states(t, problem) for t in traces], problem.dt)
-    failures = sum(t.failure is not None for t in traces)
-    return {"rho": rho, "front": front, "failures": failures}
+    mined = len(starts) if mined is None else mined
+    size = max(1, len(starts) if chunk is None else chunk)
+    rho: list[float] = []
+    kept: list[np.ndarray] = []
+    failures = terminated = 0
+    for begin in range(0, len(starts), size):
+        traces = rollout(policy, problem, starts[begin : begin + size], options, executor=executor)
+        rho.extend(t.robustness for t in traces)
+        kept.extend(judged_states(t, problem) for t in traces[: max(0, mined - begin)])
+        failures += sum(t.failure is not None for t in traces)
+        terminated += sum(t.terminated for t in traces)
+    front = mine_front(problem.spec, kept, problem.dt)
+    return {"rho": np.array(rho), "front": front, "failures": failures, "terminated": terminated}
 
 
-def row(name: str, result: dict[str, Any], expert_front: ParetoFront) -> str:
-    """One controller's table row: violations (rho < 0 or NaN), min and median rho, sigma.
+def row(
+    name: str, result: dict[str, Any], expert_front: ParetoFront, terminated: bool = False
+) -> str:
+    """One controller's table row: violations (rho < 0 or NaN), min and median rho, sigma,
+    and with ``terminated`` the episodes that left the state box.
 
     A NaN rho (an episode that left the state box, judged past its exit) counts as a
     violation and is left out of the min and median, which it has no place in.
@@ -66,6 +92,41 @@ def row(name: str, result: dict[str, Any], expert_front: ParetoFront) -> str:
     return (
         f"| {name} | {int(violated(rho).sum())} of {len(rho):,} | {np.nanmin(rho):+.2f} | "
         f"{np.nanmedian(rho):+.2f} | {sigma:.3f} |"
+        + (f" {result['terminated']:,} |" if terminated else "")
+    )
+
+
+def learner_run(
+    problem_id: str, given: Path | None, quick: bool, stack: contextlib.ExitStack
+) -> tuple[Path, int | None, float | None]:
+    """The learner's run: ``given``, else one trained here as a user would (the trainer's
+    defaults, or the quick modes' tiny run), in a temporary directory that ``stack`` removes.
+
+    :return: the run directory, the trainer's exit code and its wall time (s), both None for
+        a given run.
+    """
+    if given is not None:
+        return given, None, None
+    output = Path(stack.enter_context(tempfile.TemporaryDirectory()))
+    return run_trainer(["--problem", problem_id, *(QUICK_TRAINER_FLAGS if quick else [])], output)
+
+
+def run_line(run_dir: Path, report: dict[str, Any], code: int | None, wall: float | None) -> str:
+    """The learner's run in one sentence: its status, iterations, expert solves, wall time
+    (if trained here) and certificate."""
+    last = report["iterations"][-1]
+    cert = report.get("certificate")
+    return (
+        f'The learner: `{run_dir.name}`, "{last["status"]}" after {last["iteration"]} '
+        f"iterations, {sum(r['expert_solves'] for r in report['iterations']):,} expert solves"
+        + ("" if wall is None else f", {wall / 60:.1f} min wall (exit {code})")
+        + (
+            ""
+            if cert is None
+            else f"; its certificate: {cert['violations']} of {cert['samples']:,} "
+            f"held-out starts violate, P(violation) <= {cert['upper_bound']:.1e} at 95%"
+        )
+        + "."
     )
 
 
@@ -78,12 +139,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     samples = 16 if args.quick else args.samples
     load_before = os.getloadavg()[0]
     with contextlib.ExitStack() as stack:
-        if args.cegil_run is None:
-            output = Path(stack.enter_context(tempfile.TemporaryDirectory()))
-            flags = ["--problem", PROBLEM_ID, *(QUICK_TRAINER_FLAGS if args.quick else [])]
-            run_dir, code, wall = run_trainer(flags, output)
-        else:
-            run_dir, code, wall = args.cegil_run, None, None
+        run_dir, code, wall = learner_run(PROBLEM_ID, args.cegil_run, args.quick, stack)
         report = json.loads((run_dir / "report.json").read_text())
         torch.set_num_threads(flat_settings(report["config"])["torch_threads"])
         learner = load_policy(run_dir / "policy.pt")
@@ -119,21 +175,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             if failures:
                 lines.append(f"\nThe NMPC failed on {failures} of the starts (traces cut short).")
             tables.append("\n".join(lines))
-    last = report["iterations"][-1]
-    cert = report.get("certificate")
-    run_line = (
-        f'The learner: `{run_dir.name}`, "{last["status"]}" after {last["iteration"]} '
-        f"iterations, {sum(r['expert_solves'] for r in report['iterations']):,} expert solves"
-        + ("" if wall is None else f", {wall / 60:.1f} min wall (exit {code})")
-        + (
-            ""
-            if cert is None
-            else f"; its certificate: {cert['violations']} of {cert['samples']:,} "
-            f"held-out starts violate, P(violation) <= {cert['upper_bound']:.1e} at 95%"
-        )
-        + "."
-    )
-    body = "\n\n".join([run_line, *tables])
+    body = "\n\n".join([run_line(run_dir, report, code, wall), *tables])
     print(body)
     if not args.quick:
         write_section(

@@ -42,9 +42,11 @@ from benchmarks import (
 )
 from benchmarks.common import BENCHMARKS_MD, QUICK_TRAINER_FLAGS, layers_label, learner_layers
 from cegil_gym.problems import make_problem
+from cegil_gym.quadrotor.peers import quadrotor_peer
 from cegil_gym.rollout import Policy, RolloutOptions, rollout
 from trainers.cegil_dagger import _parser as trainer_parser
 from trainers.cegil_dagger import config_from_flags
+from trainers.certificate import uniform_starts
 from trainers.config import Config
 from trainers.falsify import corners, from_unit
 from trainers.policies import fit_policy, load_policy, make_policy, save_policy
@@ -704,6 +706,23 @@ def test_acc_benchmark_quick_mode(capsys: pytest.CaptureFixture[str]) -> None:
         assert out.count(f"| {name}") == 2  # the published and the training X0
     assert "| NMPC (the expert) | 0 of 16 |" in out and " | 1.000 |" in out
     assert BENCHMARKS_MD.read_text() == before
+
+
+def test_a_chunked_judge_mines_the_first_starts_and_keeps_every_rho() -> None:
+    """Chunks change neither rho nor the counts, and ``mined`` fronts the first starts only:
+    the published quadrotor network from 6 starts in chunks of 4, the front of the first 3,
+    which start 0.4 m higher than the rest and so settle sooner (a smaller False domain)."""
+    problem = make_problem("QuadRotor-v0")
+    starts = uniform_starts(problem.x0, 6, np.random.default_rng(0))
+    starts[:, 2] = [0.4, 0.4, 0.4, -0.4, -0.4, -0.4]
+    peer = quadrotor_peer()
+    whole = bench_acc.judge(peer, problem, starts, False)
+    chunked = bench_acc.judge(peer, problem, starts, False, mined=3, chunk=4)
+    first = bench_acc.judge(peer, problem, starts[:3], False)
+    np.testing.assert_array_equal(chunked["rho"], whole["rho"])
+    assert (chunked["terminated"], chunked["failures"]) == (whole["terminated"], 0)
+    np.testing.assert_array_equal(chunked["front"].points, first["front"].points)
+    assert first["front"].false_volume < whole["front"].false_volume
 
 
 def test_falsification_goal_applies_where_uniform_needs_100_and_asks_for_both() -> None:
