@@ -23,6 +23,7 @@ BENCHMARKS = (
     "bench_controller",
     "bench_inference",
     "bench_acc",
+    "bench_quadrotor",
     "bench_verify",
     "bench_learning",
     "bench_main_job",

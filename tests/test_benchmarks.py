@@ -34,6 +34,7 @@ from benchmarks import (
     bench_learning,
     bench_main_job,
     bench_network_size,
+    bench_quadrotor,
     bench_seeds,
     bench_stl,
     bench_verify,
@@ -723,6 +724,24 @@ def test_a_chunked_judge_mines_the_first_starts_and_keeps_every_rho() -> None:
     assert (chunked["terminated"], chunked["failures"]) == (whole["terminated"], 0)
     np.testing.assert_array_equal(chunked["front"].points, first["front"].points)
     assert first["front"].false_volume < whole["front"].false_volume
+
+
+def test_quadrotor_benchmark_quick_mode(capsys: pytest.CaptureFixture[str]) -> None:
+    """Trains a tiny quadrotor learner and judges it beside the NMPC and the published
+    network, in chunks, then times each at batch 1 (~25 s)."""
+    before = BENCHMARKS_MD.read_text()
+    bench_quadrotor.main(["--quick"])
+    out = capsys.readouterr().out
+    assert "| controller | violations | min rho | median rho | sigma | terminated episodes |" in out
+    assert "| NMPC (the expert) | 0 of 8 | +0.06 | +0.06 | 1.000 | 0 |" in out
+    # The published network violates from none (nor from 10,000 held-out starts: min rho +0.047).
+    assert "| ARCH-COMP sigmoid network (3 x 64) | 0 of 64 | " in out
+    assert "| CEGIL learner (ours) | " in out and " of 64 | " in out
+    speed = {line.split(" | ")[0][2:]: line for line in out.splitlines() if "ONNX" in line}
+    assert set(speed) == {"ARCH-COMP sigmoid network (3 x 64)", "CEGIL learner (ours)"}
+    assert "| NMPC (the expert) | IPOPT warm solve" in out and " | 1x |" in out
+    assert "The learner's step is " in out
+    assert BENCHMARKS_MD.read_text() == before
 
 
 def test_falsification_goal_applies_where_uniform_needs_100_and_asks_for_both() -> None:
