@@ -34,6 +34,7 @@ from benchmarks import (
     bench_learning,
     bench_main_job,
     bench_network_size,
+    bench_quadrotor,
     bench_seeds,
     bench_stl,
     bench_verify,
@@ -42,9 +43,11 @@ from benchmarks import (
 )
 from benchmarks.common import BENCHMARKS_MD, QUICK_TRAINER_FLAGS, layers_label, learner_layers
 from cegil_gym.problems import make_problem
+from cegil_gym.quadrotor.peers import quadrotor_peer
 from cegil_gym.rollout import Policy, RolloutOptions, rollout
 from trainers.cegil_dagger import _parser as trainer_parser
 from trainers.cegil_dagger import config_from_flags
+from trainers.certificate import uniform_starts
 from trainers.config import Config
 from trainers.falsify import corners, from_unit
 from trainers.policies import fit_policy, load_policy, make_policy, save_policy
@@ -703,6 +706,41 @@ def test_acc_benchmark_quick_mode(capsys: pytest.CaptureFixture[str]) -> None:
     for name in ("NMPC (the expert)", "ARCH-COMP ReLU network", "CEGIL learner (ours)"):
         assert out.count(f"| {name}") == 2  # the published and the training X0
     assert "| NMPC (the expert) | 0 of 16 |" in out and " | 1.000 |" in out
+    assert BENCHMARKS_MD.read_text() == before
+
+
+def test_a_chunked_judge_mines_the_first_starts_and_keeps_every_rho() -> None:
+    """Chunks change neither rho nor the counts, and ``mined`` fronts the first starts only:
+    the published quadrotor network from 6 starts in chunks of 4, the front of the first 3,
+    which start 0.4 m higher than the rest and so settle sooner (a smaller False domain)."""
+    problem = make_problem("QuadRotor-v0")
+    starts = uniform_starts(problem.x0, 6, np.random.default_rng(0))
+    starts[:, 2] = [0.4, 0.4, 0.4, -0.4, -0.4, -0.4]
+    peer = quadrotor_peer()
+    whole = bench_acc.judge(peer, problem, starts, False)
+    chunked = bench_acc.judge(peer, problem, starts, False, mined=3, chunk=4)
+    first = bench_acc.judge(peer, problem, starts[:3], False)
+    np.testing.assert_array_equal(chunked["rho"], whole["rho"])
+    assert (chunked["terminated"], chunked["failures"]) == (whole["terminated"], 0)
+    np.testing.assert_array_equal(chunked["front"].points, first["front"].points)
+    assert first["front"].false_volume < whole["front"].false_volume
+
+
+def test_quadrotor_benchmark_quick_mode(capsys: pytest.CaptureFixture[str]) -> None:
+    """Trains a tiny quadrotor learner and judges it beside the NMPC and the published
+    network, in chunks, then times each at batch 1 (~25 s)."""
+    before = BENCHMARKS_MD.read_text()
+    bench_quadrotor.main(["--quick"])
+    out = capsys.readouterr().out
+    assert "| controller | violations | min rho | median rho | sigma | terminated episodes |" in out
+    assert "| NMPC (the expert) | 0 of 8 | +0.06 | +0.06 | 1.000 | 0 |" in out
+    # The published network violates from none (nor from 10,000 held-out starts: min rho +0.047).
+    assert "| ARCH-COMP sigmoid network (3 x 64) | 0 of 64 | " in out
+    assert "| CEGIL learner (ours) | " in out and " of 64 | " in out
+    speed = {line.split(" | ")[0][2:]: line for line in out.splitlines() if "ONNX" in line}
+    assert set(speed) == {"ARCH-COMP sigmoid network (3 x 64)", "CEGIL learner (ours)"}
+    assert "| NMPC (the expert) | IPOPT warm solve" in out and " | 1x |" in out
+    assert "The learner's step is " in out
     assert BENCHMARKS_MD.read_text() == before
 
 
