@@ -11,13 +11,17 @@ from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.td3.policies import TD3Policy
 
 import trainers
+from cegil_gym.errors import ConfigurationError
+from trainers.config import Config
 from trainers.dataset import Dataset
 from trainers.policies import (
     ImitationPolicy,
     act,
     class_path,
     fit_policy,
+    load_policy,
     make_policy,
+    network_of,
     outgrown,
     rmse,
     save_policy,
@@ -266,3 +270,28 @@ def test_data_that_outgrew_the_scaling_layer_is_told() -> None:
     assert not outgrown(policy, narrow) and not outgrown(policy, narrow * 5)
     assert outgrown(policy, obs)  # input 5 now spreads 1,000 times wider
     assert not outgrown(build("ppo"), obs)  # no scaling layer, nothing to outgrow
+
+
+def test_ignored_inputs_change_nothing_and_export_as_zero_rows(tmp_path) -> None:
+    obs, actions = target_data(500)
+    policy = build("imitation", ignored=[1, 5])
+    quick_fit(policy, (obs, actions), epochs=2)
+    moved = obs.copy()
+    moved[:, [1, 5]] = np.random.default_rng(1).uniform(-5, 5, (len(obs), 2))
+    np.testing.assert_array_equal(act(policy, obs), act(policy, moved))
+    network = network_of(policy)
+    assert not network.weights[0][[1, 5]].any() and network.weights[0][0].any()
+    np.testing.assert_allclose(network.forward(moved), act(policy, obs), atol=1e-6)
+    save_policy(policy, tmp_path / "p.pt")
+    np.testing.assert_array_equal(act(load_policy(tmp_path / "p.pt"), moved), act(policy, obs))
+    with pytest.raises(ConfigurationError, match="not among the 8 inputs"):
+        build("imitation", ignored=[8])
+
+
+def test_ignore_states_are_named_and_need_the_imitation_policy() -> None:
+    names = ("a", "b", "c")
+    assert Config(ignore_states="c,a").policy_kwargs(names) == {"ignored": [2, 0]}
+    with pytest.raises(ConfigurationError, match=r"names \['z'\], which are no states"):
+        Config(ignore_states="a,z").policy_kwargs(names)
+    with pytest.raises(ConfigurationError, match="needs the imitation policy"):
+        Config(ignore_states="a", policy="ppo").policy_kwargs(names)

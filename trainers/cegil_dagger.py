@@ -169,7 +169,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 config, problem = configure(settings)
                 check_problem(problem)
                 # a bad --policy or --hidden fails here, not later
-                make_policy(config.policy, *problem.spaces, **config.policy_kwargs())
+                make_policy(
+                    config.policy, *problem.spaces, **config.policy_kwargs(problem.state_names)
+                )
                 executor = cluster.enter_context(_executor(config))  # before the run dir
                 name = f"{problem.id}__{config.algorithm}__{config.seed}__{int(time.time())}"
                 directory = Path(config.output_dir) / name

@@ -8,7 +8,7 @@ import dataclasses
 import difflib
 import json
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -245,6 +245,12 @@ class Config:
                   "(6 x 256); default: the problem's (AdaptiveCruise-v0: 32,32), else the "
                   "policy's own (imitation: paper)"},
     )  # fmt: skip
+    ignore_states: str = field(
+        default="",
+        metadata={"help": "states the learner does not read, comma-separated names (e.g. "
+                  "QuadRotor-v0's x1,x2,x9, which its expert's action does not depend on); "
+                  "imitation policy only"},
+    )  # fmt: skip
     batch_size: int = field(default=256, metadata={"help": "training minibatch size"})
     warm_start: bool = field(
         default=True, metadata={"help": "continue training the previous network each iteration"}
@@ -342,9 +348,28 @@ class Config:
             )
         return HIDDEN_PRESETS[self.hidden]
 
-    def policy_kwargs(self) -> dict[str, Any]:
-        """What :func:`trainers.policies.make_policy` takes besides the spaces."""
-        return {} if self.net_arch is None else {"net_arch": self.net_arch}
+    def policy_kwargs(self, state_names: Sequence[str] = ()) -> dict[str, Any]:
+        """What :func:`trainers.policies.make_policy` takes besides the spaces.
+
+        :param state_names: the problem's states, whose indices ``ignore_states`` names.
+        :raises ConfigurationError: ``ignore_states`` that names no state, or with a policy
+            other than ``imitation`` (which alone can leave inputs out).
+        """
+        kwargs: dict[str, Any] = {} if self.net_arch is None else {"net_arch": self.net_arch}
+        ignored = [name for name in self.ignore_states.split(",") if name]
+        if ignored:
+            unknown = sorted(set(ignored) - set(state_names))
+            if unknown:
+                raise ConfigurationError(
+                    f"ignore_states names {unknown}, which are no states of the problem "
+                    f"({', '.join(state_names)})"
+                )
+            if self.policy != "imitation":
+                raise ConfigurationError(
+                    f"ignore_states needs the imitation policy, got policy {self.policy!r}"
+                )
+            kwargs["ignored"] = [list(state_names).index(name) for name in ignored]
+        return kwargs
 
 
 def _check_flat(flat: Mapping[str, Any]) -> None:

@@ -232,7 +232,9 @@ class Helpers:
         learner = (
             copy.deepcopy(policy)
             if warm
-            else make_policy(c.policy, *self.problem.spaces, **c.policy_kwargs())
+            else make_policy(
+                c.policy, *self.problem.spaces, **c.policy_kwargs(self.problem.state_names)
+            )
         )
         fit = c.warm_fit if warm else c.fit
         with work.timed("training"):

@@ -37,7 +37,7 @@ import importlib
 import inspect
 import math
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
@@ -80,10 +80,14 @@ class Standardize(nn.Module):
     :param dim: input size.
     """
 
-    def __init__(self, dim: int) -> None:
+    def __init__(self, dim: int, ignored: Sequence[int] = ()) -> None:
         super().__init__()
         self.register_buffer("mean", torch.zeros(dim))
         self.register_buffer("std", torch.ones(dim))
+        keep = torch.ones(dim)
+        keep[list(ignored)] = 0.0
+        # Not saved: the policy's ``ignored`` argument rebuilds it, and older files load as is.
+        self.register_buffer("keep", keep, persistent=False)
 
     def fit(self, x: torch.Tensor) -> None:
         """Set the statistics from samples ``x`` of shape (N, dim)."""
@@ -93,7 +97,7 @@ class Standardize(nn.Module):
         self.std.copy_(torch.where(std > 1e-8, std, torch.ones_like(std)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self.mean) / self.std
+        return (x - self.mean) / self.std * self.keep
 
 
 class ImitationPolicy(BasePolicy):
@@ -106,6 +110,9 @@ class ImitationPolicy(BasePolicy):
     :param action_space: a 1-D bounded ``Box``.
     :param net_arch: sizes of the hidden layers.
     :param activation_fn: activation of the hidden layers.
+    :param ignored: indices of observation inputs the network does not read (the scaling
+        layer gives 0 there), e.g. states the expert's action does not depend on, so that the
+        learner cannot depend on them where its data is thin.
     """
 
     def __init__(
@@ -114,6 +121,7 @@ class ImitationPolicy(BasePolicy):
         action_space: spaces.Box,
         net_arch: list[int] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
+        ignored: Sequence[int] = (),
     ) -> None:
         named_spaces = {"observation_space": observation_space, "action_space": action_space}
         for name, space in named_spaces.items():
@@ -127,7 +135,13 @@ class ImitationPolicy(BasePolicy):
         self.net_arch = list(DEFAULT_NET_ARCH if net_arch is None else net_arch)
         self.activation_fn = activation_fn
         obs_dim, act_dim = observation_space.shape[0], action_space.shape[0]
-        self.normalizer = Standardize(obs_dim)
+        outside = [i for i in ignored if not 0 <= i < obs_dim]
+        if outside:
+            raise ConfigurationError(
+                f"ImitationPolicy: ignored inputs {outside} are not among the {obs_dim} inputs"
+            )
+        self.ignored = sorted(set(ignored))
+        self.normalizer = Standardize(obs_dim, self.ignored)
         self.mlp = nn.Sequential(
             *create_mlp(obs_dim, act_dim, self.net_arch, activation_fn, squash_output=True)
         )
@@ -144,6 +158,8 @@ class ImitationPolicy(BasePolicy):
         data = super()._get_constructor_parameters()
         del data["normalize_images"]
         data.update(net_arch=self.net_arch, activation_fn=self.activation_fn)
+        if self.ignored:
+            data.update(ignored=self.ignored)
         return data
 
     def save(self, path: str) -> None:
@@ -298,6 +314,8 @@ def network_of(policy: BasePolicy) -> Network:
             activations.append(_ACTIVATION_NAMES[type(module)])
         else:
             raise ValueError(f"cannot export layer {i} of {type(policy).__name__}: {module}")
+    if isinstance(policy, ImitationPolicy):  # an ignored input's row of the first layer is 0
+        weights[0] = weights[0] * policy.normalizer.keep.cpu().numpy()[:, None]
     # create_mlp(squash_output=True) ends with a Tanh: the squash, not a hidden layer's.
     squash = len(activations) == len(weights)
     if squash != policy.squash_output or (squash and activations.pop() != "tanh"):

@@ -18,6 +18,7 @@ SETTINGS = {
     "state_eps": [20.0, 20.0, 0.1, 0.2, 0.2, 0.1, 0.05, 0.05, 3.2, 0.1, 0.1, 2.0],
     "fine_eps": [0.1] * 12,
     "hidden": [32, 32],
+    "ignore_states": "x1,x2,x9",
 }
 """The quadrotor's grids in its own units (m, m/s, rad, rad/s; states in the env's order),
 first guesses that no training run has tuned yet. The epsilon-net has 2 starts per free side
@@ -32,6 +33,12 @@ side): the altitude's dynamics do not depend on x1, x2 or x9 (they only enter x1
 and no input turns x12 (Jx = Jy), so states that differ there alone show the expert nothing
 new; and selectNeigh looks at 3^d - 1 neighbours of a cell, d the axes of more than one
 cell, 3^8 here instead of 3^12 = 531,441.
+
+The learner does not read x1, x2 and yaw (``ignore_states``): they enter no equation but x1'
+and x2', and the expert's cost does not weigh them, so its action does not depend on them;
+but the horizontal drift carries them past the data (x1 up to ~3 m in 5 s), and a learner
+that read them answered there with full thrust (a first run: hovering at 1.1 m until x1 passed
+1.2 m at 2.8 s, then climbing to 17 m).
 
 The learner is 2 x 32 ReLU, the ACC's size, a guess: the expert's action from X0 is a
 function of the altitude, x6 and the previous thrust alone (the torques stay near 0)."""
