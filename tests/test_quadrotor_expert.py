@@ -161,3 +161,29 @@ def test_the_trainer_s_grids_for_the_quadrotor() -> None:
     grid = StateGrid(problem.state_box, config.state_eps)
     single = [problem.state_names[i] for i in np.flatnonzero(grid.shape == 1)]
     assert single == ["x1", "x2", "x9", "x12"]  # what the climb does not depend on
+
+
+def test_the_trainer_trains_the_quadrotor_end_to_end(tmp_path) -> None:
+    """The tiny run on QuadRotor-v0 with a Sobol initial design: the expert's first traces
+    start at the design's points, and the learner reads neither x1, x2 nor yaw."""
+    import json
+
+    from tests.conftest import TINY_RUN
+    from trainers.cegil_dagger import main
+    from trainers.dataset import Dataset
+    from trainers.policies import act, load_policy
+
+    flags = [*TINY_RUN, "--problem", "QuadRotor-v0", "--init-samples", "sobol:8"]
+    assert main([*flags, "--output-dir", str(tmp_path)]) in (0, 4, 6)
+    (run,) = tmp_path.iterdir()
+    report = json.loads((run / "report.json").read_text())
+    assert report["config"]["init_samples"] == "sobol:8" and len(report["iterations"]) >= 1
+    data = Dataset.load(run / "dataset.npz")
+    sobol = get_init_samples(make_problem("QuadRotor-v0").x0, 1.2, "sobol:8", seed=0)
+    first = data.obs[(data.time == 0) & (data.traj_id < 8)][:, :12]  # the first 8 traces
+    assert 0 < len(first) and {tuple(s) for s in first} <= {tuple(s) for s in sobol}
+    policy = load_policy(run / "policy.pt")
+    obs = np.zeros((4, 15))
+    moved = obs.copy()
+    moved[:, [0, 1, 8]] = [[2.0, -3.0, 0.5]] * 4
+    np.testing.assert_array_equal(act(policy, obs), act(policy, moved))
