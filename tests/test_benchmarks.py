@@ -28,6 +28,7 @@ from benchmarks import (
     bench_env,
     bench_expert,
     bench_falsify,
+    bench_growth,
     bench_imitation,
     bench_inference,
     bench_landscape,
@@ -934,3 +935,43 @@ def test_a_run_s_learner_is_named_by_the_layers_it_got(tiny_run) -> None:
     assert lines[-1] == (
         "| a | 0.5000 | 0.2500 | 2 / 1 / 1 | +1.25 | 3.0 s (2.0 s first call) | 4.0 s |"
     )
+
+
+def test_growth_row_gives_the_figures_its_report_holds(tiny_run: tuple[Path, int]) -> None:
+    run_dir, _ = tiny_run
+    report = json.loads((run_dir / "report.json").read_text())
+    rows = report["iterations"]
+    row = bench_growth.growth_row(run_dir)
+    assert row["iterations"] == rows[-1]["iteration"] == len(rows) == 2
+    assert row["solves"] == sum(r["expert_solves"] for r in rows) > 0
+    assert row["dataset"] == rows[-1]["dataset_size"]
+    assert row["visited"] == rows[-1]["visited_cells"]
+    every_phase = sum(sum(r["phases"].values()) for r in rows)
+    assert sum(row["phases"].values()) == pytest.approx(every_phase)
+    assert row["wall"] == pytest.approx(sum(r["wall_time"] for r in rows))
+    assert row["certificate"] == report["certificate"]
+    # The flying robot: 6 states, 4 free in X0; eps 1.2 splits its sides 5, 3.2, 3.2, 1.6
+    # into 3, 2, 2 and 1 cells: the 12 starts of the first iteration's expert traces.
+    assert (row["state_dim"], row["free"], row["initial_starts"]) == (6, 4, 12)
+    table = bench_growth.growth_table({"FlyingRobot-v0": [row, row]})
+    (line,) = [line for line in table.splitlines() if line.startswith("| FlyingRobot-v0 |")]
+    cells = [cell.strip() for cell in line.strip("|").split("|")]
+    ended = 2 * (rows[-1]["status"] == "No counter-example found.")
+    assert cells[:10] == [
+        "FlyingRobot-v0", "2", f"{ended} of 2", "6", "4", "12", "2", f"{row['solves']:,}",
+        f"{row['dataset']:,}", f"{row['visited']:,}",
+    ]  # fmt: skip
+    assert cells[-2] == f"{row['wall']:,.0f}"
+
+
+def test_growth_quick_mode_runs_nothing_and_takes_no_run_of_other_settings(
+    tiny_run: tuple[Path, int], capsys: pytest.CaptureFixture[str]
+) -> None:
+    before = BENCHMARKS_MD.read_text()
+    output = tiny_run[0].parent  # holds the quick run only, not a default one
+    bench_growth.main(["--quick", "--seeds", "0", "--dir", f"FlyingRobot-v0={output}"])
+    out = capsys.readouterr().out
+    assert f"FlyingRobot-v0 seed 0: no finished default run in {output}, skipped" in out
+    assert "No finished run of FlyingRobot-v0: nothing to measure the others against." in out
+    assert list(output.iterdir()) == [tiny_run[0]]
+    assert BENCHMARKS_MD.read_text() == before
