@@ -29,6 +29,7 @@ BENCHMARKS = (
     "bench_main_job",
     "bench_contention",
     "bench_seeds",
+    "bench_growth",
 )
 """Every benchmark module, in the order they run; missing ones are skipped."""
 ROOT = Path(__file__).resolve().parent
