@@ -15,7 +15,7 @@ from cegil_gym.quadrotor.requirement import quadrotor_requirement
 
 SETTINGS = {
     "eps": [0.2] * 12,
-    "state_eps": [20.0, 20.0, 0.05, 0.2, 0.2, 0.05, 0.05, 0.05, 3.2, 0.1, 0.1, 2.0],
+    "state_eps": [20.0, 20.0, 0.1, 0.2, 0.2, 0.1, 0.05, 0.05, 3.2, 0.1, 0.1, 2.0],
     "fine_eps": [0.1] * 12,
     "hidden": [32, 32],
     "ignore_states": "x1,x2,x9",
@@ -26,18 +26,16 @@ of X0 (x1..x6, sides 0.8 m and 0.8 m/s), 2^6 = 64 in all (any eps in [0.2, 0.4) 
 net; 0.14, 3 a side, 729); the fixed attitude and rates get one cell whatever their eps. The
 coverage grid halves that, 4^6 = 4,096 cells over X0.
 
-The state grid's cells are 0.1 m of altitude and of its body velocity x6, 0.4 m/s of the
+The state grid's cells are 0.2 m of altitude and of its body velocity x6, 0.4 m/s of the
 horizontal velocities, 0.1 rad of roll and pitch and 0.2 rad/s of their rates. The north and
 east positions, yaw and the yaw rate get one cell each (eps at least half the state box's
 side): the altitude's dynamics do not depend on x1, x2 or x9 (they only enter x1' and x2'),
 and no input turns x12 (Jx = Jy), so states that differ there alone show the expert nothing
 new; and selectNeigh looks at 3^d - 1 neighbours of a cell, d the axes of more than one
-cell, 3^8 here instead of 3^12 = 531,441. The altitude's cells were 0.2 m at first (x6's
-0.2 m/s): seed 3 then ended "Counter-examples do not add new data." after 12 iterations with
-110 of 100,000 certificate starts violating by at most 0.008, its counter-examples' traces
-all in covered cells near the hover, where the band is 0.12 m wide; at 0.1 m it ended "No
-counter-example found." at iteration 7, certificate 0 of 100,000 (rho min +0.022). BENCHMARKS
-"Reliability across seeds (QuadRotor-v0)" compares both grids on seeds 0-4.
+cell, 3^8 here instead of 3^12 = 531,441. Cells of 0.1 m of altitude and x6 were tried on
+seeds 0-4 (BENCHMARKS "Reliability across seeds (QuadRotor-v0)"): each grid left one seed
+unconverged (0.2: seed 3, "Counter-examples do not add new data.", 101 of 100,000 fresh starts
+violating; 0.1: seed 4, k_max, 386), and the finer one cost 1.28x, so the coarser stays.
 
 The learner does not read x1, x2 and yaw (``ignore_states``): they enter no equation but x1'
 and x2', and the expert's cost does not weigh them, so its action does not depend on them;
