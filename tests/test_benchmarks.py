@@ -727,6 +727,7 @@ def test_a_chunked_judge_mines_the_first_starts_and_keeps_every_rho() -> None:
     assert first["front"].false_volume < whole["front"].false_volume
 
 
+@pytest.mark.slow  # ~30 s; the quadrotor's tiny training runs in the default suite already
 def test_quadrotor_benchmark_quick_mode(capsys: pytest.CaptureFixture[str]) -> None:
     """Trains a tiny quadrotor learner and judges it beside the NMPC and the published
     network, in chunks, then times each at batch 1 (~25 s)."""

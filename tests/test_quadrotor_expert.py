@@ -181,7 +181,7 @@ def test_the_trainer_trains_the_quadrotor_end_to_end(tmp_path) -> None:
     data = Dataset.load(run / "dataset.npz")
     sobol = get_init_samples(make_problem("QuadRotor-v0").x0, 1.2, "sobol:8", seed=0)
     first = data.obs[(data.time == 0) & (data.traj_id < 8)][:, :12]  # the first 8 traces
-    assert 0 < len(first) and {tuple(s) for s in first} <= {tuple(s) for s in sobol}
+    assert len(first) > 0 and {tuple(s) for s in first} <= {tuple(s) for s in sobol}
     policy = load_policy(run / "policy.pt")
     obs = np.zeros((4, 15))
     moved = obs.copy()
