@@ -231,6 +231,11 @@ class Problem:
         """n, the number of plant states."""
         return len(self.state_names)
 
+    @property
+    def substeps(self) -> int:
+        """Trace samples per control period, ``control_period / dt`` (a whole number)."""
+        return round(self.control_period / self.dt)
+
     @functools.cached_property
     def spaces(self) -> tuple[gym.Space, gym.Space]:
         """The env's (observation space, action space), from one ``gymnasium.make``."""
@@ -389,7 +394,7 @@ def check_problem(problem: Problem) -> None:
     if np.shape(info.get("substates")) != (1, n):
         raise ProblemError(f"{where}: reset's info needs 'substates' of shape (1, {n})")
     obs, *_, info = env.step(np.zeros(m, dtype=env.action_space.dtype))
-    substeps = round(problem.control_period / problem.dt)
+    substeps = problem.substeps
     if np.shape(info.get("substates")) != (substeps, n):
         raise ProblemError(
             f"{where}: step's info needs 'substates' of shape ({substeps}, {n}) "

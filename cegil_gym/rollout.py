@@ -361,8 +361,7 @@ def judged_states(trajectory: Trajectory, problem: Problem) -> np.ndarray:
     """
     if not trajectory.terminated:
         return trajectory.states
-    substeps = round(problem.control_period / problem.dt)
-    length = 1 + problem.episode_steps * substeps
+    length = 1 + problem.episode_steps * problem.substeps
     tail = np.full((max(0, length - len(trajectory.states)), problem.state_dim), np.nan)
     return np.concatenate([trajectory.states, tail])
 

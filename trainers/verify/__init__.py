@@ -376,7 +376,7 @@ def verify(
     started = time.perf_counter()
     model = problem.reachability
     steps = model.steps or problem.episode_steps
-    substeps = round(problem.control_period / problem.dt)
+    substeps = problem.substeps
     bounded, predicates, polarity = bound_formula(problem.spec.instantiate())
     signals = model.signals or problem.spec.signals
     previous_action = np.zeros(problem.action_dim)  # the env's and rollout's u_{-1}
